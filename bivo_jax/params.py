@@ -1,0 +1,148 @@
+"""Algorithm parameters (SPEC §2): host-side, validated before anything compiles.
+
+`Params` is a frozen dataclass that never enters `jit`. `Params.validate()`
+raises a `ValueError` that names the field, the bad value and the allowed
+range. The simulator turns a validated `Params` into tick counts and a small
+pytree of dynamic arrays (see `bivo_jax.sim.SimParams`).
+
+| group      | fields                                                        |
+|------------|---------------------------------------------------------------|
+| motion     | v0, tau, step_speed, pause_time, max_time                     |
+| prediction | detection_range, reset_point                                  |
+| response   | velocity_function, m, k_scale, safety_radius                  |
+| deadlock   | deadlock_time, deadlock_box, deadlock_shape, max_replans,     |
+|            | deadlock_escape                                               |
+| metrics    | collision_distance                                            |
+| task       | n_objects                                                     |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+VELOCITY_FUNCTIONS = ("step", "quadratic", "natlog")
+RESET_POINTS = ("first", "last")
+DEADLOCK_SHAPES = ("box", "sphere")
+DEADLOCK_ESCAPES = ("retreat", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Every algorithm parameter of SPEC §2, SI units (m, s, m/s)."""
+
+    v0: float = 0.32
+    tau: float = 0.0005
+    detection_range: float = 0.05
+    safety_radius: float = 0.03
+    pause_time: float = 0.5
+    velocity_function: str = "natlog"
+    reset_point: str = "first"
+    m: float = 0.02
+    k_scale: float = 1.0
+    step_speed: float = 0.26
+    deadlock_time: float = 0.125
+    deadlock_box: float = 0.06
+    deadlock_shape: str = "box"
+    max_replans: int = 3
+    deadlock_escape: str = "retreat"
+    collision_distance: float = 0.02
+    max_time: float = 120.0
+    n_objects: int = 6
+
+    # ---- derived quantities -------------------------------------------------
+    @property
+    def step_length(self) -> float:
+        """S0 = v0 · τ (thesis eq. 3.5 writes V/τ; dimensionally it is V·τ)."""
+        return self.v0 * self.tau
+
+    @property
+    def step_function_length(self) -> float:
+        return self.step_speed * self.tau
+
+    @property
+    def pause_ticks(self) -> int:
+        return int(round(self.pause_time / self.tau))
+
+    @property
+    def deadlock_ticks(self) -> int:
+        return max(1, int(round(self.deadlock_time / self.tau)))
+
+    @property
+    def max_ticks(self) -> int:
+        return int(round(self.max_time / self.tau))
+
+    def replace(self, **changes: Any) -> "Params":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> "Params":
+        """Build from a mapping (a TOML table), rejecting unknown keys by name."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(
+                f"unknown parameter(s) {', '.join(unknown)}; "
+                f"known parameters: {', '.join(sorted(known))}"
+            )
+        return cls(**dict(values)).validate()
+
+    # ---- validation ---------------------------------------------------------
+    def validate(self) -> "Params":
+        """Check every field; return self so that calls can be chained."""
+
+        def number(name: str, lo: float, hi: float, *, lo_open=True, hi_open=False):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{name} = {value!r}: must be a number")
+            ok = math.isfinite(value)
+            ok = ok and (value > lo if lo_open else value >= lo)
+            ok = ok and (value < hi if hi_open else value <= hi)
+            if not ok:
+                left = "(" if lo_open else "["
+                right = ")" if hi_open else "]"
+                raise ValueError(f"{name} = {value!r}: allowed range is {left}{lo}, {hi}{right}")
+
+        def integer(name: str, lo: int, hi: int):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{name} = {value!r}: must be an integer in [{lo}, {hi}]")
+            if not lo <= value <= hi:
+                raise ValueError(f"{name} = {value!r}: allowed range is [{lo}, {hi}]")
+
+        def choice(name: str, options: tuple[str, ...]):
+            value = getattr(self, name)
+            if value not in options:
+                raise ValueError(f"{name} = {value!r}: must be one of {', '.join(options)}")
+
+        number("v0", 0.0, 10.0)
+        number("tau", 0.0, 0.1)
+        number("detection_range", 0.0, 1.0)
+        number("safety_radius", 0.0, self.detection_range, hi_open=True)
+        number("pause_time", 0.0, 60.0, lo_open=False)
+        choice("velocity_function", VELOCITY_FUNCTIONS)
+        choice("reset_point", RESET_POINTS)
+        number("m", 0.0, 10.0)
+        number("k_scale", 0.0, 100.0)
+        if self.k_scale * (1.0 + self.m) <= 1.0:
+            raise ValueError(
+                f"k_scale = {self.k_scale!r}, m = {self.m!r}: k_scale * (1 + m) = "
+                f"{self.k_scale * (1.0 + self.m)!r} must exceed 1 so that K > mu"
+            )
+        number("step_speed", 0.0, self.v0)
+        number("deadlock_time", 0.0, 60.0)
+        d = self.detection_range
+        number("deadlock_box", d, d + 0.05, lo_open=False)
+        choice("deadlock_shape", DEADLOCK_SHAPES)
+        integer("max_replans", 1, 100)
+        choice("deadlock_escape", DEADLOCK_ESCAPES)
+        number("collision_distance", 0.0, 1.0, lo_open=False)
+        number("max_time", 0.0, 3600.0)
+        integer("n_objects", 1, 32)
+        if self.max_ticks < 1:
+            raise ValueError(f"max_time = {self.max_time!r}: shorter than one tick (tau = {self.tau!r})")
+        return self

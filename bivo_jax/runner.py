@@ -1,0 +1,209 @@
+"""The host side of the simulator: chunks of jitted iterations, replans between them.
+
+`simulate` runs a padded batch (`TaskArrays`) to the end: it calls the jitted
+`run_chunk` repeatedly, and between chunks serves the trials that suspended
+themselves to ask for a plan (a deadlock escape, or a detour around a DONE
+arm). A served trial resumes with its clock unchanged, so neither the chunk
+length nor the batch composition changes any trial's result (SPEC §11).
+
+`trace` runs a few trials in the recording mode and returns their full
+trajectories for plots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import sim
+from . import status as st
+from .oracle import ReplanRequest
+from .params import Params
+from .tasks import TaskArrays
+
+# replanner(request) -> (n, 3) path from the arm's position to its goal, or None
+HostReplanner = Callable[[ReplanRequest], Optional[np.ndarray]]
+
+FINAL_FIELDS = ("status", "end_tick", *sim.COUNTERS, "min_separation_m")
+
+
+def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: Optional[sim.SimConfig]):
+    from .scene import Box, Sphere
+
+    boxes = [o for o in obstacles if isinstance(o, Box)]
+    spheres = [o for o in obstacles if isinstance(o, Sphere)]
+    sp = sim.SimParams.build(params, boxes, spheres, dtype)
+    tasks = sim.to_device_tasks(arrs, dtype)
+    cfg = cfg or sim.SimConfig(mode=arrs.mode)
+    if cfg.mode != arrs.mode:
+        cfg = dataclasses.replace(cfg, mode=arrs.mode)
+    state = jax.vmap(sim.init_state, in_axes=(0, None, None))(tasks, sp, cfg.mode)
+    return sp, tasks, cfg, state
+
+
+def _serve_replans(state: sim.State, params: Params, replanner: Optional[HostReplanner], trial_ids: np.ndarray) -> sim.State:
+    """Plan for every suspended trial on the host, then resume or end it."""
+    status = np.asarray(state.status)
+    idx = np.nonzero(status == st.SUSPENDED)[0]
+    if len(idx) == 0:
+        return state
+    host = jax.device_get(
+        dict(kind=state.req_kind[idx], arm=state.req_arm[idx], center=state.req_center[idx], size=state.req_size[idx],
+             pos=state.pos[idx], pts=state.path_pts[idx], cum=state.path_cum[idx], t=state.t[idx],
+             n_replans=state.n_replans[idx])
+    )
+    w = state.path_pts.shape[-2]
+    dtype = state.path_pts.dtype
+    upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "fail_idx", "fail_status", "fail_tick", "fail_unres")}
+    for j, i in enumerate(idx):
+        arm = int(host["arm"][j])
+        last = int(np.sum(np.isfinite(host["cum"][j, arm]))) - 1
+        kind = "deadlock" if host["kind"][j] == sim.REQ_DEADLOCK else "done_arm"
+        req = ReplanRequest(
+            kind=kind,
+            arm=arm,
+            start=np.asarray(host["pos"][j, arm], float),
+            goal=np.asarray(host["pts"][j, arm, last], float),
+            center=np.asarray(host["center"][j], float),
+            shape=params.deadlock_shape if kind == "deadlock" else "sphere",
+            size=params.deadlock_box if kind == "deadlock" else float(host["size"][j]),
+            escape=params.deadlock_escape,
+            seed_index=int(host["n_replans"][j]),
+            trial=int(trial_ids[i]),
+        )
+        path = replanner(req) if replanner is not None else None
+        if path is not None and len(path) <= w:
+            from .tasks import clean_polyline, polyline_arrays
+
+            pts, cum, length = polyline_arrays(clean_polyline(path), w)
+            upd["ok_idx"].append(i)
+            upd["ok_arm"].append(arm)
+            upd["pts"].append(pts)
+            upd["cum"].append(cum)
+            upd["len"].append(length)
+            upd["start"].append(pts[0])
+        else:
+            upd["fail_idx"].append(i)
+            unresolved = kind == "deadlock"
+            upd["fail_status"].append(st.UNRESOLVED_DEADLOCK if unresolved else st.PLANNING_FAILED)
+            upd["fail_tick"].append(int(host["t"][j]))
+            upd["fail_unres"].append(int(unresolved))
+    n_req = jnp.asarray(idx)
+    state = state.replace(n_replans=state.n_replans.at[n_req].add(1), req_kind=state.req_kind.at[n_req].set(sim.REQ_NONE))
+    if upd["ok_idx"]:
+        oi, oa = jnp.asarray(upd["ok_idx"]), jnp.asarray(upd["ok_arm"])
+        f = lambda v: jnp.asarray(np.asarray(v), dtype)
+        s_len = f(upd["len"])
+        state = state.replace(
+            path_pts=state.path_pts.at[oi, oa].set(f(upd["pts"])),
+            path_cum=state.path_cum.at[oi, oa].set(f(upd["cum"])),
+            path_len=state.path_len.at[oi, oa].set(s_len),
+            s=state.s.at[oi, oa].set(0),
+            anchor_s=state.anchor_s.at[oi, oa].set(0),
+            x=state.x.at[oi, oa].set(0),
+            mode=state.mode.at[oi, oa].set(sim.FREE),
+            mu=state.mu.at[oi, oa].set(0),
+            pos=state.pos.at[oi, oa].set(f(upd["start"])),
+            path_recalculations=state.path_recalculations.at[oi].add(1),
+            pending=state.pending.at[oi].set(True),
+            status=state.status.at[oi].set(st.RUNNING),
+        )
+    if upd["fail_idx"]:
+        fi = jnp.asarray(upd["fail_idx"])
+        state = state.replace(
+            status=state.status.at[fi].set(jnp.asarray(upd["fail_status"], jnp.int32)),
+            end_tick=state.end_tick.at[fi].set(jnp.asarray(upd["fail_tick"], jnp.int32)),
+            unresolved_deadlocks=state.unresolved_deadlocks.at[fi].set(jnp.asarray(upd["fail_unres"], jnp.int32)),
+        )
+    return state
+
+
+def simulate(
+    arrs: TaskArrays,
+    params: Params,
+    *,
+    obstacles: Sequence = (),
+    replanner: Optional[HostReplanner] = None,
+    trial_ids: Optional[np.ndarray] = None,
+    cfg: Optional[sim.SimConfig] = None,
+    chunk: int = 4096,
+    dtype=jnp.float32,
+    progress: bool = False,
+    desc: str = "simulating",
+) -> dict[str, np.ndarray]:
+    """Run every trial of a batch to its end; return the final per-trial metrics."""
+    params.validate()
+    if chunk < 1:
+        raise ValueError(f"chunk = {chunk!r}: must be a positive number of iterations")
+    trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
+    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=arrs.n_trials, desc=desc, unit="trial", smoothing=0.1)
+    finished = 0
+    while True:
+        state = sim.run_chunk(cfg, sp, tasks, state, chunk)
+        state = _serve_replans(state, params, replanner, trial_ids)
+        status = np.asarray(state.status)
+        now = int(np.sum((status != st.RUNNING) & (status != st.SUSPENDED)))
+        if bar is not None:
+            bar.update(now - finished)
+            bar.set_postfix(tick=int(np.max(np.asarray(state.t))))
+        finished = now
+        if now == arrs.n_trials:
+            break
+    if bar is not None:
+        bar.close()
+    return final_metrics(state)
+
+
+def final_metrics(state: sim.State) -> dict[str, np.ndarray]:
+    host = jax.device_get(state)
+    out = {"status": np.asarray(host.status, np.int64), "end_tick": np.asarray(host.end_tick, np.int64)}
+    for c in sim.COUNTERS:
+        out[c] = np.asarray(getattr(host, c), np.int64)
+    out["min_separation_m"] = np.asarray(host.min_separation, np.float64)
+    return out
+
+
+def trace(
+    arrs: TaskArrays,
+    params: Params,
+    *,
+    obstacles: Sequence = (),
+    replanner: Optional[HostReplanner] = None,
+    trial_ids: Optional[np.ndarray] = None,
+    cfg: Optional[sim.SimConfig] = None,
+    chunk: int = 2048,
+    dtype=jnp.float32,
+    max_ticks: Optional[int] = None,
+) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
+    """Simulate a few trials recording every tick: (final metrics, one trajectory dict per trial).
+
+    Each trajectory has t (T,), pos (T, 2, 3) at the start of each tick after
+    bookkeeping, phase (T, 2), slow (T,) and estop (T, 2) after the tick.
+    Memory grows with trials × ticks: meant for a handful of trials.
+    """
+    trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
+    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg)
+    records = []
+    limit = max_ticks if max_ticks is not None else params.max_ticks + 1
+    while True:
+        state, rec = sim.trace_chunk(cfg, sp, tasks, state, chunk)
+        records.append(jax.device_get(rec))
+        state = _serve_replans(state, params, replanner, trial_ids)
+        status = np.asarray(state.status)
+        if np.all((status != st.RUNNING) & (status != st.SUSPENDED)) or np.min(np.asarray(state.t)) > limit:
+            break
+    cat = {k: np.concatenate([r[k] for r in records], axis=0) for k in records[0]}
+    trajs = []
+    for i in range(arrs.n_trials):
+        v = cat["valid"][:, i]
+        trajs.append({k: cat[k][v, i] for k in ("t", "pos", "phase", "slow", "estop")})
+    return final_metrics(state), trajs

@@ -1,0 +1,176 @@
+"""Scenes are data: static obstacles, homes, bowl and object sampling ranges.
+
+The default scene is the thesis' pick-and-place table (SPEC §1), scaled from
+the thesis' 0.1 m units to metres. A user adds a scene by building a `Scene`
+(or loading one from a TOML table with `Scene.from_mapping`); the simulator
+and the planners read nothing else.
+
+Obstacles are axis-aligned boxes (centre, half extents) and spheres (centre,
+radius). A point is *inside* an obstacle when it is strictly inside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    center: tuple[float, float, float]
+    half_extents: tuple[float, float, float]
+
+    def contains(self, p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, dtype=float)
+        d = np.abs(p - np.asarray(self.center)) < np.asarray(self.half_extents)
+        return np.all(d, axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Sphere:
+    center: tuple[float, float, float]
+    radius: float
+
+    def contains(self, p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, dtype=float)
+        return np.linalg.norm(p - np.asarray(self.center), axis=-1) < self.radius
+
+
+Obstacle = Box | Sphere
+
+
+def _vec3(name: str, value: Any) -> tuple[float, float, float]:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} = {value!r}: must be three finite numbers (x, y, z) in metres")
+    return tuple(float(v) for v in arr)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A pick-and-place workspace.
+
+    Attributes:
+      name: label written into result rows.
+      homes: (2, 3) tool-tip home of arm 1 and arm 2, m.
+      bowl: (3,) drop point, m.
+      obstacles: static obstacles (boxes and spheres).
+      object_low, object_high: (3,) sampling box of object positions, m.
+      object_spacing: minimum pairwise distance between objects, m.
+      bounds_low, bounds_high: (3,) planning volume, m.
+    """
+
+    name: str = "pick_and_place"
+    homes: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+        (0.00, 0.10, 0.20),
+        (0.00, -0.10, 0.20),
+    )
+    bowl: tuple[float, float, float] = (-0.10, 0.00, 0.08)
+    obstacles: tuple[Obstacle, ...] = (
+        Box(center=(0.0, 0.0, 0.0), half_extents=(0.398 / 2, 0.556 / 2, 0.030 / 2)),
+    )
+    object_low: tuple[float, float, float] = (-0.05, -0.15, 0.033)
+    object_high: tuple[float, float, float] = (0.10, 0.15, 0.033)
+    object_spacing: float = 0.04
+    bounds_low: tuple[float, float, float] = (-0.25, -0.30, -0.02)
+    bounds_high: tuple[float, float, float] = (0.25, 0.30, 0.40)
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> "Scene":
+        if len(self.homes) != 2:
+            raise ValueError(f"homes = {self.homes!r}: exactly two arm homes are required")
+        for i, h in enumerate(self.homes):
+            _vec3(f"homes[{i}]", h)
+        _vec3("bowl", self.bowl)
+        lo, hi = np.asarray(_vec3("object_low", self.object_low)), np.asarray(_vec3("object_high", self.object_high))
+        if np.any(lo > hi):
+            raise ValueError(f"object_low = {self.object_low!r}: must not exceed object_high = {self.object_high!r}")
+        blo, bhi = np.asarray(_vec3("bounds_low", self.bounds_low)), np.asarray(_vec3("bounds_high", self.bounds_high))
+        if np.any(blo >= bhi):
+            raise ValueError(f"bounds_low = {self.bounds_low!r}: must be below bounds_high = {self.bounds_high!r}")
+        if not self.object_spacing >= 0:
+            raise ValueError(f"object_spacing = {self.object_spacing!r}: must be >= 0")
+        for name, p in [("homes[0]", self.homes[0]), ("homes[1]", self.homes[1]), ("bowl", self.bowl)]:
+            if self.inside_obstacle(np.asarray(p)):
+                raise ValueError(f"{name} = {p!r}: lies inside a static obstacle")
+        return self
+
+    def inside_obstacle(self, p: np.ndarray) -> np.ndarray:
+        """True where the point(s) p (..., 3) lie strictly inside any obstacle."""
+        p = np.asarray(p, dtype=float)
+        out = np.zeros(p.shape[:-1], dtype=bool)
+        for ob in self.obstacles:
+            out |= ob.contains(p)
+        return out
+
+    @property
+    def boxes(self) -> tuple[Box, ...]:
+        return tuple(o for o in self.obstacles if isinstance(o, Box))
+
+    @property
+    def spheres(self) -> tuple[Sphere, ...]:
+        return tuple(o for o in self.obstacles if isinstance(o, Sphere))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> "Scene":
+        """Build a scene from a TOML-like mapping.
+
+        Obstacles are given as `boxes = [{center = [...], half_extents = [...]}]`
+        and `spheres = [{center = [...], radius = r}]`.
+        """
+        values = dict(values)
+        known = {f.name for f in dataclasses.fields(cls)} | {"boxes", "spheres"}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown scene field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        obstacles: list[Obstacle] = []
+        for i, b in enumerate(values.pop("boxes", [])):
+            obstacles.append(Box(_vec3(f"boxes[{i}].center", b["center"]), _vec3(f"boxes[{i}].half_extents", b["half_extents"])))
+        for i, s in enumerate(values.pop("spheres", [])):
+            obstacles.append(Sphere(_vec3(f"spheres[{i}].center", s["center"]), float(s["radius"])))
+        if obstacles or "obstacles" not in values:
+            values["obstacles"] = tuple(obstacles) if obstacles else cls.obstacles
+        if "homes" in values:
+            values["homes"] = tuple(_vec3(f"homes[{i}]", h) for i, h in enumerate(values["homes"]))
+        for key in ("bowl", "object_low", "object_high", "bounds_low", "bounds_high"):
+            if key in values:
+                values[key] = _vec3(key, values[key])
+        return cls(**values)
+
+
+DEFAULT_SCENE = Scene()
+
+
+def trial_rng(seed: int, trial_index: int, stream: int = 0) -> np.random.Generator:
+    """The random stream of one trial: depends on (seed, trial index) only (SPEC §11)."""
+    return np.random.default_rng([int(seed), int(trial_index), int(stream)])
+
+
+def sample_objects(scene: Scene, n: int, rng: np.random.Generator, max_tries: int = 100_000) -> np.ndarray:
+    """Objects uniform in the scene's object box, pairwise >= object_spacing apart.
+
+    Returns (n, 3) positions, m. Rejection sampling, one candidate at a time.
+    """
+    lo, hi = np.asarray(scene.object_low), np.asarray(scene.object_high)
+    pts: list[np.ndarray] = []
+    for _ in range(max_tries):
+        if len(pts) == n:
+            break
+        c = rng.uniform(lo, hi)
+        if scene.inside_obstacle(c):
+            continue
+        if all(np.linalg.norm(c - q) >= scene.object_spacing for q in pts):
+            pts.append(c)
+    if len(pts) < n:
+        raise ValueError(
+            f"n_objects = {n}: could not place that many objects {scene.object_spacing} m apart "
+            f"in the object box of scene {scene.name!r}"
+        )
+    return np.stack(pts)

@@ -1,0 +1,791 @@
+"""The jitted, vmapped simulator of SPEC §3–§6.
+
+One trial's tick is written for a single trial as three pure stages, and the
+trial batch appears once, in `_iteration` (STYLE §2):
+
+| stage          | SPEC §6 order | what it does                                        |
+|----------------|---------------|-----------------------------------------------------|
+| `bookkeeping`  | (1)           | leg ends, pauses, leg starts, object claims         |
+| `predict`      | (2)           | collision run, slow-arm rule, common goal, DONE arm |
+| `advance`      | (3)–(8)       | e-stop, velocity functions, hold, move, metrics,    |
+|                |               | reset check, deadlock timer; then t += 1            |
+
+Predictions are rare (a few dozen per trial against ~10⁴ ticks) but each
+walks a horizon of thousands of ticks, so computing one for every trial on
+every tick (which `vmap` of a `cond` would do) is out of the question.
+Instead each iteration gathers at most `predict_slots` trials whose
+prediction is due, predicts for those, and scatters them back; a due trial
+that found no slot simply does not advance this iteration. Every trial has its
+own clock `t`, so waiting changes nothing in its result (SPEC §11): the same
+mechanism suspends a trial while the host plans a deadlock escape.
+
+The collision run (SPEC §5) is found exactly at tick resolution, without
+evaluating every tick: blocks of `BLOCK` ticks are evaluated and the gaps
+between them are skipped with the Lipschitz bound |Δd| ≤ 2·S0 per tick (both
+arms move at most S0 per tick), so no tick within δc is ever skipped
+(`tests/test_sim.py` checks it against the dense per-tick check).
+
+Arm positions are recomputed from an anchor (s = anchor_s + d(x)) rather
+than accumulated, so float32 arc lengths do not drift over thousands of ticks.
+
+The arm model seam: `ArmModel` turns two tool tips into a separation and a
+tool tip into an environment-collision flag. `PointArms` is SPEC's point
+model; the MJX volumetric model plugs in here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Optional, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import status as st
+from .params import RESET_POINTS, VELOCITY_FUNCTIONS, Params
+from .tasks import (
+    KIND_SCRIPTED,
+    KIND_TO_BOWL,
+    KIND_TO_HOME,
+    PICK_AND_PLACE,
+    TaskArrays,
+)
+
+ARRIVAL_TOL = 1e-6
+GROWTH_TOL = 1e-9
+BLOCK = 32  # ticks evaluated per step of the collision-run search
+LIPSCHITZ_MARGIN = 1.001  # head-room on 2·S0 for rounding in the skip bound
+
+MOVE, PAUSE, DONE = 0, 1, 2
+FREE, ADJUSTED = 0, 1
+REQ_NONE, REQ_DEADLOCK, REQ_DONE_ARM = 0, 1, 2
+VF_STEP, VF_QUADRATIC, VF_NATLOG = 0, 1, 2
+
+
+def _dataclass_pytree(cls):
+    return jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(cls))
+
+
+# ---- the three kinds of data (STYLE §1) ---------------------------------------------
+
+
+@_dataclass_pytree
+class SimParams:
+    """Dynamic numeric parameters (traced; changing them does not recompile).
+
+    boxes: (nb, 2, 3) static obstacle centres and half extents, m.
+    spheres: (ns, 4) static sphere centres and radii, m.
+    """
+
+    s0: jax.Array
+    s_step: jax.Array
+    detection_range: jax.Array
+    safety_radius: jax.Array
+    m: jax.Array
+    k_scale: jax.Array
+    collision_distance: jax.Array
+    pause_ticks: jax.Array
+    deadlock_ticks: jax.Array
+    max_ticks: jax.Array
+    velocity_function: jax.Array
+    reset_last: jax.Array
+    boxes: jax.Array
+    spheres: jax.Array
+
+    @staticmethod
+    def build(p: Params, boxes=(), spheres=(), dtype=jnp.float32) -> "SimParams":
+        p.validate()
+        f = lambda v: jnp.asarray(v, dtype)
+        i = lambda v: jnp.asarray(v, jnp.int32)
+        box_arr = np.array([[b.center, b.half_extents] for b in boxes], dtype=float).reshape(-1, 2, 3)
+        sph_arr = np.array([[*s.center, s.radius] for s in spheres], dtype=float).reshape(-1, 4)
+        return SimParams(
+            s0=f(p.step_length),
+            s_step=f(p.step_function_length),
+            detection_range=f(p.detection_range),
+            safety_radius=f(p.safety_radius),
+            m=f(p.m),
+            k_scale=f(p.k_scale),
+            collision_distance=f(p.collision_distance),
+            pause_ticks=i(p.pause_ticks),
+            deadlock_ticks=i(p.deadlock_ticks),
+            max_ticks=i(p.max_ticks),
+            velocity_function=i(VELOCITY_FUNCTIONS.index(p.velocity_function)),
+            reset_last=jnp.asarray(p.reset_point == RESET_POINTS[1]),
+            boxes=f(box_arr),
+            spheres=f(sph_arr),
+        )
+
+
+@_dataclass_pytree
+class Task:
+    """One trial's task on the device (see `bivo_jax.tasks.TaskArrays`)."""
+
+    legs_pts: jax.Array  # (L, W, 3)
+    legs_cum: jax.Array  # (L, W)
+    legs_len: jax.Array  # (L,)
+    legs_ok: jax.Array  # (L,)
+    leg_kind: jax.Array  # (L,)
+    start: jax.Array  # (2, 3)
+    objects: jax.Array  # (N, 3)
+    script_legs: jax.Array  # (2, P)
+    script_pauses: jax.Array  # (2, P)
+    initial_pause: jax.Array  # (2,)
+
+
+@_dataclass_pytree
+class State:
+    """One trial's dynamic state. Per-arm fields have a leading axis of 2.
+
+    path_pts (2, W, 3), path_cum (2, W), path_len (2,): the arm's current path.
+    s (2,): arc length along it; anchor_s, x, mode, mu: s = anchor_s + d(x).
+    slow: arm slowed by the active adjustment (-1 none); c_fast: the fast
+    arm's collision point as arc length (inf: no path reset).
+    booked: this tick's bookkeeping has run; pending: a prediction is due.
+    """
+
+    phase: jax.Array
+    pause_end: jax.Array
+    leg: jax.Array
+    path_pts: jax.Array
+    path_cum: jax.Array
+    path_len: jax.Array
+    anchor_s: jax.Array
+    x: jax.Array
+    mode: jax.Array
+    mu: jax.Array
+    s: jax.Array
+    pos: jax.Array
+    estop: jax.Array
+    estop_episode: jax.Array
+    held: jax.Array
+    script_step: jax.Array
+    carrying: jax.Array
+    done_replanned: jax.Array
+    claimed: jax.Array
+    t: jax.Array
+    status: jax.Array
+    end_tick: jax.Array
+    slow: jax.Array
+    c_fast: jax.Array
+    episode_arm: jax.Array
+    prox_arm: jax.Array
+    prev_sep: jax.Array
+    deadlock_ticks: jax.Array
+    in_collision: jax.Array
+    in_env: jax.Array
+    pending: jax.Array
+    booked: jax.Array
+    temp_active: jax.Array
+    temp_center: jax.Array
+    req_kind: jax.Array
+    req_arm: jax.Array
+    req_center: jax.Array
+    req_size: jax.Array
+    n_replans: jax.Array
+    velocity_adjustments: jax.Array
+    adjustment_updates: jax.Array
+    emergency_stops: jax.Array
+    path_recalculations: jax.Array
+    unresolved_deadlocks: jax.Array
+    collisions_arm_arm: jax.Array
+    collisions_arm_env: jax.Array
+    predictions: jax.Array
+    min_separation: jax.Array
+
+    def replace(self, **kw) -> "State":
+        return dataclasses.replace(self, **kw)
+
+
+COUNTERS = (
+    "velocity_adjustments",
+    "adjustment_updates",
+    "emergency_stops",
+    "path_recalculations",
+    "unresolved_deadlocks",
+    "collisions_arm_arm",
+    "collisions_arm_env",
+    "predictions",
+)
+
+
+# ---- the arm model seam -----------------------------------------------------------
+
+
+class ArmModel(Protocol):
+    """Geometry of the two arms, seen by the simulator through two pure functions."""
+
+    def separation(self, pos: jax.Array) -> jax.Array:
+        """(2, 3) tool tips -> scalar distance between the arms, m."""
+
+    def env_collision(self, pos: jax.Array, sp: SimParams) -> jax.Array:
+        """(2, 3) tool tips -> (2,) bool: arm touches a static obstacle."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PointArms:
+    """SPEC's point arms: the tool tip is the arm."""
+
+    def separation(self, pos):
+        return jnp.linalg.norm(pos[0] - pos[1])
+
+    def env_collision(self, pos, sp):
+        inside_box = jnp.all(jnp.abs(pos[:, None, :] - sp.boxes[None, :, 0]) < sp.boxes[None, :, 1], axis=-1)
+        inside_sph = jnp.linalg.norm(pos[:, None, :] - sp.spheres[None, :, :3], axis=-1) < sp.spheres[None, :, 3]
+        return jnp.any(inside_box, axis=1) | jnp.any(inside_sph, axis=1)
+
+
+# ---- geometry ---------------------------------------------------------------------
+
+
+def point_at(pts: jax.Array, cum: jax.Array, s: jax.Array) -> jax.Array:
+    """Position at arc length s on a padded polyline (W, 3), cum (W,) (+inf padded)."""
+    n = jnp.sum(jnp.isfinite(cum))
+    i = jnp.clip(jnp.sum(cum[1:] <= s), 0, n - 2)
+    c0, c1 = cum[i], cum[i + 1]
+    seg = c1 - c0
+    f = jnp.where(seg > 0, (s - c0) / jnp.where(seg > 0, seg, 1), 0)
+    a, b = pts[i], pts[i + 1]
+    return a + (b - a) * f
+
+
+def _dist(a, b):
+    return jnp.linalg.norm(a - b, axis=-1)
+
+
+# ---- velocity functions (SPEC §6) ---------------------------------------------------
+
+
+def adjusted_distance(fn: jax.Array, x: jax.Array, mu: jax.Array, sp: SimParams) -> jax.Array:
+    """d(x) for the step, quadratic and natlog functions (eqs. 4.2–4.6, 3.9–3.11).
+
+    Written in cancellation-free forms so that float32 keeps its digits:
+    quadratic b = 2 S0 / (1 + r), a = -S0² / (mu (1 + r)²), r = √(1 - S0/mu);
+    natlog K (1 - e^(-x/T)) = -K expm1(x log1p(-S0/K)).
+    """
+    s0 = sp.s0
+    xf = x.astype(mu.dtype)
+    safe_mu = jnp.where(mu > s0, mu, 2 * s0)
+    r = jnp.sqrt(1 - s0 / safe_mu)
+    b = 2 * s0 / (1 + r)
+    a = -(s0 * s0) / (safe_mu * (1 + r) ** 2)
+    n = -b / (2 * a)
+    quad = jnp.where(xf <= n, a * xf * xf + b * xf, safe_mu)
+    k = sp.k_scale * safe_mu * (1 + sp.m)
+    nat = jnp.minimum(safe_mu, -k * jnp.expm1(xf * jnp.log1p(-s0 / k)))
+    step = xf * sp.s_step
+    d = jnp.select([fn == VF_STEP, fn == VF_QUADRATIC], [step, quad], nat)
+    d = jnp.where(mu <= s0, jnp.where(x >= 1, mu, 0), d)
+    return jnp.where(mu <= 0, 0, d)
+
+
+def arm_distance(st_: State, a: int, x: jax.Array, sp: SimParams) -> jax.Array:
+    free = x.astype(st_.s.dtype) * sp.s0
+    adj = adjusted_distance(sp.velocity_function, x, st_.mu[a], sp)
+    return jnp.where(st_.mode[a] == FREE, free, adj)
+
+
+# ---- state construction -----------------------------------------------------------
+
+
+def init_state(task: Task, sp: SimParams, mode: int) -> State:
+    dtype = task.legs_pts.dtype
+    w = task.legs_pts.shape[1]
+    n = task.objects.shape[0]
+    z2f = jnp.zeros(2, dtype)
+    z2i = jnp.zeros(2, jnp.int32)
+    f2 = jnp.zeros(2, bool)
+    pause_end = task.initial_pause if mode != PICK_AND_PLACE else z2i
+    i0 = jnp.asarray(0, jnp.int32)
+    inf = jnp.asarray(jnp.inf, dtype)
+    return State(
+        phase=jnp.full(2, PAUSE, jnp.int32),
+        pause_end=pause_end.astype(jnp.int32),
+        leg=jnp.full(2, -1, jnp.int32),
+        path_pts=jnp.broadcast_to(task.start[:, None, :], (2, w, 3)),
+        path_cum=jnp.concatenate([jnp.zeros((2, 1), dtype), jnp.zeros((2, 1), dtype), jnp.full((2, w - 2), jnp.inf, dtype)], axis=1),
+        path_len=z2f,
+        anchor_s=z2f,
+        x=z2i,
+        mode=z2i,
+        mu=z2f,
+        s=z2f,
+        pos=task.start,
+        estop=f2,
+        estop_episode=f2,
+        held=f2,
+        script_step=jnp.full(2, -1, jnp.int32),
+        carrying=jnp.full(2, -1, jnp.int32),
+        done_replanned=f2,
+        claimed=jnp.zeros(n, bool),
+        t=i0,
+        status=jnp.asarray(st.RUNNING, jnp.int32),
+        end_tick=i0,
+        slow=jnp.asarray(-1, jnp.int32),
+        c_fast=inf,
+        episode_arm=jnp.asarray(-1, jnp.int32),
+        prox_arm=jnp.asarray(-1, jnp.int32),
+        prev_sep=inf,
+        deadlock_ticks=i0,
+        in_collision=jnp.asarray(False),
+        in_env=f2,
+        pending=jnp.asarray(False),
+        booked=jnp.asarray(False),
+        temp_active=jnp.asarray(False),
+        temp_center=jnp.zeros(3, dtype),
+        req_kind=i0,
+        req_arm=i0,
+        req_center=jnp.zeros(3, dtype),
+        req_size=jnp.asarray(0, dtype),
+        n_replans=i0,
+        **{c: i0 for c in COUNTERS},
+        min_separation=_dist(task.start[0], task.start[1]),
+    )
+
+
+# ---- small state updates ------------------------------------------------------------
+
+
+def _set(arr, a, value, where=True):
+    return arr.at[a].set(jnp.where(where, value, arr[a]))
+
+
+def _anchor(st_: State, a: int, where, mode=FREE, mu=None) -> State:
+    mu = jnp.zeros((), st_.mu.dtype) if mu is None else mu
+    return st_.replace(
+        anchor_s=_set(st_.anchor_s, a, st_.s[a], where),
+        x=_set(st_.x, a, 0, where),
+        mode=_set(st_.mode, a, mode, where),
+        mu=_set(st_.mu, a, mu, where),
+    )
+
+
+def _finish(st_: State, status, tick, where) -> State:
+    where = where & (st_.status == st.RUNNING)
+    return st_.replace(status=jnp.where(where, status, st_.status), end_tick=jnp.where(where, tick, st_.end_tick))
+
+
+def _choose_slow_arm(st_: State) -> jax.Array:
+    moving = st_.phase == MOVE
+    goal = st_.path_pts[jnp.arange(2), jnp.sum(jnp.isfinite(st_.path_cum), axis=1) - 1]
+    by_goal = jnp.where(_dist(goal[0], st_.pos[1]) <= _dist(goal[1], st_.pos[0]), 0, 1)
+    return jnp.where(moving[0] != moving[1], jnp.where(moving[0], 0, 1), by_goal).astype(jnp.int32)
+
+
+def _goal(st_: State) -> jax.Array:
+    last = jnp.sum(jnp.isfinite(st_.path_cum), axis=1) - 1
+    return st_.path_pts[jnp.arange(2), last]
+
+
+# ---- (1) bookkeeping ----------------------------------------------------------------
+
+
+def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> State:
+    t = st_.t
+    running = st_.status == st.RUNNING
+    p_steps = task.script_legs.shape[1]
+    n_obj = task.objects.shape[0]
+    # leg end
+    arrived = running & (st_.phase[a] == MOVE) & (st_.path_len[a] - st_.s[a] <= ARRIVAL_TOL)
+    last_pt = st_.path_pts[a, jnp.sum(jnp.isfinite(st_.path_cum[a])) - 1]
+    st_ = st_.replace(
+        s=_set(st_.s, a, st_.path_len[a], arrived),
+        pos=_set(st_.pos, a, last_pt, arrived),
+        episode_arm=jnp.where(arrived & (st_.episode_arm == a), -1, st_.episode_arm),
+        c_fast=jnp.where(arrived & (st_.slow == a), jnp.inf, st_.c_fast),
+        slow=jnp.where(arrived & (st_.slow == a), -1, st_.slow),
+        estop=_set(st_.estop, a, False, arrived),
+        prox_arm=jnp.where(arrived & (st_.prox_arm == a), -1, st_.prox_arm),
+        pending=st_.pending | arrived,
+    )
+    st_ = _anchor(st_, a, arrived)
+    kind = task.leg_kind[jnp.maximum(st_.leg[a], 0)]
+    if mode == PICK_AND_PLACE:
+        to_done = kind == KIND_TO_HOME
+        pause = sp.pause_ticks
+        st_ = st_.replace(carrying=_set(st_.carrying, a, -1, arrived & (kind == KIND_TO_BOWL)))
+    else:
+        step = st_.script_step[a]
+        nxt = jnp.minimum(step + 1, p_steps - 1)
+        to_done = (step + 1 >= p_steps) | (task.script_legs[a, nxt] < 0)
+        pause = task.script_pauses[a, jnp.clip(step, 0, p_steps - 1)]
+    st_ = st_.replace(
+        phase=_set(st_.phase, a, jnp.where(to_done, DONE, PAUSE), arrived),
+        pause_end=_set(st_.pause_end, a, t + pause, arrived & ~to_done),
+    )
+    # pause end: start the next leg
+    begin = running & (st_.phase[a] == PAUSE) & (t >= st_.pause_end[a])
+    if mode == PICK_AND_PLACE:
+        carrying = st_.carrying[a]
+        d_obj = _dist(task.objects, st_.pos[a][None, :])
+        d_obj = jnp.where(st_.claimed, jnp.inf, d_obj)
+        best = jnp.argmin(d_obj).astype(jnp.int32)
+        have = jnp.isfinite(d_obj[best])
+        at_home = st_.leg[a] < 0
+        claim = begin & (carrying < 0) & have
+        leg = jnp.where(
+            carrying >= 0,
+            2 * n_obj + carrying,
+            jnp.where(have, jnp.where(at_home, a * n_obj + best, 3 * n_obj + best), jnp.where(at_home, -1, 4 * n_obj + a)),
+        )
+        st_ = st_.replace(
+            claimed=st_.claimed.at[best].set(st_.claimed[best] | claim),
+            carrying=_set(st_.carrying, a, best, claim),
+        )
+    else:
+        step = st_.script_step[a] + 1
+        leg = jnp.where(step < p_steps, task.script_legs[a, jnp.minimum(step, p_steps - 1)], -1)
+        st_ = st_.replace(script_step=_set(st_.script_step, a, step, begin))
+    leg = leg.astype(jnp.int32)
+    done = begin & (leg < 0)
+    safe_leg = jnp.maximum(leg, 0)
+    failed = begin & (leg >= 0) & ~task.legs_ok[safe_leg]
+    start = begin & (leg >= 0) & ~failed
+    st_ = _finish(st_, st.PLANNING_FAILED, t, failed)
+    st_ = st_.replace(
+        phase=_set(st_.phase, a, jnp.where(done, DONE, MOVE), done | start),
+        leg=_set(st_.leg, a, leg, start),
+        path_pts=_set(st_.path_pts, a, task.legs_pts[safe_leg], start),
+        path_cum=_set(st_.path_cum, a, task.legs_cum[safe_leg], start),
+        path_len=_set(st_.path_len, a, task.legs_len[safe_leg], start),
+        s=_set(st_.s, a, 0, start),
+        done_replanned=_set(st_.done_replanned, a, False, start),
+        pos=_set(st_.pos, a, task.legs_pts[safe_leg, 0], start),
+        pending=st_.pending | done | start,
+    )
+    return _anchor(st_, a, start)
+
+
+def bookkeeping(st_: State, task: Task, sp: SimParams, mode: int) -> State:
+    """SPEC §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
+    run_it = ~st_.booked & (st_.status == st.RUNNING)
+    new = _bookkeep_arm(st_, 0, task, sp, mode)
+    new = _bookkeep_arm(new, 1, task, sp, mode)
+    both_done = jnp.all(new.phase == DONE)
+    new = _finish(new, st.OK, new.t, both_done)
+    new = _finish(new, st.TIMEOUT, new.t, new.t >= sp.max_ticks)
+    new = new.replace(booked=jnp.asarray(True))
+    return jax.tree.map(lambda n, o: jnp.where(run_it, n, o), new, st_)
+
+
+# ---- (2) collision prediction (SPEC §5) ---------------------------------------------
+
+
+def _remaining_ticks(st_: State, sp: SimParams) -> jax.Array:
+    rem = st_.path_len - st_.s
+    return jnp.maximum(0, jnp.ceil((rem - ARRIVAL_TOL) / sp.s0)).astype(jnp.int32)
+
+
+def _future_distance(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array) -> jax.Array:
+    """Separation at future ticks k (vector), both arms at default speed."""
+    moving = st_.phase == MOVE
+
+    def future(a):
+        s = jnp.minimum(st_.s[a] + k.astype(st_.s.dtype) * sp.s0, st_.path_len[a])
+        p = jax.vmap(point_at, in_axes=(None, None, 0))(st_.path_pts[a], st_.path_cum[a], s)
+        return jnp.where(moving[a], p, st_.pos[a][None, :])
+
+    both = jnp.stack([future(0), future(1)], axis=1)  # (K, 2, 3)
+    return jax.vmap(arm_model.separation)(both)
+
+
+def collision_run(st_: State, sp: SimParams, arm_model: ArmModel):
+    """First contiguous run [k_first, k_last] of ticks 0..H within δc (SPEC §5).
+
+    Returns (found, k_first, k_last). Exact at tick resolution: see the module
+    docstring for the block-and-skip search.
+    """
+    moving = st_.phase == MOVE
+    rem = _remaining_ticks(st_, sp)
+    h = jnp.where(moving[0] & moving[1], jnp.minimum(rem[0], rem[1]), jnp.where(moving[0], rem[0], rem[1]))
+    dc = sp.detection_range
+    lip = 2 * sp.s0 * LIPSCHITZ_MARGIN
+    offs = jnp.arange(BLOCK + 1, dtype=jnp.int32)
+    STRETCH, ENTRY, EXIT, FINISHED = 0, 1, 2, 3
+
+    def body(c):
+        k, phase, k_first, k_last, found = c
+        ks = k + offs
+        d = _future_distance(st_, sp, arm_model, jnp.minimum(ks, h))
+        valid = ks <= h
+        inside = (d <= dc) & valid
+        # STRETCH: departing arms already within δc are not a conflict
+        grow = (d[1:] - d[:-1]) > GROWTH_TOL
+        cont = (ks[:-1] < h) & inside[:-1] & grow
+        brk = ~cont
+        has_brk = jnp.any(brk)
+        j = jnp.argmax(brk)
+        s_next_k = jnp.where(has_brk, ks[j], k + BLOCK)
+        s_phase = jnp.where(has_brk, jnp.where(inside[j], EXIT, ENTRY), STRETCH)
+        s_first = jnp.where(has_brk & inside[j], ks[j], k_first)
+        # ENTRY: first tick within δc, else skip ahead by the Lipschitz bound
+        has_in = jnp.any(inside)
+        ji = jnp.argmax(inside)
+        gap = jnp.floor((d[BLOCK] - dc) / lip).astype(jnp.int32)
+        e_next_k = jnp.where(has_in, ks[ji], ks[BLOCK] + jnp.maximum(1, gap))
+        e_over = ~has_in & (ks[BLOCK] >= h)
+        e_phase = jnp.where(has_in, EXIT, jnp.where(e_over, FINISHED, ENTRY))
+        e_first = jnp.where(has_in, ks[ji], k_first)
+        # EXIT: first tick outside δc (or past the horizon) ends the run
+        out = ~inside
+        has_out = jnp.any(out)
+        jo = jnp.argmax(out)
+        room = jnp.floor((dc - d[BLOCK]) / lip).astype(jnp.int32)
+        x_next_k = ks[BLOCK] + jnp.maximum(1, room)
+        x_last = jnp.minimum(ks[jo] - 1, h)
+        x_phase = jnp.where(has_out, FINISHED, EXIT)
+        new_k = jnp.select([phase == STRETCH, phase == ENTRY], [s_next_k, e_next_k], x_next_k)
+        new_phase = jnp.select([phase == STRETCH, phase == ENTRY], [s_phase, e_phase], x_phase)
+        new_first = jnp.select([phase == STRETCH, phase == ENTRY], [s_first, e_first], k_first)
+        new_last = jnp.where((phase == EXIT) & has_out, x_last, k_last)
+        new_found = found | ((phase == EXIT) & has_out)
+        return new_k, new_phase, new_first, new_last, new_found
+
+    init = (jnp.int32(0), jnp.int32(STRETCH), jnp.int32(0), jnp.int32(0), jnp.asarray(False))
+    _, _, k_first, k_last, found = jax.lax.while_loop(lambda c: c[1] != FINISHED, body, init)
+    return found & jnp.any(moving), k_first, k_last
+
+
+def _slow_down(st_: State, slow, mu, c_fast, where) -> State:
+    for a in range(2):
+        st_ = _anchor(st_, a, where & (slow == a), ADJUSTED, mu)
+    new_episode = where & (st_.episode_arm != slow)
+    return st_.replace(
+        slow=jnp.where(where, slow, st_.slow),
+        c_fast=jnp.where(where, c_fast, st_.c_fast),
+        adjustment_updates=st_.adjustment_updates + where,
+        velocity_adjustments=st_.velocity_adjustments + new_episode,
+        episode_arm=jnp.where(where, slow, st_.episode_arm),
+    )
+
+
+def predict(st_: State, sp: SimParams, arm_model: ArmModel, replan_done_arm: bool = True) -> State:
+    """SPEC §5–§6: one prediction; its outcome replaces what came before."""
+    st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32), pending=jnp.asarray(False),
+                      predictions=st_.predictions + 1)
+    for a in range(2):
+        st_ = _anchor(st_, a, True)
+    moving = st_.phase == MOVE
+    found, k_first, k_last = collision_run(st_, sp, arm_model)
+    both = moving[0] & moving[1]
+    k_c = jnp.where(both & sp.reset_last, k_last, k_first)
+    slow = _choose_slow_arm(st_)
+    fast = 1 - slow
+    goal = _goal(st_)
+    rem = st_.path_len - st_.s
+    # the other arm is DONE and will never move: replan around it (once per leg)
+    done_case = found & (st_.phase[fast] == DONE) & ~st_.done_replanned[slow] & replan_done_arm
+    g_to_done = _dist(goal[slow], st_.pos[fast])
+    radius = jnp.where(g_to_done < sp.detection_range + 0.005, sp.safety_radius, sp.detection_range + 0.005)
+    goal_blocked = done_case & (g_to_done < sp.safety_radius)
+    st_ = _finish(st_, st.PLANNING_FAILED, st_.t, goal_blocked)
+    ask = done_case & ~goal_blocked
+    st_ = st_.replace(
+        done_replanned=jnp.where(done_case, st_.done_replanned.at[slow].set(True), st_.done_replanned),
+        status=jnp.where(ask, st.SUSPENDED, st_.status),
+        req_kind=jnp.where(ask, REQ_DONE_ARM, st_.req_kind),
+        req_arm=jnp.where(ask, slow, st_.req_arm),
+        req_center=jnp.where(ask, st_.pos[fast], st_.req_center),
+        req_size=jnp.where(ask, radius, st_.req_size),
+    )
+    path_case = found & ~done_case
+    mu = jnp.minimum(k_c.astype(rem.dtype) * sp.s0, rem[slow])
+    c_fast = jnp.where(moving[fast], jnp.minimum(st_.s[fast] + k_c.astype(rem.dtype) * sp.s0, st_.path_len[fast]), jnp.inf)
+    st_ = _slow_down(st_, slow, mu, c_fast, path_case)
+    common = ~found & both & (_dist(goal[0], goal[1]) <= sp.detection_range)
+    slow_cg = jnp.where(rem[0] >= rem[1], 0, 1).astype(jnp.int32)
+    st_ = _slow_down(st_, slow_cg, rem[slow_cg], jnp.asarray(jnp.inf, rem.dtype), common)
+    clear = ~found & ~common
+    return st_.replace(
+        slow=jnp.where(clear, -1, st_.slow),
+        c_fast=jnp.where(clear, jnp.inf, st_.c_fast),
+        episode_arm=jnp.where(clear, -1, st_.episode_arm),
+        temp_active=st_.temp_active & ~clear,
+    )
+
+
+# ---- (3)–(8) one tick's motion ------------------------------------------------------
+
+
+def _stop(st_: State, a, where) -> State:
+    """E-stop arm a (traced index) where `where`; count a new e-stop episode."""
+    hit = jnp.arange(2) == a
+    new_ep = where & ~st_.estop[a] & ~st_.estop_episode[a]
+    return st_.replace(
+        estop=st_.estop | (hit & where),
+        estop_episode=st_.estop_episode | (hit & where),
+        emergency_stops=st_.emergency_stops + new_ep,
+    )
+
+
+def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel) -> State:
+    """SPEC §6 steps (3)–(8), then the clock moves on."""
+    t = st_.t
+    moving = st_.phase == MOVE
+    # (3) emergency stop on the positions at the start of the tick
+    sep = arm_model.separation(st_.pos)
+    adj = st_.slow >= 0
+    st_ = _stop(st_, st_.slow, adj & (sep <= sp.safety_radius))
+    release = ~adj & (st_.prox_arm >= 0) & (sep > sp.detection_range)
+    st_ = st_.replace(
+        estop=jnp.where(release, st_.estop & (jnp.arange(2) != st_.prox_arm), st_.estop),
+        prox_arm=jnp.where(release, -1, st_.prox_arm),
+    )
+    cand = _choose_slow_arm(st_)
+    prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & moving[cand]
+    st_ = _stop(st_, cand, prox)
+    st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=sep)
+    # (4) step lengths from the velocity functions, then the fast-arm hold
+    can = moving & ~st_.estop
+    new_s = []
+    for a in range(2):
+        d = arm_distance(st_, a, st_.x[a] + 1, sp)
+        new_s.append(jnp.where(can[a], jnp.minimum(st_.anchor_s[a] + d, st_.path_len[a]), st_.s[a]))
+    new_s = jnp.stack(new_s)
+    new_pos = jax.vmap(point_at)(st_.path_pts, st_.path_cum, new_s)
+    other = st_.pos[::-1]
+    d_next, d_now = _dist(new_pos, other), _dist(st_.pos, other)
+    held = can & st_.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
+    # (5) move
+    go = can & ~held
+    advanced = go & (new_s > st_.s)
+    st_ = st_.replace(
+        x=st_.x + go,
+        s=jnp.where(go, new_s, st_.s),
+        pos=jnp.where(go[:, None], new_pos, st_.pos),
+        held=held,
+        estop_episode=st_.estop_episode & ~advanced,
+    )
+    # (6) metrics
+    sep = arm_model.separation(st_.pos)
+    finite = jnp.all(jnp.isfinite(st_.pos))
+    st_ = _finish(st_, st.NUMERICAL_ERROR, t + 1, ~finite)
+    colliding = sep < sp.collision_distance
+    env = arm_model.env_collision(st_.pos, sp)
+    st_ = st_.replace(
+        min_separation=jnp.minimum(st_.min_separation, sep),
+        collisions_arm_arm=st_.collisions_arm_arm + (colliding & ~st_.in_collision),
+        in_collision=colliding,
+        collisions_arm_env=st_.collisions_arm_env + jnp.sum(env & ~st_.in_env),
+        in_env=env,
+    )
+    # (7) velocity reset: the fast arm advanced to or past its collision point
+    slow = st_.slow
+    fast = jnp.clip(1 - slow, 0, 1)
+    reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & advanced[fast] & (st_.s[fast] >= st_.c_fast)
+    safe_slow = jnp.clip(slow, 0, 1)
+    st_ = st_.replace(estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop))
+    for a in range(2):
+        st_ = _anchor(st_, a, reset & (slow == a))
+    st_ = st_.replace(
+        slow=jnp.where(reset, -1, st_.slow),
+        c_fast=jnp.where(reset, jnp.inf, st_.c_fast),
+        pending=st_.pending | reset,
+    )
+    # (8) deadlock timer: one arm stopped by the safety rule, the other held by it
+    blocked = (st_.estop[0] & st_.held[1]) | (st_.estop[1] & st_.held[0])
+    dl = jnp.where(blocked, st_.deadlock_ticks + 1, 0)
+    deadlock = (dl >= sp.deadlock_ticks) & (st_.status == st.RUNNING)
+    stopped = jnp.where(st_.estop[0], 0, 1).astype(jnp.int32)
+    st_ = st_.replace(
+        deadlock_ticks=jnp.where(deadlock, 0, dl),
+        velocity_adjustments=st_.velocity_adjustments - (deadlock & (st_.episode_arm >= 0)),
+        episode_arm=jnp.where(deadlock, -1, st_.episode_arm),
+        temp_active=st_.temp_active | deadlock,
+        temp_center=jnp.where(deadlock, st_.pos[stopped], st_.temp_center),
+        status=jnp.where(deadlock, st.SUSPENDED, st_.status),
+        req_kind=jnp.where(deadlock, REQ_DEADLOCK, st_.req_kind),
+        req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
+        req_center=jnp.where(deadlock, st_.pos[stopped], st_.req_center),
+    )
+    return st_.replace(t=t + 1, booked=jnp.asarray(False))
+
+
+# ---- the batched iteration ----------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static configuration: changing any field recompiles."""
+
+    mode: int = PICK_AND_PLACE
+    predict_slots: int = 0  # 0: automatic (ceil(B / 64), at least 1)
+    arm_model: ArmModel = PointArms()
+    replan_done_arm: bool = True
+
+    def slots(self, b: int) -> int:
+        k = self.predict_slots or max(1, -(-b // 64))
+        return min(k, b)
+
+
+def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
+    """One loop iteration for the whole batch: at most one tick per trial."""
+    mode, model = cfg.mode, cfg.arm_model
+    b = state.t.shape[0]
+    state = jax.vmap(bookkeeping, in_axes=(0, 0, None, None))(state, tasks, sp, mode)
+    running = state.status == st.RUNNING
+    due = running & state.pending
+    k = cfg.slots(b)
+    (idx,) = jnp.nonzero(due, size=k, fill_value=b)
+    safe = jnp.minimum(idx, b - 1)
+    sub = jax.tree.map(lambda x: x[safe], state)
+    sub = jax.vmap(predict, in_axes=(0, None, None, None))(sub, sp, model, cfg.replan_done_arm)
+    state = jax.tree.map(lambda full, part: full.at[idx].set(part, mode="drop"), state, sub)
+    ready = (state.status == st.RUNNING) & state.booked & ~state.pending
+    moved = jax.vmap(advance, in_axes=(0, 0, None, None))(state, tasks, sp, model)
+    return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o), moved, state)
+
+
+def _bcast(mask, x):
+    return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "chunk"), donate_argnames=("state",))
+def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk: int) -> State:
+    """Up to `chunk` iterations; stops early once no trial is running."""
+
+    def cond(c):
+        i, s = c
+        return (i < chunk) & jnp.any(s.status == st.RUNNING)
+
+    def body(c):
+        i, s = c
+        return i + 1, _iteration(cfg, sp, tasks, s)
+
+    _, state = jax.lax.while_loop(cond, body, (jnp.int32(0), state))
+    return state
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "chunk"))
+def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk: int):
+    """Like run_chunk, but records (t, pos, phase, slow, estop, valid) every iteration."""
+
+    def body(s, _):
+        before = jax.vmap(bookkeeping, in_axes=(0, 0, None, None))(s, tasks, sp, cfg.mode)
+        new = _iteration(cfg, sp, tasks, s)
+        valid = (before.status == st.RUNNING) & (new.t > s.t)
+        rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.slow, estop=new.estop, valid=valid)
+        return new, rec
+
+    return jax.lax.scan(body, state, None, length=chunk)
+
+
+def to_device_tasks(arrs: TaskArrays, dtype=jnp.float32) -> Task:
+    f = lambda a: jnp.asarray(a, dtype)
+    i = lambda a: jnp.asarray(a, jnp.int32)
+    cum = np.where(np.isfinite(arrs.legs_cum), arrs.legs_cum, np.inf)
+    return Task(
+        legs_pts=f(arrs.legs_pts),
+        legs_cum=f(cum),
+        legs_len=f(arrs.legs_len),
+        legs_ok=jnp.asarray(arrs.legs_ok),
+        leg_kind=i(arrs.leg_kind),
+        start=f(arrs.start),
+        objects=f(arrs.objects),
+        script_legs=i(arrs.script_legs),
+        script_pauses=i(arrs.script_pauses),
+        initial_pause=i(arrs.initial_pause),
+    )
