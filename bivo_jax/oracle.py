@@ -195,7 +195,8 @@ class Oracle:
         self.n_replans = 0
 
     # ---- helpers ---------------------------------------------------------------
-    def near(self, what: str, t: int, lhs: float, rhs: float, scale: float = 1.0):
+    def near(self, what: str, t: int, lhs: float, rhs: float, scale: float):
+        """Log a comparison lhs vs rhs closer than float32 rounding at magnitude `scale`."""
         if abs(lhs - rhs) <= NEAR * max(abs(rhs), scale):
             self.r.near_boundary.append((t, what, lhs - rhs))
 
@@ -262,7 +263,7 @@ class Oracle:
     def bookkeeping(self, t: int):
         for a, arm in enumerate(self.arms):
             if arm.phase == MOVE:
-                self.near("arrival", t, arm.remaining(), ARRIVAL_TOL, 1.0)
+                self.near("arrival", t, arm.remaining(), ARRIVAL_TOL, arm.path.length)
                 if arm.remaining() <= ARRIVAL_TOL:
                     arm.s = arm.path.length
                     arm.pos = arm.path.points[-1]
@@ -495,8 +496,10 @@ class Oracle:
         # (7) velocity reset: the fast arm reached its collision point
         if self.slow >= 0 and math.isfinite(self.c_fast):
             fast = arms[1 - self.slow]
-            self.near("reset", t, fast.s, self.c_fast, 1.0)
-            if advanced[1 - self.slow] and fast.s >= self.c_fast:
+            # "reached" within the arrival tolerance: the fast arm lands on its collision
+            # point exactly (s = anchor + k·S0), so a bare >= would be decided by rounding
+            self.near("reset", t, fast.s, self.c_fast - ARRIVAL_TOL, fast.path.length)
+            if advanced[1 - self.slow] and fast.s >= self.c_fast - ARRIVAL_TOL:
                 arm = arms[self.slow]
                 arm.estop = False
                 self.anchor(arm)

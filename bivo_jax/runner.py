@@ -187,7 +187,8 @@ def trace(
     """Simulate a few trials recording every tick: (final metrics, one trajectory dict per trial).
 
     Each trajectory has t (T,), pos (T, 2, 3) at the start of each tick after
-    bookkeeping, phase (T, 2), slow (T,) and estop (T, 2) after the tick.
+    bookkeeping, phase (T, 2); and after the tick's motion: slow (T,), estop
+    (T, 2), held (T, 2) and the running counters.
     Memory grows with trials × ticks: meant for a handful of trials.
     """
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
@@ -205,5 +206,5 @@ def trace(
     trajs = []
     for i in range(arrs.n_trials):
         v = cat["valid"][:, i]
-        trajs.append({k: cat[k][v, i] for k in ("t", "pos", "phase", "slow", "estop")})
+        trajs.append({k: cat[k][v, i] for k in cat if k != "valid"})
     return final_metrics(state), trajs

@@ -675,7 +675,8 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel) -> State
     # (7) velocity reset: the fast arm advanced to or past its collision point
     slow = st_.slow
     fast = jnp.clip(1 - slow, 0, 1)
-    reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & advanced[fast] & (st_.s[fast] >= st_.c_fast)
+    reached = st_.s[fast] >= st_.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
+    reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & advanced[fast] & reached
     safe_slow = jnp.clip(slow, 0, 1)
     st_ = st_.replace(estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop))
     for a in range(2):
@@ -761,13 +762,15 @@ def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk: i
 
 @functools.partial(jax.jit, static_argnames=("cfg", "chunk"))
 def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk: int):
-    """Like run_chunk, but records (t, pos, phase, slow, estop, valid) every iteration."""
+    """Like run_chunk, but records every iteration (see `runner.trace`)."""
 
     def body(s, _):
         before = jax.vmap(bookkeeping, in_axes=(0, 0, None, None))(s, tasks, sp, cfg.mode)
         new = _iteration(cfg, sp, tasks, s)
         valid = (before.status == st.RUNNING) & (new.t > s.t)
-        rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.slow, estop=new.estop, valid=valid)
+        rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.slow, estop=new.estop, held=new.held,
+                   velocity_adjustments=new.velocity_adjustments, adjustment_updates=new.adjustment_updates,
+                   emergency_stops=new.emergency_stops, path_recalculations=new.path_recalculations, valid=valid)
         return new, rec
 
     return jax.lax.scan(body, state, None, length=chunk)

@@ -1,0 +1,119 @@
+"""The `bivo` command.
+
+    bivo run [--trials N] [--seed S] [--velocity-function {step,quadratic,natlog}]
+             [--reset-point {first,last}] [--objects N] [--out DIR]
+             [--config FILE.toml] [--workers N] [--batch-size N] [--no-progress]
+
+`bivo run` builds a `RunConfig` (config file, then command-line options on
+top), runs `bivo_jax.api.run_pick_and_place`, prints the summary and the final
+status counts, and writes `trials.parquet`, `trials.csv`, `summary.csv` and
+`status_counts.csv` into the output directory. A bad configuration exits with
+status 2 and a one-line `error: ...` on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from bivo_jax.config import RunConfig, load_config
+from bivo_jax.params import RESET_POINTS, VELOCITY_FUNCTIONS
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bivo", description="Batch evaluator of the two-arm velocity-obstacle framework."
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    run = commands.add_parser(
+        "run",
+        help="run a pick-and-place sweep",
+        description="Run a pick-and-place sweep. Options given here override the config file.",
+    )
+    # Defaults are None so that only options actually given override the config file;
+    # the effective defaults live in RunConfig / Params.
+    run.add_argument("--trials", type=int, metavar="N", help="number of trials (default 1000)")
+    run.add_argument("--seed", type=int, metavar="S", help="sweep seed (default 0)")
+    run.add_argument("--velocity-function", choices=VELOCITY_FUNCTIONS, help="default natlog")
+    run.add_argument("--reset-point", choices=RESET_POINTS, help="default first")
+    run.add_argument("--objects", type=int, metavar="N", help="objects per trial (default 6)")
+    run.add_argument("--out", metavar="DIR", help="output directory (default runs/latest)")
+    run.add_argument("--config", metavar="FILE.toml", help="TOML config file")
+    run.add_argument("--workers", type=int, metavar="N", help="host planning processes (default: automatic)")
+    run.add_argument("--batch-size", type=int, metavar="N", help="trials simulated at once (default: automatic)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The RunConfig of `bivo run`: the config file, then the options given."""
+    return load_config(
+        args.config,
+        params={
+            "velocity_function": args.velocity_function,
+            "reset_point": args.reset_point,
+            "n_objects": args.objects,
+        },
+        run={
+            "n_trials": args.trials,
+            "seed": args.seed,
+            "out": args.out,
+            "workers": args.workers,
+            "batch_size": args.batch_size,
+        },
+    )
+
+
+def _error(message: object) -> int:
+    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
+    return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    from bivo_jax import results
+
+    start = time.perf_counter()
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        return _error(exc)
+    p = config.params
+    print(
+        f"bivo run: {config.n_trials} trials, seed {config.seed}, scene {config.scene.name}, "
+        f"{p.velocity_function}/{p.reset_point}, {p.n_objects} objects -> {config.out}",
+        flush=True,
+    )
+
+    # Imported here: the api pulls in JAX and OMPL, which `bivo --help` doesn't need.
+    api = importlib.import_module("bivo_jax.api")
+    df = api.run_pick_and_place(config, progress=not args.no_progress)
+
+    by = ["model"] if "model" in df.columns else None
+    summary = results.summarize(df, by=by)
+    counts = results.status_counts(df, by=by)
+    print(results.format_summary(summary, counts))
+
+    paths = results.write_results(df, config.out, stem="trials")
+    paths["summary"] = results.write_csv(summary, Path(config.out) / "summary.csv")
+    paths["status_counts"] = results.write_csv(counts, Path(config.out) / "status_counts.csv")
+    print()
+    print(f"wrote {', '.join(str(path) for path in paths.values())}")
+    print(f"wall time {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "run":
+        return _run(args)
+    parser.print_help(sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""Hand-solved scenes (SPEC §5–§6), each checked event by event on the JAX
+simulator (through its trace) and on the NumPy oracle."""
+
+import math
+
+import numpy as np
+import pytest
+
+from bivo_jax import status as st
+from bivo_jax.oracle import simulate_trial
+from bivo_jax.params import Params
+from bivo_jax.runner import trace
+from bivo_jax.tasks import scripted_task, stack_tasks
+
+P = Params()
+S0 = P.step_length
+
+
+def line(a, b):
+    return np.array([a, b], dtype=float)
+
+
+def run_both(programs, p=P, replanner=None):
+    task = scripted_task(programs, p.tau)
+    fin, trajs = trace(stack_tasks([task], 8), p, replanner=replanner)
+    o = simulate_trial(task, p, replanner=replanner, trace=True)
+    jax_row = {k: int(v[0]) for k, v in fin.items() if k != "min_separation_m"}
+    jax_row["min_separation_m"] = float(fin["min_separation_m"][0])
+    return jax_row, trajs[0], o
+
+
+def transitions(values):
+    """Ticks (indices) at which a per-tick sequence changes value."""
+    v = np.asarray(values)
+    return np.nonzero(v[1:] != v[:-1])[0] + 1
+
+
+def test_parallel_legs_far_apart_no_adjustment():
+    length = 0.3
+    jx, tr, o = run_both([[line([0, 0.2, 0.1], [length, 0.2, 0.1])], [line([0, -0.2, 0.1], [length, -0.2, 0.1])]])
+    expected = math.ceil(length / S0 - 1e-9)  # 1875 ticks = 0.3 m / 0.32 m/s
+    for row in (jx, vars(o)):
+        assert row["status"] == st.OK
+        assert row["end_tick"] == expected
+        assert row["velocity_adjustments"] == 0 and row["adjustment_updates"] == 0
+        assert row["emergency_stops"] == 0
+    assert np.all(tr["slow"] == -1)
+    assert jx["end_tick"] * P.tau == pytest.approx(length / P.v0, abs=P.tau)
+
+
+def test_perpendicular_crossing_equal_times():
+    # Both arms reach the crossing (origin) after D / v0. Arm 2's goal is nearer arm 1,
+    # so the rule slows arm 2: |g1 - p2| = 0.25 > |g2 - p1| = 0.1803.
+    d = 0.15
+    arm1 = line([-d, 0, 0.1], [0.20, 0, 0.1])
+    arm2 = line([0, -d, 0.1], [0, 0.10, 0.1])
+    jx, tr, o = run_both([[arm1], [arm2]])
+    # first tick k with sqrt(2) (D - k S0) <= dc
+    k_first = math.ceil((d - P.detection_range / math.sqrt(2)) / S0)
+    for row in (jx, vars(o)):
+        assert row["status"] == st.OK
+        assert row["velocity_adjustments"] == 1  # one episode, re-predictions keep arm 2 slowed
+        assert row["emergency_stops"] == 0
+        assert row["collisions_arm_arm"] == 0
+    # the first prediction (tick 0) slows arm 2 (index 1); arm 1 is never slowed
+    assert tr["slow"][0] == 1
+    assert set(np.unique(tr["slow"])) <= {-1, 1}
+    # the first reset: arm 1 reaches its collision point, its position at tick k_first
+    reset_tick = int(np.argmax(tr["slow"] == -1))
+    assert reset_tick == k_first - 1  # the move of tick k_first - 1 lands on it
+    fast_at_reset = tr["pos"][reset_tick + 1, 0]
+    np.testing.assert_allclose(fast_at_reset, [-d + k_first * S0, 0, 0.1], atol=1e-6)
+    assert [e for e in o.events if e[1] == "reset"][0] == (k_first - 1, "reset", 1)
+    # arm 2 waited: it finishes after arm 1, later than its free-running time
+    assert jx["end_tick"] > math.ceil(0.25 / S0)
+    assert jx["min_separation_m"] > P.safety_radius
+
+
+def test_shared_goal_slows_the_farther_arm_until_the_nearer_leaves():
+    goal = [0.0, 0.0, 0.1]
+    near = [[line([-0.1, 0, 0.1], goal), 1.0, line(goal, [0, 0.2, 0.1])]]  # arrives at 625, leaves 2000 ticks later
+    far = [[line([0.25, 0, 0.1], goal)]]
+    jx, tr, o = run_both([near[0], far[0]])
+    arrive = math.ceil(0.1 / S0 - 1e-9)
+    leave = arrive + int(round(1.0 / P.tau))
+    for row in (jx, vars(o)):
+        assert row["status"] == st.OK
+        assert row["velocity_adjustments"] == 1
+        assert row["emergency_stops"] == 0
+    # tick 0: no run within the near arm's horizon, leg ends within dc: common goal, far arm slowed
+    assert tr["slow"][0] == 1
+    assert np.all(tr["slow"][:leave] == 1)
+    # the far arm waits outside dc of the occupied goal while the near arm drops
+    gap = np.linalg.norm(tr["pos"][arrive:leave, 1] - np.asarray(goal), axis=1)
+    assert np.all(gap >= P.detection_range - S0)
+    # a prediction re-decides at the nearer arm's arrival and again when it leaves
+    # (the reset of thesis 3.6); the far arm then follows it out at a distance
+    updates = np.concatenate([[0], tr["adjustment_updates"]])
+    assert list(np.nonzero(np.diff(updates))[0][:3]) == [0, arrive, leave]
+    assert o.events[:3] == [(0, "slow", 1), (arrive, "slow", 1), (leave, "slow", 1)]
+    assert jx["min_separation_m"] >= P.detection_range - S0
+
+
+def test_arm_stopping_on_the_others_path_slows_the_other():
+    # arm 2 ends its leg on arm 1's straight path, pauses there for 1 s, then leaves ahead of arm 1
+    stop = [0.0, 0.0, 0.1]
+    arm2 = [line([0, -0.06, 0.1], stop), 1.0, line(stop, [0.3, 0, 0.1])]
+    arm1 = [line([-0.15, 0, 0.1], [0.15, 0, 0.1])]
+    jx, tr, o = run_both([arm1, arm2])
+    arrive = math.ceil(0.06 / S0 - 1e-9)
+    for row in (jx, vars(o)):
+        assert row["status"] == st.OK
+        assert row["collisions_arm_arm"] == 0
+    # the prediction on arm 2's leg end (it became stationary) slows arm 1
+    assert tr["slow"][arrive] == 0
+    # arm 1 stops short of the stationary arm: the first tick within dc
+    leave = arrive + int(round(1.0 / P.tau))
+    while_paused = tr["pos"][arrive:leave]
+    sep = np.linalg.norm(while_paused[:, 0] - while_paused[:, 1], axis=1)
+    assert sep.min() >= P.detection_range - S0
+    assert np.all(tr["slow"][arrive:leave] == 0)
+    # before arm 2 stopped there, arm 1 ran free (its path was clear while arm 2 moved)
+    assert np.all(tr["slow"][:arrive] == -1)
+    # natlog brought arm 1 to rest at its collision point, the first tick within dc
+    still = np.linalg.norm(np.diff(tr["pos"][arrive:leave, 0], axis=0), axis=1) < 1e-7
+    assert still[-500:].all() and not still[:100].any()
+    assert sep[-1] == pytest.approx(P.detection_range, abs=S0)
+
+
+def test_block_search_finds_the_same_run_as_the_dense_check():
+    """The block-and-skip collision run equals the per-tick check (SPEC §5)."""
+    import jax.numpy as jnp
+
+    from bivo_jax import sim
+    from bivo_jax.runner import _prepare
+    from bivo_jax.oracle import Oracle
+
+    rng = np.random.default_rng(3)
+    checked = 0
+    for trial in range(60):
+        pts = [rng.uniform(-0.15, 0.15, size=(rng.integers(2, 5), 3)) for _ in range(2)]
+        # push half of the pairs together so that runs are common
+        if trial % 2:
+            pts[1][-1] = pts[0][len(pts[0]) // 2] + rng.normal(0, 0.02, 3)
+        task = scripted_task([[pts[0]], [pts[1]]], P.tau)
+        o = Oracle(task, P)
+        o.bookkeeping(0)
+        dense = o.collision_run(0)
+        sp, tasks, cfg, state = _prepare(stack_tasks([task], 8), P, (), jnp.float64 if False else jnp.float32, None)
+        one = jax_tree_index(state, 0)
+        one = sim.bookkeeping(one, jax_tree_index(tasks, 0), sp, cfg.mode)
+        found, k1, k2 = sim.collision_run(one, sp, sim.PointArms())
+        if dense is None:
+            assert not bool(found)
+        else:
+            checked += 1
+            assert bool(found) and (int(k1), int(k2)) == dense
+    assert checked >= 15
+
+
+def jax_tree_index(tree, i):
+    import jax
+
+    return jax.tree.map(lambda x: x[i], tree)
