@@ -1,0 +1,126 @@
+"""The `bivo` command, with bivo_jax.api replaced by a fake runner."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bivo_jax import cli
+from bivo_jax import status as st
+from bivo_jax.config import RunConfig
+from bivo_jax.results import COLUMNS, to_dataframe
+
+
+@pytest.fixture
+def fake_api(monkeypatch):
+    """Install a fake `bivo_jax.api` whose runner records its calls and returns rows."""
+    calls: list[tuple[RunConfig, bool]] = []
+
+    def run_pick_and_place(config: RunConfig, progress: bool) -> pd.DataFrame:
+        calls.append((config, progress))
+        n = config.n_trials
+        trial = np.arange(n)
+        final = {
+            "status": np.where(trial % 5 == 4, st.UNRESOLVED_DEADLOCK, st.OK),
+            "end_tick": 20_000 + 100 * trial,
+            "min_separation_m": np.full(n, 0.031),
+            "planning_time_s": np.full(n, 0.2),
+        }
+        for key in ["velocity_adjustments", "adjustment_updates", "emergency_stops",
+                    "path_recalculations", "collisions_arm_arm", "collisions_arm_env"]:
+            final[key] = trial % 3
+        final["unresolved_deadlocks"] = (final["status"] == st.UNRESOLVED_DEADLOCK).astype(int)
+        return to_dataframe(final, config.params, seed=config.seed, trial_index=trial, scene=config.scene.name)
+
+    module = types.ModuleType("bivo_jax.api")
+    module.run_pick_and_place = run_pick_and_place
+    monkeypatch.setitem(sys.modules, "bivo_jax.api", module)
+    return calls
+
+
+def test_run_writes_files_and_prints_summary(tmp_path, fake_api, capsys):
+    out = tmp_path / "out"
+    code = cli.main(["run", "--trials", "10", "--seed", "4", "--velocity-function", "quadratic",
+                     "--reset-point", "last", "--objects", "2", "--out", str(out), "--no-progress"])
+    assert code == 0
+    (config, progress), = fake_api
+    assert progress is False
+    assert (config.n_trials, config.seed, config.out) == (10, 4, out)
+    assert (config.params.velocity_function, config.params.reset_point, config.params.n_objects) == (
+        "quadratic", "last", 2,
+    )
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["status_counts.csv", "summary.csv", "trials.csv", "trials.parquet"]
+    df = pd.read_parquet(out / "trials.parquet")
+    assert len(df) == 10 and list(df.columns[: len(COLUMNS)]) == list(COLUMNS)
+    assert (df["velocity_function"] == "quadratic").all() and (df["seed"] == 4).all()
+    summary = pd.read_csv(out / "summary.csv")
+    row = summary.set_index("metric").loc["completion_time_s"]
+    assert row["n"] == 10 and row["mean"] == pytest.approx(10.0 + 0.05 * 4.5)
+    counts = pd.read_csv(out / "status_counts.csv")
+    assert counts.loc[0, "ok"] == 8 and counts.loc[0, "unresolved_deadlock"] == 2 and counts.loc[0, "timeout"] == 0
+    text = capsys.readouterr().out
+    for word in ["completion_time_s", "95% CI", "unresolved_deadlock", "trials.parquet", "wall time"]:
+        assert word in text
+
+
+def test_config_file_and_option_precedence(tmp_path, fake_api, monkeypatch):
+    path = tmp_path / "c.toml"
+    path.write_text('[params]\nvelocity_function = "step"\n[run]\nn_trials = 3\nseed = 9\n')
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["run", "--config", str(path), "--trials", "6"]) == 0
+    (config, progress), = fake_api
+    assert progress is True
+    assert config.n_trials == 6  # the option beats the file
+    assert config.seed == 9 and config.params.velocity_function == "step"  # the file beats the defaults
+    assert config.out == Path("runs/latest")
+    assert (tmp_path / "runs" / "latest" / "trials.csv").exists()
+
+
+@pytest.mark.parametrize(
+    "text, args, field",
+    [
+        ("[params]\nsafety_radius = 0.07\n", [], "safety_radius"),
+        ("[params]\ndeadlock_box = 0.3\n", [], "deadlock_box"),
+        ("[run]\nbogus = 1\n", [], "bogus"),
+        ("", ["--objects", "0"], "n_objects"),
+        ("", ["--trials", "0"], "n_trials"),
+    ],
+)
+def test_bad_config_exits_2_with_one_line(tmp_path, fake_api, capsys, text, args, field):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    code = cli.main(["run", "--config", str(path), "--out", str(tmp_path / "o"), *args])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert field in err and "Traceback" not in err
+    assert not fake_api and not (tmp_path / "o").exists()
+
+
+def test_console_entry_point_exit_code(tmp_path):
+    """The installed `python -m bivo_jax.cli` path: exit status 2 and no traceback."""
+    path = tmp_path / "bad.toml"
+    path.write_text("[params]\nv0 = -1\n")
+    proc = subprocess.run([sys.executable, "-m", "bivo_jax.cli", "run", "--config", str(path)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("error: ") and "v0" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_no_command_prints_help_and_exits_2(capsys):
+    assert cli.main([]) == 2
+    assert "run" in capsys.readouterr().err
+
+
+def test_bad_choice_is_an_argparse_error(capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(["run", "--velocity-function", "cubic"])
+    assert info.value.code == 2
+    assert "cubic" in capsys.readouterr().err
