@@ -41,33 +41,37 @@ def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: 
     cfg = cfg or sim.SimConfig(mode=arrs.mode)
     if cfg.mode != arrs.mode:
         cfg = dataclasses.replace(cfg, mode=arrs.mode)
-    state = jax.vmap(sim.init_state, in_axes=(0, None, None))(tasks, sp, cfg.mode)
+    state = sim.init_batch(tasks, sp, cfg.mode)
     return sp, tasks, cfg, state
 
 
-def _serve_replans(state: sim.State, params: Params, replanner: Optional[HostReplanner], trial_ids: np.ndarray) -> sim.State:
-    """Plan for every suspended trial on the host, then resume or end it."""
+def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner: Optional[HostReplanner],
+                   trial_ids: np.ndarray) -> tuple[sim.State, sim.Task]:
+    """Plan for every suspended trial on the host, then resume or end it.
+
+    A new path goes into the arm's replan slot of the task table (row L + arm).
+    """
     status = np.asarray(state.status)
     idx = np.nonzero(status == st.SUSPENDED)[0]
     if len(idx) == 0:
-        return state
+        return state, tasks
     host = jax.device_get(
         dict(kind=state.req_kind[idx], arm=state.req_arm[idx], center=state.req_center[idx], size=state.req_size[idx],
-             pos=state.pos[idx], pts=state.path_pts[idx], cum=state.path_cum[idx], t=state.t[idx],
-             n_replans=state.n_replans[idx])
+             pos=state.pos[idx], goal=state.goal[idx], t=state.t[idx], n_replans=state.n_replans[idx])
     )
-    w = state.path_pts.shape[-2]
-    dtype = state.path_pts.dtype
-    upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "fail_idx", "fail_status", "fail_tick", "fail_unres")}
+    w = tasks.legs_pts.shape[-2]
+    n_leg = tasks.legs_pts.shape[1] - 2
+    dtype = tasks.legs_pts.dtype
+    upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "n", "fail_idx", "fail_status", "fail_tick",
+                          "fail_unres")}
     for j, i in enumerate(idx):
         arm = int(host["arm"][j])
-        last = int(np.sum(np.isfinite(host["cum"][j, arm]))) - 1
         kind = "deadlock" if host["kind"][j] == sim.REQ_DEADLOCK else "done_arm"
         req = ReplanRequest(
             kind=kind,
             arm=arm,
             start=np.asarray(host["pos"][j, arm], float),
-            goal=np.asarray(host["pts"][j, arm, last], float),
+            goal=np.asarray(host["goal"][j, arm], float),
             center=np.asarray(host["center"][j], float),
             shape=params.deadlock_shape if kind == "deadlock" else "sphere",
             size=params.deadlock_box if kind == "deadlock" else float(host["size"][j]),
@@ -86,6 +90,7 @@ def _serve_replans(state: sim.State, params: Params, replanner: Optional[HostRep
             upd["cum"].append(cum)
             upd["len"].append(length)
             upd["start"].append(pts[0])
+            upd["n"].append(int(np.sum(np.isfinite(cum))))
         else:
             upd["fail_idx"].append(i)
             unresolved = kind == "deadlock"
@@ -98,9 +103,16 @@ def _serve_replans(state: sim.State, params: Params, replanner: Optional[HostRep
         oi, oa = jnp.asarray(upd["ok_idx"]), jnp.asarray(upd["ok_arm"])
         f = lambda v: jnp.asarray(np.asarray(v), dtype)
         s_len = f(upd["len"])
+        slot = n_leg + oa
+        tasks = dataclasses.replace(
+            tasks,
+            legs_pts=tasks.legs_pts.at[oi, slot].set(f(upd["pts"])),
+            legs_cum=tasks.legs_cum.at[oi, slot].set(f(upd["cum"])),
+            legs_n=tasks.legs_n.at[oi, slot].set(jnp.asarray(upd["n"], jnp.int32)),
+            legs_len=tasks.legs_len.at[oi, slot].set(s_len),
+        )
         state = state.replace(
-            path_pts=state.path_pts.at[oi, oa].set(f(upd["pts"])),
-            path_cum=state.path_cum.at[oi, oa].set(f(upd["cum"])),
+            path=state.path.at[oi, oa].set(slot.astype(jnp.int32)),
             path_len=state.path_len.at[oi, oa].set(s_len),
             s=state.s.at[oi, oa].set(0),
             anchor_s=state.anchor_s.at[oi, oa].set(0),
@@ -119,7 +131,7 @@ def _serve_replans(state: sim.State, params: Params, replanner: Optional[HostRep
             end_tick=state.end_tick.at[fi].set(jnp.asarray(upd["fail_tick"], jnp.int32)),
             unresolved_deadlocks=state.unresolved_deadlocks.at[fi].set(jnp.asarray(upd["fail_unres"], jnp.int32)),
         )
-    return state
+    return state, tasks
 
 
 def simulate(
@@ -149,7 +161,7 @@ def simulate(
     finished = 0
     while True:
         state = sim.run_chunk(cfg, sp, tasks, state, chunk)
-        state = _serve_replans(state, params, replanner, trial_ids)
+        state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids)
         status = np.asarray(state.status)
         now = int(np.sum((status != st.RUNNING) & (status != st.SUSPENDED)))
         if bar is not None:
@@ -198,7 +210,7 @@ def trace(
     while True:
         state, rec = sim.trace_chunk(cfg, sp, tasks, state, chunk)
         records.append(jax.device_get(rec))
-        state = _serve_replans(state, params, replanner, trial_ids)
+        state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids)
         status = np.asarray(state.status)
         if np.all((status != st.RUNNING) & (status != st.SUSPENDED)) or np.min(np.asarray(state.t)) > limit:
             break

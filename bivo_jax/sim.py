@@ -124,11 +124,12 @@ class SimParams:
 class Task:
     """One trial's task on the device (see `bivo_jax.tasks.TaskArrays`)."""
 
-    legs_pts: jax.Array  # (L, W, 3)
-    legs_cum: jax.Array  # (L, W)
-    legs_len: jax.Array  # (L,)
-    legs_ok: jax.Array  # (L,)
-    leg_kind: jax.Array  # (L,)
+    legs_pts: jax.Array  # (L + 2, W, 3); the last two rows are the arms' replan slots
+    legs_cum: jax.Array  # (L + 2, W), +inf padded
+    legs_n: jax.Array  # (L + 2,) waypoints in use
+    legs_len: jax.Array  # (L + 2,)
+    legs_ok: jax.Array  # (L + 2,)
+    leg_kind: jax.Array  # (L + 2,)
     start: jax.Array  # (2, 3)
     objects: jax.Array  # (N, 3)
     script_legs: jax.Array  # (2, P)
@@ -140,7 +141,9 @@ class Task:
 class State:
     """One trial's dynamic state. Per-arm fields have a leading axis of 2.
 
-    path_pts (2, W, 3), path_cum (2, W), path_len (2,): the arm's current path.
+    path (2,): row of `Task.legs_*` the arm follows (a leg, or its replan slot);
+    path_len (2,), goal (2, 3): that path's length and end, cached.
+    kind (2,): the current leg's KIND_* (what arriving means).
     s (2,): arc length along it; anchor_s, x, mode, mu: s = anchor_s + d(x).
     slow: arm slowed by the active adjustment (-1 none); c_fast: the fast
     arm's collision point as arc length (inf: no path reset).
@@ -150,9 +153,10 @@ class State:
     phase: jax.Array
     pause_end: jax.Array
     leg: jax.Array
-    path_pts: jax.Array
-    path_cum: jax.Array
+    path: jax.Array
     path_len: jax.Array
+    goal: jax.Array
+    kind: jax.Array
     anchor_s: jax.Array
     x: jax.Array
     mode: jax.Array
@@ -241,15 +245,19 @@ class PointArms:
 # ---- geometry ---------------------------------------------------------------------
 
 
-def point_at(pts: jax.Array, cum: jax.Array, s: jax.Array) -> jax.Array:
-    """Position at arc length s on a padded polyline (W, 3), cum (W,) (+inf padded)."""
-    n = jnp.sum(jnp.isfinite(cum))
+def point_at(pts: jax.Array, cum: jax.Array, n: jax.Array, s: jax.Array) -> jax.Array:
+    """Position at arc length s on a padded polyline: pts (W, 3), cum (W,) (+inf padded), n in use."""
     i = jnp.clip(jnp.sum(cum[1:] <= s), 0, n - 2)
     c0, c1 = cum[i], cum[i + 1]
     seg = c1 - c0
     f = jnp.where(seg > 0, (s - c0) / jnp.where(seg > 0, seg, 1), 0)
     a, b = pts[i], pts[i + 1]
     return a + (b - a) * f
+
+
+def arm_point(task: Task, path: jax.Array, s: jax.Array) -> jax.Array:
+    """Position at arc length s along row `path` of the task's legs."""
+    return point_at(task.legs_pts[path], task.legs_cum[path], task.legs_n[path], s)
 
 
 def _dist(a, b):
@@ -293,8 +301,8 @@ def arm_distance(st_: State, a: int, x: jax.Array, sp: SimParams) -> jax.Array:
 
 def init_state(task: Task, sp: SimParams, mode: int) -> State:
     dtype = task.legs_pts.dtype
-    w = task.legs_pts.shape[1]
     n = task.objects.shape[0]
+    n_leg = task.legs_pts.shape[0] - 2
     z2f = jnp.zeros(2, dtype)
     z2i = jnp.zeros(2, jnp.int32)
     f2 = jnp.zeros(2, bool)
@@ -305,9 +313,10 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         phase=jnp.full(2, PAUSE, jnp.int32),
         pause_end=pause_end.astype(jnp.int32),
         leg=jnp.full(2, -1, jnp.int32),
-        path_pts=jnp.broadcast_to(task.start[:, None, :], (2, w, 3)),
-        path_cum=jnp.concatenate([jnp.zeros((2, 1), dtype), jnp.zeros((2, 1), dtype), jnp.full((2, w - 2), jnp.inf, dtype)], axis=1),
+        path=jnp.asarray([n_leg, n_leg + 1], jnp.int32),  # the replan slots hold the starts
         path_len=z2f,
+        goal=task.start,
+        kind=jnp.full(2, KIND_SCRIPTED, jnp.int32),
         anchor_s=z2f,
         x=z2i,
         mode=z2i,
@@ -346,6 +355,12 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
     )
 
 
+@functools.partial(jax.jit, static_argnames=("mode",))
+def init_batch(tasks: Task, sp: SimParams, mode: int) -> State:
+    """Initial states of a batch (fresh buffers: `run_chunk` donates them)."""
+    return jax.vmap(init_state, in_axes=(0, None, None))(tasks, sp, mode)
+
+
 # ---- small state updates ------------------------------------------------------------
 
 
@@ -370,14 +385,9 @@ def _finish(st_: State, status, tick, where) -> State:
 
 def _choose_slow_arm(st_: State) -> jax.Array:
     moving = st_.phase == MOVE
-    goal = st_.path_pts[jnp.arange(2), jnp.sum(jnp.isfinite(st_.path_cum), axis=1) - 1]
+    goal = st_.goal
     by_goal = jnp.where(_dist(goal[0], st_.pos[1]) <= _dist(goal[1], st_.pos[0]), 0, 1)
     return jnp.where(moving[0] != moving[1], jnp.where(moving[0], 0, 1), by_goal).astype(jnp.int32)
-
-
-def _goal(st_: State) -> jax.Array:
-    last = jnp.sum(jnp.isfinite(st_.path_cum), axis=1) - 1
-    return st_.path_pts[jnp.arange(2), last]
 
 
 # ---- (1) bookkeeping ----------------------------------------------------------------
@@ -390,7 +400,7 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> S
     n_obj = task.objects.shape[0]
     # leg end
     arrived = running & (st_.phase[a] == MOVE) & (st_.path_len[a] - st_.s[a] <= ARRIVAL_TOL)
-    last_pt = st_.path_pts[a, jnp.sum(jnp.isfinite(st_.path_cum[a])) - 1]
+    last_pt = st_.goal[a]
     st_ = st_.replace(
         s=_set(st_.s, a, st_.path_len[a], arrived),
         pos=_set(st_.pos, a, last_pt, arrived),
@@ -402,7 +412,7 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> S
         pending=st_.pending | arrived,
     )
     st_ = _anchor(st_, a, arrived)
-    kind = task.leg_kind[jnp.maximum(st_.leg[a], 0)]
+    kind = st_.kind[a]
     if mode == PICK_AND_PLACE:
         to_done = kind == KIND_TO_HOME
         pause = sp.pause_ticks
@@ -448,9 +458,10 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> S
     st_ = st_.replace(
         phase=_set(st_.phase, a, jnp.where(done, DONE, MOVE), done | start),
         leg=_set(st_.leg, a, leg, start),
-        path_pts=_set(st_.path_pts, a, task.legs_pts[safe_leg], start),
-        path_cum=_set(st_.path_cum, a, task.legs_cum[safe_leg], start),
+        path=_set(st_.path, a, safe_leg, start),
         path_len=_set(st_.path_len, a, task.legs_len[safe_leg], start),
+        goal=_set(st_.goal, a, task.legs_pts[safe_leg, task.legs_n[safe_leg] - 1], start),
+        kind=_set(st_.kind, a, task.leg_kind[safe_leg], start),
         s=_set(st_.s, a, 0, start),
         done_replanned=_set(st_.done_replanned, a, False, start),
         pos=_set(st_.pos, a, task.legs_pts[safe_leg, 0], start),
@@ -479,20 +490,21 @@ def _remaining_ticks(st_: State, sp: SimParams) -> jax.Array:
     return jnp.maximum(0, jnp.ceil((rem - ARRIVAL_TOL) / sp.s0)).astype(jnp.int32)
 
 
-def _future_distance(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array) -> jax.Array:
+def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, k: jax.Array) -> jax.Array:
     """Separation at future ticks k (vector), both arms at default speed."""
     moving = st_.phase == MOVE
 
     def future(a):
         s = jnp.minimum(st_.s[a] + k.astype(st_.s.dtype) * sp.s0, st_.path_len[a])
-        p = jax.vmap(point_at, in_axes=(None, None, 0))(st_.path_pts[a], st_.path_cum[a], s)
+        row = st_.path[a]
+        p = jax.vmap(point_at, in_axes=(None, None, None, 0))(task.legs_pts[row], task.legs_cum[row], task.legs_n[row], s)
         return jnp.where(moving[a], p, st_.pos[a][None, :])
 
     both = jnp.stack([future(0), future(1)], axis=1)  # (K, 2, 3)
     return jax.vmap(arm_model.separation)(both)
 
 
-def collision_run(st_: State, sp: SimParams, arm_model: ArmModel):
+def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel):
     """First contiguous run [k_first, k_last] of ticks 0..H within δc (SPEC §5).
 
     Returns (found, k_first, k_last). Exact at tick resolution: see the module
@@ -509,7 +521,7 @@ def collision_run(st_: State, sp: SimParams, arm_model: ArmModel):
     def body(c):
         k, phase, k_first, k_last, found = c
         ks = k + offs
-        d = _future_distance(st_, sp, arm_model, jnp.minimum(ks, h))
+        d = _future_distance(st_, task, sp, arm_model, jnp.minimum(ks, h))
         valid = ks <= h
         inside = (d <= dc) & valid
         # STRETCH: departing arms already within δc are not a conflict
@@ -562,19 +574,19 @@ def _slow_down(st_: State, slow, mu, c_fast, where) -> State:
     )
 
 
-def predict(st_: State, sp: SimParams, arm_model: ArmModel, replan_done_arm: bool = True) -> State:
+def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_done_arm: bool = True) -> State:
     """SPEC §5–§6: one prediction; its outcome replaces what came before."""
     st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32), pending=jnp.asarray(False),
                       predictions=st_.predictions + 1)
     for a in range(2):
         st_ = _anchor(st_, a, True)
     moving = st_.phase == MOVE
-    found, k_first, k_last = collision_run(st_, sp, arm_model)
+    found, k_first, k_last = collision_run(st_, task, sp, arm_model)
     both = moving[0] & moving[1]
     k_c = jnp.where(both & sp.reset_last, k_last, k_first)
     slow = _choose_slow_arm(st_)
     fast = 1 - slow
-    goal = _goal(st_)
+    goal = st_.goal
     rem = st_.path_len - st_.s
     # the other arm is DONE and will never move: replan around it (once per leg)
     done_case = found & (st_.phase[fast] == DONE) & ~st_.done_replanned[slow] & replan_done_arm
@@ -645,7 +657,7 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel) -> State
         d = arm_distance(st_, a, st_.x[a] + 1, sp)
         new_s.append(jnp.where(can[a], jnp.minimum(st_.anchor_s[a] + d, st_.path_len[a]), st_.s[a]))
     new_s = jnp.stack(new_s)
-    new_pos = jax.vmap(point_at)(st_.path_pts, st_.path_cum, new_s)
+    new_pos = jax.vmap(arm_point, in_axes=(None, 0, 0))(task, st_.path, new_s)
     other = st_.pos[::-1]
     d_next, d_now = _dist(new_pos, other), _dist(st_.pos, other)
     held = can & st_.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
@@ -733,7 +745,8 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     (idx,) = jnp.nonzero(due, size=k, fill_value=b)
     safe = jnp.minimum(idx, b - 1)
     sub = jax.tree.map(lambda x: x[safe], state)
-    sub = jax.vmap(predict, in_axes=(0, None, None, None))(sub, sp, model, cfg.replan_done_arm)
+    sub_tasks = jax.tree.map(lambda x: x[safe], tasks)
+    sub = jax.vmap(predict, in_axes=(0, 0, None, None, None))(sub, sub_tasks, sp, model, cfg.replan_done_arm)
     state = jax.tree.map(lambda full, part: full.at[idx].set(part, mode="drop"), state, sub)
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
     moved = jax.vmap(advance, in_axes=(0, 0, None, None))(state, tasks, sp, model)
@@ -744,9 +757,9 @@ def _bcast(mask, x):
     return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "chunk"), donate_argnames=("state",))
-def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk: int) -> State:
-    """Up to `chunk` iterations; stops early once no trial is running."""
+@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
+def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk) -> State:
+    """Up to `chunk` iterations (traced: any length, one compile); stops once no trial runs."""
 
     def cond(c):
         i, s = c
@@ -777,15 +790,22 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
 
 
 def to_device_tasks(arrs: TaskArrays, dtype=jnp.float32) -> Task:
+    """Device form of a batch, with two empty replan slots appended to the legs."""
+    b, _, w, _ = arrs.legs_pts.shape
+    slot_pts = np.repeat(arrs.start[:, :, None, :], w, axis=2)  # (B, 2, W, 3)
+    slot_cum = np.full((b, 2, w), np.inf)
+    slot_cum[:, :, :2] = 0.0
     f = lambda a: jnp.asarray(a, dtype)
     i = lambda a: jnp.asarray(a, jnp.int32)
-    cum = np.where(np.isfinite(arrs.legs_cum), arrs.legs_cum, np.inf)
+    cat = lambda x, y: np.concatenate([x, y], axis=1)
+    cum = cat(arrs.legs_cum, slot_cum)
     return Task(
-        legs_pts=f(arrs.legs_pts),
+        legs_pts=f(cat(arrs.legs_pts, slot_pts)),
         legs_cum=f(cum),
-        legs_len=f(arrs.legs_len),
-        legs_ok=jnp.asarray(arrs.legs_ok),
-        leg_kind=i(arrs.leg_kind),
+        legs_n=i(np.sum(np.isfinite(cum), axis=-1)),
+        legs_len=f(cat(arrs.legs_len, np.zeros((b, 2)))),
+        legs_ok=jnp.asarray(cat(arrs.legs_ok, np.zeros((b, 2), bool))),
+        leg_kind=i(cat(arrs.leg_kind, np.full((b, 2), KIND_SCRIPTED))),
         start=f(arrs.start),
         objects=f(arrs.objects),
         script_legs=i(arrs.script_legs),

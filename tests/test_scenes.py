@@ -146,10 +146,11 @@ def test_block_search_finds_the_same_run_as_the_dense_check():
         o = Oracle(task, P)
         o.bookkeeping(0)
         dense = o.collision_run(0)
-        sp, tasks, cfg, state = _prepare(stack_tasks([task], 8), P, (), jnp.float64 if False else jnp.float32, None)
+        sp, tasks, cfg, state = _prepare(stack_tasks([task], 8), P, (), jnp.float32, None)
         one = jax_tree_index(state, 0)
-        one = sim.bookkeeping(one, jax_tree_index(tasks, 0), sp, cfg.mode)
-        found, k1, k2 = sim.collision_run(one, sp, sim.PointArms())
+        task0 = jax_tree_index(tasks, 0)
+        one = sim.bookkeeping(one, task0, sp, cfg.mode)
+        found, k1, k2 = sim.collision_run(one, task0, sp, sim.PointArms())
         if dense is None:
             assert not bool(found)
         else:

@@ -1,0 +1,30 @@
+"""bivo_jax: a batch evaluator of the thesis' two-arm velocity-obstacle framework.
+
+Public API:
+
+| name                   | what it is                                                  |
+|------------------------|-------------------------------------------------------------|
+| `Params`               | validated algorithm parameters (SPEC §2)                    |
+| `Scene`, `Box`, `Sphere`, `DEFAULT_SCENE` | scenes as data (SPEC §1)                 |
+| `TrialTask`, `scripted_task`, `stack_tasks` | trials on the host; bring your own paths |
+| `simulate`, `trace`    | run a padded batch on the device (`bivo_jax.runner`)        |
+| `simulate_trial`       | the NumPy oracle, one trial (`bivo_jax.oracle`)             |
+| `build_pick_and_place`, `HostReplanner`, `run_pick_and_place` | end-to-end jobs (`bivo_jax.api`) |
+| `to_dataframe`, `summarize`, `status_counts`, `write_results` | result tables (`bivo_jax.results`) |
+
+Modules that jit (`sim`, `runner`) never import OMPL; `planners` is host-only.
+"""
+
+from .params import Params
+from .scene import DEFAULT_SCENE, Box, Scene, Sphere
+from .tasks import TrialTask, scripted_task, stack_tasks
+from .oracle import simulate_trial
+from .runner import simulate, trace
+from .api import HostReplanner, build_pick_and_place, run_pick_and_place
+from .results import status_counts, summarize, to_dataframe, write_results
+
+__all__ = [
+    "Params", "Scene", "Box", "Sphere", "DEFAULT_SCENE", "TrialTask", "scripted_task", "stack_tasks",
+    "simulate", "trace", "simulate_trial", "HostReplanner", "build_pick_and_place", "run_pick_and_place",
+    "to_dataframe", "summarize", "status_counts", "write_results",
+]

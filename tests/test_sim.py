@@ -1,0 +1,94 @@
+"""Properties of the JAX simulator: determinism across batch sizes and chunk
+lengths, no recompilation, errors as statuses, symmetry."""
+
+import numpy as np
+import pytest
+
+from bivo_jax import sim
+from bivo_jax import status as st
+from bivo_jax.params import Params
+from bivo_jax.runner import simulate
+from bivo_jax.scene import DEFAULT_SCENE, sample_objects, trial_rng
+from bivo_jax.tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, scripted_task, stack_tasks
+
+P = Params()
+
+
+def straight_pick_and_place(trial, seed=0, p=P, scene=DEFAULT_SCENE):
+    """A pick-and-place trial whose legs are straight segments (all free in the default scene)."""
+    obj = sample_objects(scene, p.n_objects, trial_rng(seed, trial))
+    legs = [np.stack([a, b]) for a, b in pick_and_place_endpoints(np.asarray(scene.homes), np.asarray(scene.bowl), obj)]
+    return TrialTask(PICK_AND_PLACE, np.asarray(scene.homes), legs, np.ones(len(legs), bool), objects=obj,
+                     obstacles=scene.obstacles)
+
+
+def retreat_straight(req):
+    """A deterministic stand-in replanner: back off 8 cm from the stopped arm, lift, then go."""
+    away = req.start - req.center
+    away = away / (np.linalg.norm(away) or 1.0)
+    up = np.array([0.0, 0.0, 0.08])
+    return np.stack([req.start, req.start + 0.08 * away, req.start + 0.08 * away + up, req.goal + up, req.goal])
+
+
+def run(tasks, ids, **kw):
+    return simulate(stack_tasks(tasks, 8), P, obstacles=DEFAULT_SCENE.obstacles, replanner=retreat_straight,
+                    trial_ids=ids, **kw)
+
+
+@pytest.fixture(scope="module")
+def trials64():
+    return [straight_pick_and_place(i) for i in range(64)]
+
+
+def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
+    ids = np.arange(64)
+    whole = run(trials64, ids)
+    assert np.all(whole["status"] != st.RUNNING)
+    # deadlocks were resolved through suspension and host replanning, so it was exercised
+    assert whole["path_recalculations"].sum() > 0
+    for size in (7, 1):
+        n = 64 if size == 7 else 12
+        parts = [run(trials64[lo : lo + size], ids[lo : lo + size]) for lo in range(0, n, size)]
+        for key, v in whole.items():
+            np.testing.assert_array_equal(np.concatenate([q[key] for q in parts]), v[:n], err_msg=f"{key} at batch {size}")
+    other_chunk = run(trials64, ids, chunk=333)
+    for key, v in whole.items():
+        np.testing.assert_array_equal(other_chunk[key], v, err_msg=key)
+    few_slots = run(trials64, ids, cfg=sim.SimConfig(predict_slots=1))
+    for key, v in whole.items():
+        np.testing.assert_array_equal(few_slots[key], v, err_msg=f"{key} with one prediction slot")
+
+
+def test_second_call_does_not_recompile(trials64):
+    tasks = trials64[:5]
+    run(tasks, np.arange(5), chunk=500)
+    size = sim.run_chunk._cache_size()
+    # other parameter values, another chunk length: same compiled program
+    simulate(stack_tasks(tasks, 8), P.replace(velocity_function="quadratic", reset_point="last", m=0.05),
+             obstacles=DEFAULT_SCENE.obstacles, replanner=retreat_straight, chunk=700)
+    assert sim.run_chunk._cache_size() == size
+
+
+def test_failed_leg_is_a_status_not_a_crash():
+    task = straight_pick_and_place(0)
+    task.legs_ok[task.legs_ok.size - 1] = False  # bowl -> home of arm 2 did not plan
+    out = run([task], np.arange(1))
+    assert out["status"][0] == st.PLANNING_FAILED
+    assert out["end_tick"][0] > 0
+
+
+def test_nan_waypoint_is_a_numerical_error_status():
+    good = scripted_task([[np.array([[0, 0.2, 0.1], [0.3, 0.2, 0.1]])], [np.array([[0, -0.2, 0.1], [0.3, -0.2, 0.1]])]], P.tau)
+    bad = scripted_task([[np.array([[0, 0.2, 0.1], [0.3, 0.2, 0.1]])], [np.array([[0, -0.2, 0.1], [0.3, -0.2, 0.1]])]], P.tau)
+    bad.legs[1] = np.array([[0, -0.2, 0.1], [np.nan, -0.2, 0.1]])
+    out = simulate(stack_tasks([good, bad], 8), P)
+    assert list(out["status"]) == [st.OK, st.NUMERICAL_ERROR]
+
+
+def test_swapping_the_arms_swaps_nothing_in_the_counts():
+    a = np.array([[-0.15, 0.01, 0.1], [0.2, 0.01, 0.1]])
+    b = np.array([[0.0, -0.15, 0.1], [0.0, 0.13, 0.1]])
+    one = simulate(stack_tasks([scripted_task([[a], [b]], P.tau), scripted_task([[b], [a]], P.tau)], 8), P)
+    for key in ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops"):
+        assert one[key][0] == one[key][1], key
+    assert one["velocity_adjustments"][0] >= 1
