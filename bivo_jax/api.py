@@ -116,7 +116,7 @@ class HostReplanner:
         settings = self.planner if self.planner is not None else PlannerSettings()
         result = plan_escape(
             start=_quantise(req.start),
-            goal=np.asarray(req.goal, float),
+            goal=_quantise(req.goal),
             avoid_point=_quantise(req.center),
             temp_shape=req.shape,
             half_extent=float(req.size),
@@ -133,7 +133,8 @@ class HostReplanner:
         if not result.ok:
             return None
         path = np.array(result.path, dtype=float)
-        path[0] = req.start  # the arm starts where it is, not at the quantised point
+        path[0] = req.start  # the arm starts where it is and ends at its own goal,
+        path[-1] = req.goal  # not at the quantised points
         return path
 
 

@@ -39,7 +39,10 @@ from .tasks import (
 
 ARRIVAL_TOL = 1e-6  # m: an arm within 1 µm of its leg end has arrived (SPEC §6)
 GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (SPEC §5)
-NEAR = 2e-6  # relative closeness logged as a near-boundary comparison
+# Relative closeness logged as a near-boundary comparison: float32 arc lengths,
+# re-anchored at every prediction, drift by ~1e-7 m over a trial (hundreds of
+# re-anchors of a 0.4 m leg), so "within float32 rounding" is ~1 µm at δc.
+NEAR = 2e-5
 
 MOVE, PAUSE, DONE = 0, 1, 2
 FREE, ADJUSTED = 0, 1
@@ -222,7 +225,7 @@ class Oracle:
         if self.r.status == st.RUNNING:
             self.r.status, self.r.end_tick = status, t
 
-    def next_leg(self, a: int) -> int:
+    def next_leg(self, a: int, t: int) -> int:
         """The leg an arm starts after its pause; -1: done."""
         arm, task, n = self.arms[a], self.task, len(self.task.objects)
         if task.mode != PICK_AND_PLACE:
@@ -242,7 +245,7 @@ class Oracle:
                 elif d < second:
                     second = d
         if math.isfinite(second):
-            self.near("claim", -1, best_d, second, 1.0)
+            self.near("claim", t, best_d, second, 1.0)
         at_home = arm.leg < 0
         if best < 0:
             return -1 if at_home else leg_bowl_to_home(a, n)
@@ -252,7 +255,7 @@ class Oracle:
 
     def begin_next(self, a: int, t: int):
         arm = self.arms[a]
-        leg = self.next_leg(a)
+        leg = self.next_leg(a, t)
         if leg < 0:
             arm.phase = DONE
             self.pending = True
@@ -335,8 +338,11 @@ class Oracle:
                     self.r.near_boundary.append((t, "horizon", q - round(q)))
         # skip the opening stretch of departing arms
         f = 0
-        while f < h and d[f] <= dc and d[f + 1] - d[f] > GROWTH_TOL:
-            self.near("growth", t, float(d[f + 1] - d[f]), GROWTH_TOL, 1e-7)
+        while f < h and d[f] <= dc:
+            # float32 computes this growth to ~1e-11 m: log what is closer than that
+            self.near("growth", t, float(d[f + 1] - d[f]), GROWTH_TOL, 2.5e-5)
+            if not d[f + 1] - d[f] > GROWTH_TOL:
+                break
             f += 1
         inside = np.nonzero(d[f:] <= dc)[0]
         if len(inside) == 0:
@@ -358,7 +364,8 @@ class Oracle:
         self.pending = False
         for arm in self.arms:
             arm.estop = False  # a prediction supersedes any stop
-            self.anchor(arm)
+            if arm.mode != FREE:
+                self.anchor(arm)  # back to v0 from here (an arm already at v0 keeps its anchor)
         self.prox_arm = -1
         a1, a2 = self.arms
         run = self.collision_run(t) if (a1.moving or a2.moving) else None
@@ -479,7 +486,7 @@ class Oracle:
                     arm.estop_episode = False
         # (6) metrics
         sep = self.sep()
-        if not all(math.isfinite(c) for arm in arms for c in arm.pos):
+        if not math.isfinite(sep):
             self.finish(st.NUMERICAL_ERROR, t + 1)
             return
         self.r.min_separation_m = min(self.r.min_separation_m, sep)
@@ -572,12 +579,17 @@ class Oracle:
         return self.r
 
     def _make_env_test(self):
-        obstacles = getattr(self.task, "obstacles", None)
-        if not obstacles:
-            return lambda pos: False
+        """A plain-Python 'tool tip strictly inside a static obstacle' test."""
+        from .scene import Box
+
+        boxes = [(o.center, o.half_extents) for o in self.task.obstacles if isinstance(o, Box)]
+        spheres = [(o.center, o.radius) for o in self.task.obstacles if not isinstance(o, Box)]
 
         def inside(pos):
-            return any(bool(o.contains(np.asarray(pos))) for o in obstacles)
+            for c, h in boxes:
+                if abs(pos[0] - c[0]) < h[0] and abs(pos[1] - c[1]) < h[1] and abs(pos[2] - c[2]) < h[2]:
+                    return True
+            return any(math.dist(pos, c) < r for c, r in spheres)
 
         return inside
 

@@ -29,6 +29,24 @@ from .tasks import TaskArrays
 HostReplanner = Callable[[ReplanRequest], Optional[np.ndarray]]
 
 FINAL_FIELDS = ("status", "end_tick", *sim.COUNTERS, "min_separation_m")
+PRECISIONS = ("auto", "float32", "float64")
+
+
+def resolve_precision(precision) -> str:
+    """'auto' is float64 on the CPU (as fast there, and faithful to the 1 nm and
+    1 µm thresholds of SPEC §5–§6) and float32 on accelerators."""
+    if not isinstance(precision, str):
+        precision = np.dtype(precision).name
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision = {precision!r}: must be one of {', '.join(PRECISIONS)}")
+    if precision == "auto":
+        return "float64" if jax.default_backend() == "cpu" else "float32"
+    return precision
+
+
+def _x64(precision: str):
+    """float64 needs JAX's x64 mode; it is switched on for the simulation only."""
+    return jax.enable_x64(precision == "float64")
 
 
 def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: Optional[sim.SimConfig]):
@@ -143,11 +161,21 @@ def simulate(
     trial_ids: Optional[np.ndarray] = None,
     cfg: Optional[sim.SimConfig] = None,
     chunk: int = 4096,
-    dtype=jnp.float32,
+    precision="auto",
     progress: bool = False,
     desc: str = "simulating",
 ) -> dict[str, np.ndarray]:
-    """Run every trial of a batch to its end; return the final per-trial metrics."""
+    """Run every trial of a batch to its end; return the final per-trial metrics.
+
+    precision: "auto" (float64 on CPU, float32 on GPU), "float32" or "float64".
+    """
+    precision = resolve_precision(precision)
+    with _x64(precision):
+        return _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc)
+
+
+def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc):
+    dtype = jnp.dtype(precision)
     params.validate()
     if chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be a positive number of iterations")
@@ -193,7 +221,7 @@ def trace(
     trial_ids: Optional[np.ndarray] = None,
     cfg: Optional[sim.SimConfig] = None,
     chunk: int = 2048,
-    dtype=jnp.float32,
+    precision="auto",
     max_ticks: Optional[int] = None,
 ) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
     """Simulate a few trials recording every tick: (final metrics, one trajectory dict per trial).
@@ -203,6 +231,12 @@ def trace(
     (T, 2), held (T, 2) and the running counters.
     Memory grows with trials × ticks: meant for a handful of trials.
     """
+    precision = resolve_precision(precision)
+    with _x64(precision):
+        return _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, jnp.dtype(precision), max_ticks)
+
+
+def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max_ticks):
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
     sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg)
     records = []

@@ -479,7 +479,7 @@ def bookkeeping(st_: State, task: Task, sp: SimParams, mode: int) -> State:
     new = _finish(new, st.OK, new.t, both_done)
     new = _finish(new, st.TIMEOUT, new.t, new.t >= sp.max_ticks)
     new = new.replace(booked=jnp.asarray(True))
-    return jax.tree.map(lambda n, o: jnp.where(run_it, n, o), new, st_)
+    return jax.tree.map(lambda n, o: jnp.where(run_it, n, o).astype(o.dtype), new, st_)
 
 
 # ---- (2) collision prediction (SPEC §5) ---------------------------------------------
@@ -490,18 +490,48 @@ def _remaining_ticks(st_: State, sp: SimParams) -> jax.Array:
     return jnp.maximum(0, jnp.ceil((rem - ARRIVAL_TOL) / sp.s0)).astype(jnp.int32)
 
 
-def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, k: jax.Array) -> jax.Array:
-    """Separation at future ticks k (vector), both arms at default speed."""
+def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, k: jax.Array):
+    """Separation d at future ticks k (a run of consecutive ticks), both arms at
+    default speed, and its growth d[i+1] - d[i].
+
+    The growth decides whether arms already within δc are departing, against a
+    threshold of 1 nm per tick (SPEC §5): far below float32 resolution of d
+    itself (~4 nm at 5 cm). So it is computed from the arms' displacements,
+    which on a straight segment are exactly S0 along it:
+    d' - d = Δr · (2 r + Δr) / (d' + d), with r the separation vector.
+    """
     moving = st_.phase == MOVE
+    dtype = st_.s.dtype
 
     def future(a):
-        s = jnp.minimum(st_.s[a] + k.astype(st_.s.dtype) * sp.s0, st_.path_len[a])
         row = st_.path[a]
-        p = jax.vmap(point_at, in_axes=(None, None, None, 0))(task.legs_pts[row], task.legs_cum[row], task.legs_n[row], s)
-        return jnp.where(moving[a], p, st_.pos[a][None, :])
+        pts, cum, n = task.legs_pts[row], task.legs_cum[row], task.legs_n[row]
+        length = st_.path_len[a]
+        raw = st_.s[a] + k.astype(dtype) * sp.s0
+        s = jnp.minimum(raw, length)
+        p = jax.vmap(point_at, in_axes=(None, None, None, 0))(pts, cum, n, s)
+        seg = jnp.clip(jax.vmap(lambda v: jnp.sum(cum[1:] <= v))(s), 0, n - 2)
+        e = pts[seg + 1] - pts[seg]
+        seg_len = cum[seg + 1] - cum[seg]
+        # exact per-tick step: S0 while short of the end; the remainder, then 0, at the end
+        ds = jnp.where(raw[1:] <= length, sp.s0, s[1:] - s[:-1])
+        along = e[:-1] * (ds / jnp.where(seg_len[:-1] > 0, seg_len[:-1], 1))[:, None]
+        same = seg[1:] == seg[:-1]
+        dp = jnp.where(same[:, None], along, p[1:] - p[:-1])
+        p = jnp.where(moving[a], p, st_.pos[a][None, :])
+        dp = jnp.where(moving[a], dp, 0)
+        return p, dp
 
-    both = jnp.stack([future(0), future(1)], axis=1)  # (K, 2, 3)
-    return jax.vmap(arm_model.separation)(both)
+    p0, dp0 = future(0)
+    p1, dp1 = future(1)
+    d = jax.vmap(arm_model.separation)(jnp.stack([p0, p1], axis=1))
+    if isinstance(arm_model, PointArms):
+        r = p0[:-1] - p1[:-1]
+        dr = dp0 - dp1
+        growth = jnp.sum(dr * (2 * r + dr), axis=-1) / jnp.maximum(d[1:] + d[:-1], 1e-30)
+    else:
+        growth = d[1:] - d[:-1]
+    return d, growth
 
 
 def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel):
@@ -516,26 +546,26 @@ def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel):
     dc = sp.detection_range
     lip = 2 * sp.s0 * LIPSCHITZ_MARGIN
     offs = jnp.arange(BLOCK + 1, dtype=jnp.int32)
-    STRETCH, ENTRY, EXIT, FINISHED = 0, 1, 2, 3
+    STRETCH, ENTRY, EXIT, FINISHED = (jnp.int32(v) for v in range(4))
 
     def body(c):
         k, phase, k_first, k_last, found = c
         ks = k + offs
-        d = _future_distance(st_, task, sp, arm_model, jnp.minimum(ks, h))
+        d, growth = _future_distance(st_, task, sp, arm_model, jnp.minimum(ks, h))
         valid = ks <= h
         inside = (d <= dc) & valid
         # STRETCH: departing arms already within δc are not a conflict
-        grow = (d[1:] - d[:-1]) > GROWTH_TOL
+        grow = growth > GROWTH_TOL
         cont = (ks[:-1] < h) & inside[:-1] & grow
         brk = ~cont
         has_brk = jnp.any(brk)
-        j = jnp.argmax(brk)
+        j = jnp.argmax(brk).astype(jnp.int32)
         s_next_k = jnp.where(has_brk, ks[j], k + BLOCK)
         s_phase = jnp.where(has_brk, jnp.where(inside[j], EXIT, ENTRY), STRETCH)
         s_first = jnp.where(has_brk & inside[j], ks[j], k_first)
         # ENTRY: first tick within δc, else skip ahead by the Lipschitz bound
         has_in = jnp.any(inside)
-        ji = jnp.argmax(inside)
+        ji = jnp.argmax(inside).astype(jnp.int32)
         gap = jnp.floor((d[BLOCK] - dc) / lip).astype(jnp.int32)
         e_next_k = jnp.where(has_in, ks[ji], ks[BLOCK] + jnp.maximum(1, gap))
         e_over = ~has_in & (ks[BLOCK] >= h)
@@ -544,7 +574,7 @@ def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel):
         # EXIT: first tick outside δc (or past the horizon) ends the run
         out = ~inside
         has_out = jnp.any(out)
-        jo = jnp.argmax(out)
+        jo = jnp.argmax(out).astype(jnp.int32)
         room = jnp.floor((dc - d[BLOCK]) / lip).astype(jnp.int32)
         x_next_k = ks[BLOCK] + jnp.maximum(1, room)
         x_last = jnp.minimum(ks[jo] - 1, h)
@@ -579,7 +609,7 @@ def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_d
     st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32), pending=jnp.asarray(False),
                       predictions=st_.predictions + 1)
     for a in range(2):
-        st_ = _anchor(st_, a, True)
+        st_ = _anchor(st_, a, st_.mode[a] != FREE)  # an arm already at v0 keeps its anchor
     moving = st_.phase == MOVE
     found, k_first, k_last = collision_run(st_, task, sp, arm_model)
     both = moving[0] & moving[1]
@@ -747,10 +777,10 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     sub = jax.tree.map(lambda x: x[safe], state)
     sub_tasks = jax.tree.map(lambda x: x[safe], tasks)
     sub = jax.vmap(predict, in_axes=(0, 0, None, None, None))(sub, sub_tasks, sp, model, cfg.replan_done_arm)
-    state = jax.tree.map(lambda full, part: full.at[idx].set(part, mode="drop"), state, sub)
+    state = jax.tree.map(lambda full, part: full.at[idx].set(part.astype(full.dtype), mode="drop"), state, sub)
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
     moved = jax.vmap(advance, in_axes=(0, 0, None, None))(state, tasks, sp, model)
-    return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o), moved, state)
+    return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
 
 
 def _bcast(mask, x):

@@ -1,0 +1,128 @@
+"""Plan many legs: shortcuts in-process, OMPL work in a process pool (SPEC §4).
+
+A trial's legs are known before it runs (homes, bowl, objects), so a sweep
+plans them all up front. Most legs are a free straight segment and never
+reach OMPL; `plan_batch` resolves those (and invalid endpoints) in the
+calling process, then looks the rest up in the `PlanCache`, plans each
+distinct remaining request once, and shares the answer between duplicates.
+
+Each OMPL plan re-seeds OMPL from its own request seed, so an answer depends
+on its request only: not on the worker count, the order in which workers pick
+requests up, or what a worker planned before. Workers are started with the
+`spawn` method, which is safe in a parent that already runs JAX threads
+(`fork` is not).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from typing import NamedTuple, Sequence
+
+from planners.cache import PlanCache, plan_key
+from planners.legs import quick_answer
+from planners.settings import PlannerSettings, PlanResult
+
+
+class PlanRequest(NamedTuple):
+    """One leg to plan. bounds = (bounds_low, bounds_high); seed: integer >= 0."""
+
+    start: Sequence[float]
+    goal: Sequence[float]
+    obstacles: Sequence
+    bounds: tuple[Sequence[float], Sequence[float]]
+    seed: int
+
+
+def _as_request(i: int, req) -> PlanRequest:
+    try:
+        start, goal, obstacles, bounds, seed = req
+        low, high = bounds
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"requests[{i}] = {req!r}: must be (start, goal, obstacles, (bounds_low, bounds_high), seed)"
+        ) from None
+    return PlanRequest(start, goal, tuple(obstacles), (low, high), seed)
+
+
+def _plan_worker(job: tuple) -> tuple[int, PlanResult]:
+    """Pool entry point (module level so that `spawn` children can import it)."""
+    from planners.ompl_backend import plan_path
+
+    index, req, settings = job
+    return index, plan_path(req.start, req.goal, req.obstacles, req.bounds[0], req.bounds[1], settings, req.seed)
+
+
+def plan_batch(
+    requests: Sequence,
+    settings: PlannerSettings | None = None,
+    workers: int | None = None,
+    cache: PlanCache | None = None,
+    progress: bool = True,
+) -> list[PlanResult]:
+    """Plan every request; results in request order.
+
+    Args:
+      requests: `PlanRequest`s or tuples (start, goal, obstacles, (bounds_low, bounds_high), seed).
+      settings: one `PlannerSettings` for all requests (defaults if None).
+      workers: OMPL processes (default os.cpu_count()); 1 plans in this process.
+      cache: optional `PlanCache`; OMPL answers are read from and written to it.
+      progress: show a tqdm bar while OMPL works (never for shortcut-only batches).
+    """
+    settings = settings if settings is not None else PlannerSettings()
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers = {workers!r}: must be None or an integer >= 1")
+    reqs = [_as_request(i, r) for i, r in enumerate(requests)]
+    results: list[PlanResult | None] = [None] * len(reqs)
+
+    # 1. No OMPL needed: straight shortcuts and invalid endpoints.
+    todo: dict[str, list[int]] = {}  # request key -> indices of identical requests
+    for i, r in enumerate(reqs):
+        quick = quick_answer(r.start, r.goal, r.obstacles, r.bounds[0], r.bounds[1], settings)
+        if quick is not None:
+            results[i] = quick
+        else:
+            key = plan_key(r.start, r.goal, r.obstacles, r.bounds[0], r.bounds[1], settings, r.seed)
+            todo.setdefault(key, []).append(i)
+
+    # 2. Cache hits.  3. Each distinct remaining request is planned once.
+    pending: list[tuple[str, list[int]]] = []
+    for key, idx in todo.items():
+        hit = cache.get(key) if cache is not None else None
+        if hit is None:
+            pending.append((key, idx))
+        else:
+            for j in idx:
+                results[j] = hit
+
+    if pending:
+        jobs = [(n, reqs[idx[0]], settings) for n, (_, idx) in enumerate(pending)]
+        n_workers = min(workers or os.cpu_count() or 1, len(jobs))
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(jobs), desc="planning (OMPL)", unit="leg")
+        try:
+            if n_workers == 1:
+                for n, res in map(_plan_worker, jobs):
+                    _deliver(n, res, pending, results, cache, bar)
+            else:
+                ctx = multiprocessing.get_context("spawn")
+                with ctx.Pool(processes=n_workers) as pool:
+                    for n, res in pool.imap_unordered(_plan_worker, jobs, chunksize=1):
+                        _deliver(n, res, pending, results, cache, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+    return results  # type: ignore[return-value]
+
+
+def _deliver(n: int, res: PlanResult, pending, results, cache: PlanCache | None, bar) -> None:
+    key, idx = pending[n]
+    if cache is not None:
+        cache.put(key, res)
+    for j in idx:
+        results[j] = res
+    if bar is not None:
+        bar.update(1)
