@@ -163,3 +163,60 @@ def jax_tree_index(tree, i):
     import jax
 
     return jax.tree.map(lambda x: x[i], tree)
+
+
+HEAD_ON = [[line([-0.15, 0, 0.1], [0.15, 0, 0.1])], [line([0.15, 0, 0.1], [-0.15, 0, 0.1])]]
+
+
+def head_on(shape, escape):
+    from bivo_jax.api import HostReplanner
+    from bivo_jax.scene import Scene
+
+    p = P.replace(deadlock_shape=shape, deadlock_escape=escape)
+    return p, run_both(HEAD_ON, p, HostReplanner(Scene(obstacles=()), p, seed=0))
+
+
+@pytest.mark.parametrize("shape", ["box", "sphere"])
+def test_head_on_estop_deadlock_retreat_replan_success(shape):
+    p, (jx, tr, o) = head_on(shape, "retreat")
+    stops = [e for e in o.events if e[1] == "estop"]
+    deadlocks = [e for e in o.events if e[1] == "deadlock"]
+    assert len(stops) == 1 and len(deadlocks) == 1
+    stop_tick, stopped = stops[0][0], stops[0][2]
+    # deadlock: deadlock_time / tau consecutive ticks of one arm stopped and the other held
+    assert deadlocks[0] == (stop_tick + p.deadlock_ticks - 1, "deadlock", stopped)
+    assert np.all(tr["estop"][stop_tick : deadlocks[0][0] + 1, stopped])
+    assert np.all(tr["held"][stop_tick + 1 : deadlocks[0][0] + 1, 1 - stopped])
+    for row in (jx, vars(o)):
+        assert row["status"] == st.OK
+        assert row["emergency_stops"] == 1
+        assert row["path_recalculations"] == 1
+        assert row["unresolved_deadlocks"] == 0
+        assert row["collisions_arm_arm"] == 0
+    # the held arm retreats straight away from the stopped one, out of the volume by 5 mm
+    mover = 1 - stopped
+    t_dl = deadlocks[0][0] + 1
+    center = tr["pos"][t_dl, stopped]
+    start = tr["pos"][t_dl, mover]
+    after = tr["pos"][t_dl:, mover]
+    rel = after - center
+    outside = (np.max(np.abs(rel), axis=1) if shape == "box" else np.linalg.norm(rel, axis=1)) >= p.deadlock_box
+    first_out = int(np.argmax(outside))
+    away = (start - center) / np.linalg.norm(start - center)
+    straight = after[: first_out + 1] - start
+    np.testing.assert_allclose(np.cross(straight, away), 0, atol=1e-6)
+    # the e-stop acts on start-of-tick positions: the gap closes at most one tick's travel past r_s
+    sep = np.linalg.norm(tr["pos"][:, 0] - tr["pos"][:, 1], axis=1)
+    assert p.safety_radius - 2 * S0 <= sep.min() <= p.safety_radius
+
+
+@pytest.mark.parametrize("shape", ["box", "sphere"])
+def test_head_on_without_escape_is_an_unresolved_deadlock(shape):
+    p, (jx, tr, o) = head_on(shape, "none")
+    deadlock = [e for e in o.events if e[1] == "deadlock"]
+    assert len(deadlock) == 1
+    for row in (jx, vars(o)):
+        assert row["status"] == st.UNRESOLVED_DEADLOCK
+        assert row["unresolved_deadlocks"] == 1
+        assert row["path_recalculations"] == 0
+        assert row["end_tick"] == deadlock[0][0] + 1  # the trial ends there: no hang
