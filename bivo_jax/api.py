@@ -98,6 +98,9 @@ class HostReplanner:
 
     Called by both simulators with a `ReplanRequest`; returns the new path
     from the arm's position to its goal, or None when every try failed.
+    `plan_many` answers the requests of all trials suspended at one chunk
+    boundary at once, across `workers` processes (answers do not depend on
+    the worker count: each request carries its own seed).
     """
 
     scene: Scene
@@ -105,37 +108,64 @@ class HostReplanner:
     seed: int = 0
     planner: object = None
     cache: object = None
+    workers: int = 1
     wall_s: float = 0.0
     calls: int = 0
+    per_trial_s: dict = dataclasses.field(default_factory=dict)
+    _pool: object = dataclasses.field(default=None, repr=False)
 
-    def __call__(self, req: ReplanRequest) -> Optional[np.ndarray]:
-        from planners import PlannerSettings, plan_escape
+    def _job(self, req: ReplanRequest) -> dict:
+        from planners import PlannerSettings
 
-        t0 = time.perf_counter()
-        self.calls += 1
-        settings = self.planner if self.planner is not None else PlannerSettings()
-        result = plan_escape(
+        return dict(
             start=_quantise(req.start),
             goal=_quantise(req.goal),
             avoid_point=_quantise(req.center),
             temp_shape=req.shape,
             half_extent=float(req.size),
             escape=req.escape,
-            obstacles=self.scene.obstacles,
+            obstacles=tuple(self.scene.obstacles),
             bounds_low=self.scene.bounds_low,
             bounds_high=self.scene.bounds_high,
-            settings=settings,
+            settings=self.planner if self.planner is not None else PlannerSettings(),
             seed=replan_seed(self.seed, req.trial, req.seed_index),
             max_replans=self.params.max_replans,
             cache=self.cache,
         )
-        self.wall_s += time.perf_counter() - t0
+
+    def _finish(self, req: ReplanRequest, result) -> Optional[np.ndarray]:
+        self.calls += 1
+        self.wall_s += result.wall_s
+        self.per_trial_s[req.trial] = self.per_trial_s.get(req.trial, 0.0) + result.wall_s
         if not result.ok:
             return None
         path = np.array(result.path, dtype=float)
         path[0] = req.start  # the arm starts where it is and ends at its own goal,
         path[-1] = req.goal  # not at the quantised points
         return path
+
+    def __call__(self, req: ReplanRequest) -> Optional[np.ndarray]:
+        from planners.legs import plan_escape_job
+
+        return self._finish(req, plan_escape_job(self._job(req)))
+
+    def plan_many(self, reqs: Sequence[ReplanRequest]) -> list[Optional[np.ndarray]]:
+        from planners.legs import plan_escape_job
+
+        if self.workers <= 1 or len(reqs) < 2:
+            return [self(r) for r in reqs]
+        if self._pool is None:
+            import concurrent.futures
+            import multiprocessing
+
+            self._pool = concurrent.futures.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        results = list(self._pool.map(plan_escape_job, [self._job(r) for r in reqs]))
+        return [self._finish(r, res) for r, res in zip(reqs, results)]
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
 
 def run_pick_and_place(config, progress: bool = True):

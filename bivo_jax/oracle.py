@@ -24,6 +24,7 @@ import numpy as np
 from . import status as st
 from .params import Params
 from .tasks import (
+    hcsm_sides,
     KIND_SCRIPTED,
     KIND_TO_BOWL,
     KIND_TO_HOME,
@@ -45,6 +46,7 @@ GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (SPE
 NEAR = 2e-5
 
 MOVE, PAUSE, DONE = 0, 1, 2
+MODELS = ("vo", "independent", "hcsm", "sequential")
 FREE, ADJUSTED = 0, 1
 
 
@@ -174,8 +176,13 @@ class Oracle:
     """Simulates one trial. `run()` returns an OracleResult."""
 
     def __init__(self, task: TrialTask, p: Params, replanner: Optional[Replanner] = None, trace: bool = False,
-                 trial: int = 0):
-        self.trial = trial
+                 trial: int = 0, model: str = "vo"):
+        if model not in MODELS:
+            raise ValueError(f"model = {model!r}: must be one of {', '.join(MODELS)}")
+        self.trial, self.model = trial, model
+        self.bowl_lock = -1  # HCSM: the arm holding the bowl
+        self.turn = 0  # sequential: the arm whose pick-and-drop cycle it is
+        self.side = hcsm_sides(task.objects)
         self.task, self.p = task, p.validate()
         self.replanner = replanner
         self.want_trace = trace
@@ -238,6 +245,8 @@ class Oracle:
         # claim the nearest unclaimed object by Euclidean distance (the reference code multiplies vectors: a bug)
         best, best_d, second = -1, math.inf, math.inf
         for j in range(n):
+            if self.model == "hcsm" and self.side[j] != a:
+                continue  # HCSM: only the objects on this arm's side of the median y
             if not self.claimed[j]:
                 d = math.dist(arm.pos, tuple(task.objects[j]))
                 if d < best_d:
@@ -246,7 +255,9 @@ class Oracle:
                     second = d
         if math.isfinite(second):
             self.near("claim", t, best_d, second, 1.0)
-        at_home = arm.leg < 0
+        at_home = arm.leg < 0 or task.leg_kind(arm.leg) == KIND_TO_HOME
+        if self.model == "sequential" and not at_home:
+            best = -1  # after a drop it goes home first
         if best < 0:
             return -1 if at_home else leg_bowl_to_home(a, n)
         self.claimed[best] = True
@@ -271,7 +282,7 @@ class Oracle:
                     arm.s = arm.path.length
                     arm.pos = arm.path.points[-1]
                     self.end_leg(a, t)
-            if arm.phase == PAUSE and t >= arm.pause_end:
+            if arm.phase == PAUSE and t >= arm.pause_end and self.may_begin(a, t):
                 self.begin_next(a, t)
             if self.r.status != st.RUNNING:
                 return
@@ -279,6 +290,26 @@ class Oracle:
             self.finish(st.OK, t)
         elif t >= self.p.max_ticks:
             self.finish(st.TIMEOUT, t)
+
+    def may_begin(self, a: int, t: int) -> bool:
+        """The baselines' coordination at a pause end (SPEC §7)."""
+        arm, other = self.arms[a], self.arms[1 - a]
+        if self.task.mode != PICK_AND_PLACE:
+            return True
+        # the drop ends on this tick (an arm waiting on afterwards has dropped already)
+        dropped = arm.leg >= 0 and self.task.leg_kind(arm.leg) == KIND_TO_BOWL and t == arm.pause_end
+        if self.model == "hcsm":
+            if dropped and self.bowl_lock == a:
+                self.bowl_lock = -1  # the drop is over: the bowl is free
+            if arm.carrying >= 0:
+                if self.bowl_lock == 1 - a:
+                    return False  # wait where it is until the other's drop ends
+                self.bowl_lock = a
+        if self.model == "sequential":
+            # whole home -> object -> bowl -> home cycles, one arm at a time
+            if arm.carrying < 0 and self.turn != a and other.phase != DONE:
+                return False
+        return True
 
     def end_leg(self, a: int, t: int):
         arm = self.arms[a]
@@ -293,7 +324,12 @@ class Oracle:
         self.anchor(arm)
         self.pending = True  # trigger (b): it is stationary now
         if kind == KIND_TO_HOME:
-            arm.phase = DONE
+            if self.model != "sequential":
+                arm.phase = DONE
+                return
+            if self.turn == a:
+                self.turn = 1 - a  # a cycle ended at home: the other arm's turn
+            arm.phase, arm.pause_end = PAUSE, t  # waits at home for its next turn
             return
         if kind == KIND_TO_BOWL:
             arm.carrying = -1  # dropped
@@ -438,6 +474,9 @@ class Oracle:
     # ---- one tick --------------------------------------------------------------
     def tick(self, t: int):
         p, arms = self.p, self.arms
+        if self.model != "vo":
+            self.move_uncoordinated(t)
+            return
         if self.pending:
             self.predict(t)  # (2)
             if self.r.status != st.RUNNING:
@@ -485,21 +524,8 @@ class Oracle:
                 if advanced[a]:
                     arm.estop_episode = False
         # (6) metrics
-        sep = self.sep()
-        if not math.isfinite(sep):
-            self.finish(st.NUMERICAL_ERROR, t + 1)
+        if not self.measure(t):
             return
-        self.r.min_separation_m = min(self.r.min_separation_m, sep)
-        self.near("collision", t, sep, p.collision_distance, p.collision_distance)
-        colliding = sep < p.collision_distance
-        if colliding and not self.in_collision:
-            self.r.collisions_arm_arm += 1
-        self.in_collision = colliding
-        for a, arm in enumerate(arms):
-            inside = bool(self.env_inside(arm.pos))
-            if inside and not self.in_env[a]:
-                self.r.collisions_arm_env += 1
-            self.in_env[a] = inside
         # (7) velocity reset: the fast arm reached its collision point
         if self.slow >= 0 and math.isfinite(self.c_fast):
             fast = arms[1 - self.slow]
@@ -518,6 +544,35 @@ class Oracle:
         self.deadlock_ticks = self.deadlock_ticks + 1 if blocked else 0
         if self.deadlock_ticks >= p.deadlock_ticks:
             self.deadlock(t)
+
+    def move_uncoordinated(self, t: int):
+        """The baselines: no prediction, no slowing, no e-stop; move and measure."""
+        for arm in self.arms:
+            if arm.moving:
+                arm.x += 1
+                arm.s = min(arm.anchor_s + arm.x * self.s0, arm.path.length)
+                arm.pos = arm.path.at(arm.s)
+        self.measure(t)
+
+    def measure(self, t: int) -> bool:
+        """(6) collision onsets and the separation minimum; False on a NaN."""
+        p, arms = self.p, self.arms
+        sep = self.sep()
+        if not math.isfinite(sep):
+            self.finish(st.NUMERICAL_ERROR, t + 1)
+            return False
+        self.r.min_separation_m = min(self.r.min_separation_m, sep)
+        self.near("collision", t, sep, p.collision_distance, p.collision_distance)
+        colliding = sep < p.collision_distance
+        if colliding and not self.in_collision:
+            self.r.collisions_arm_arm += 1
+        self.in_collision = colliding
+        for a, arm in enumerate(arms):
+            inside = bool(self.env_inside(arm.pos))
+            if inside and not self.in_env[a]:
+                self.r.collisions_arm_env += 1
+            self.in_env[a] = inside
+        return True
 
     def env_inside(self, pos) -> bool:
         return False
@@ -595,5 +650,5 @@ class Oracle:
 
 
 def simulate_trial(task: TrialTask, p: Params, replanner: Optional[Replanner] = None, trace: bool = False,
-                   trial: int = 0) -> OracleResult:
-    return Oracle(task, p, replanner, trace, trial).run()
+                   trial: int = 0, model: str = "vo") -> OracleResult:
+    return Oracle(task, p, replanner, trace, trial, model).run()

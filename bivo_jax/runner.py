@@ -82,6 +82,7 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
     dtype = tasks.legs_pts.dtype
     upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "n", "fail_idx", "fail_status", "fail_tick",
                           "fail_unres")}
+    reqs = []
     for j, i in enumerate(idx):
         arm = int(host["arm"][j])
         kind = "deadlock" if host["kind"][j] == sim.REQ_DEADLOCK else "done_arm"
@@ -97,7 +98,15 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
             seed_index=int(host["n_replans"][j]),
             trial=int(trial_ids[i]),
         )
-        path = replanner(req) if replanner is not None else None
+        reqs.append(req)
+    if replanner is None:
+        paths = [None] * len(reqs)
+    elif hasattr(replanner, "plan_many"):
+        paths = replanner.plan_many(reqs)
+    else:
+        paths = [replanner(r) for r in reqs]
+    for j, (i, req, path) in enumerate(zip(idx, reqs, paths)):
+        arm, kind = req.arm, req.kind
         if path is not None and len(path) <= w:
             from .tasks import clean_polyline, polyline_arrays
 

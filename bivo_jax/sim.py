@@ -62,6 +62,9 @@ LIPSCHITZ_MARGIN = 1.001  # head-room on 2·S0 for rounding in the skip bound
 MOVE, PAUSE, DONE = 0, 1, 2
 FREE, ADJUSTED = 0, 1
 REQ_NONE, REQ_DEADLOCK, REQ_DONE_ARM = 0, 1, 2
+# Coordination models (SPEC §7): all run the same arm FSMs on the same legs.
+VO, INDEPENDENT, HCSM, SEQUENTIAL = 0, 1, 2, 3
+MODELS = {"vo": VO, "independent": INDEPENDENT, "hcsm": HCSM, "sequential": SEQUENTIAL}
 VF_STEP, VF_QUADRATIC, VF_NATLOG = 0, 1, 2
 
 
@@ -132,6 +135,7 @@ class Task:
     leg_kind: jax.Array  # (L + 2,)
     start: jax.Array  # (2, 3)
     objects: jax.Array  # (N, 3)
+    side: jax.Array  # (N,) arm that owns each object under HCSM's side split
     script_legs: jax.Array  # (2, P)
     script_pauses: jax.Array  # (2, P)
     initial_pause: jax.Array  # (2,)
@@ -170,6 +174,8 @@ class State:
     carrying: jax.Array
     done_replanned: jax.Array
     claimed: jax.Array
+    bowl_lock: jax.Array
+    turn: jax.Array
     t: jax.Array
     status: jax.Array
     end_tick: jax.Array
@@ -330,6 +336,8 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         carrying=jnp.full(2, -1, jnp.int32),
         done_replanned=f2,
         claimed=jnp.zeros(n, bool),
+        bowl_lock=jnp.asarray(-1, jnp.int32),
+        turn=i0,
         t=i0,
         status=jnp.asarray(st.RUNNING, jnp.int32),
         end_tick=i0,
@@ -393,7 +401,7 @@ def _choose_slow_arm(st_: State) -> jax.Array:
 # ---- (1) bookkeeping ----------------------------------------------------------------
 
 
-def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> State:
+def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int, model: int) -> State:
     t = st_.t
     running = st_.status == st.RUNNING
     p_steps = task.script_legs.shape[1]
@@ -414,8 +422,9 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> S
     st_ = _anchor(st_, a, arrived)
     kind = st_.kind[a]
     if mode == PICK_AND_PLACE:
-        to_done = kind == KIND_TO_HOME
-        pause = sp.pause_ticks
+        # sequential cycles end at home, where the arm waits for its next turn
+        to_done = (kind == KIND_TO_HOME) & (model != SEQUENTIAL)
+        pause = jnp.where(kind == KIND_TO_HOME, 0, sp.pause_ticks)
         st_ = st_.replace(carrying=_set(st_.carrying, a, -1, arrived & (kind == KIND_TO_BOWL)))
     else:
         step = st_.script_step[a]
@@ -426,15 +435,30 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> S
         phase=_set(st_.phase, a, jnp.where(to_done, DONE, PAUSE), arrived),
         pause_end=_set(st_.pause_end, a, t + pause, arrived & ~to_done),
     )
+    if model == SEQUENTIAL:  # arriving home ends a cycle: the other arm's turn
+        st_ = st_.replace(turn=jnp.where(arrived & (kind == KIND_TO_HOME) & (st_.turn == a), 1 - a, st_.turn))
     # pause end: start the next leg
     begin = running & (st_.phase[a] == PAUSE) & (t >= st_.pause_end[a])
     if mode == PICK_AND_PLACE:
         carrying = st_.carrying[a]
+        dropped = begin & (st_.kind[a] == KIND_TO_BOWL) & (t == st_.pause_end[a])  # a drop ends now
+        other_done = st_.phase[1 - a] == DONE
+        if model == HCSM:
+            # the bowl lock: held from leaving for the bowl until the drop ends
+            st_ = st_.replace(bowl_lock=jnp.where(dropped & (st_.bowl_lock == a), -1, st_.bowl_lock))
+            begin = begin & ~((carrying >= 0) & (st_.bowl_lock == 1 - a))
+        if model == SEQUENTIAL:
+            # whole home -> object -> bowl -> home cycles, one arm at a time
+            begin = begin & ~((carrying < 0) & (st_.turn != a) & ~other_done)
         d_obj = _dist(task.objects, st_.pos[a][None, :])
         d_obj = jnp.where(st_.claimed, jnp.inf, d_obj)
+        if model == HCSM:
+            d_obj = jnp.where(task.side == a, d_obj, jnp.inf)  # its own side of the median y
         best = jnp.argmin(d_obj).astype(jnp.int32)
         have = jnp.isfinite(d_obj[best])
-        at_home = st_.leg[a] < 0
+        at_home = (st_.leg[a] < 0) | (st_.kind[a] == KIND_TO_HOME)
+        if model == SEQUENTIAL:
+            have = have & at_home  # after a drop it goes home first
         claim = begin & (carrying < 0) & have
         leg = jnp.where(
             carrying >= 0,
@@ -445,6 +469,8 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> S
             claimed=st_.claimed.at[best].set(st_.claimed[best] | claim),
             carrying=_set(st_.carrying, a, best, claim),
         )
+        if model == HCSM:
+            st_ = st_.replace(bowl_lock=jnp.where(begin & (carrying >= 0) & task.legs_ok[leg], a, st_.bowl_lock))
     else:
         step = st_.script_step[a] + 1
         leg = jnp.where(step < p_steps, task.script_legs[a, jnp.minimum(step, p_steps - 1)], -1)
@@ -470,11 +496,11 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int) -> S
     return _anchor(st_, a, start)
 
 
-def bookkeeping(st_: State, task: Task, sp: SimParams, mode: int) -> State:
+def bookkeeping(st_: State, task: Task, sp: SimParams, mode: int, model: int = VO) -> State:
     """SPEC §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
     run_it = ~st_.booked & (st_.status == st.RUNNING)
-    new = _bookkeep_arm(st_, 0, task, sp, mode)
-    new = _bookkeep_arm(new, 1, task, sp, mode)
+    new = _bookkeep_arm(st_, 0, task, sp, mode, model)
+    new = _bookkeep_arm(new, 1, task, sp, mode, model)
     both_done = jnp.all(new.phase == DONE)
     new = _finish(new, st.OK, new.t, both_done)
     new = _finish(new, st.TIMEOUT, new.t, new.t >= sp.max_ticks)
@@ -663,9 +689,15 @@ def _stop(st_: State, a, where) -> State:
     )
 
 
-def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel) -> State:
-    """SPEC §6 steps (3)–(8), then the clock moves on."""
+def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordinate: bool = True) -> State:
+    """SPEC §6 steps (3)–(8), then the clock moves on.
+
+    coordinate=False (the baselines of SPEC §7): no e-stop, hold, reset or
+    deadlock; the arms only move and are measured.
+    """
     t = st_.t
+    if not coordinate:
+        return _advance_free(st_, task, sp, arm_model)
     moving = st_.phase == MOVE
     # (3) emergency stop on the positions at the start of the tick
     sep = arm_model.separation(st_.pos)
@@ -702,18 +734,7 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel) -> State
         estop_episode=st_.estop_episode & ~advanced,
     )
     # (6) metrics
-    sep = arm_model.separation(st_.pos)
-    finite = jnp.all(jnp.isfinite(st_.pos))
-    st_ = _finish(st_, st.NUMERICAL_ERROR, t + 1, ~finite)
-    colliding = sep < sp.collision_distance
-    env = arm_model.env_collision(st_.pos, sp)
-    st_ = st_.replace(
-        min_separation=jnp.minimum(st_.min_separation, sep),
-        collisions_arm_arm=st_.collisions_arm_arm + (colliding & ~st_.in_collision),
-        in_collision=colliding,
-        collisions_arm_env=st_.collisions_arm_env + jnp.sum(env & ~st_.in_env),
-        in_env=env,
-    )
+    st_ = _metrics(st_, sp, arm_model)
     # (7) velocity reset: the fast arm advanced to or past its collision point
     slow = st_.slow
     fast = jnp.clip(1 - slow, 0, 1)
@@ -747,6 +768,31 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel) -> State
     return st_.replace(t=t + 1, booked=jnp.asarray(False))
 
 
+def _advance_free(st_: State, task: Task, sp: SimParams, arm_model: ArmModel) -> State:
+    moving = st_.phase == MOVE
+    new_s = jnp.where(moving, jnp.minimum(st_.anchor_s + (st_.x + 1).astype(st_.s.dtype) * sp.s0, st_.path_len), st_.s)
+    new_pos = jax.vmap(arm_point, in_axes=(None, 0, 0))(task, st_.path, new_s)
+    st_ = st_.replace(x=st_.x + moving, s=new_s, pos=jnp.where(moving[:, None], new_pos, st_.pos))
+    st_ = _metrics(st_, sp, arm_model)
+    return st_.replace(t=st_.t + 1, booked=jnp.asarray(False))
+
+
+def _metrics(st_: State, sp: SimParams, arm_model: ArmModel) -> State:
+    """SPEC §6 step (6): collision onsets, separation minimum, NaN guard."""
+    sep = arm_model.separation(st_.pos)
+    finite = jnp.all(jnp.isfinite(st_.pos))
+    st_ = _finish(st_, st.NUMERICAL_ERROR, st_.t + 1, ~finite)
+    colliding = sep < sp.collision_distance
+    env = arm_model.env_collision(st_.pos, sp)
+    return st_.replace(
+        min_separation=jnp.minimum(st_.min_separation, sep),
+        collisions_arm_arm=st_.collisions_arm_arm + (colliding & ~st_.in_collision),
+        in_collision=colliding,
+        collisions_arm_env=st_.collisions_arm_env + jnp.sum(env & ~st_.in_env),
+        in_env=env,
+    )
+
+
 # ---- the batched iteration ----------------------------------------------------------
 
 
@@ -755,6 +801,7 @@ class SimConfig:
     """Static configuration: changing any field recompiles."""
 
     mode: int = PICK_AND_PLACE
+    model: int = VO  # VO, INDEPENDENT, HCSM or SEQUENTIAL
     predict_slots: int = 0  # 0: automatic (ceil(B / 64), at least 1)
     arm_model: ArmModel = PointArms()
     replan_done_arm: bool = True
@@ -768,7 +815,13 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     """One loop iteration for the whole batch: at most one tick per trial."""
     mode, model = cfg.mode, cfg.arm_model
     b = state.t.shape[0]
-    state = jax.vmap(bookkeeping, in_axes=(0, 0, None, None))(state, tasks, sp, mode)
+    coordinate = cfg.model == VO
+    state = jax.vmap(bookkeeping, in_axes=(0, 0, None, None, None))(state, tasks, sp, mode, cfg.model)
+    if not coordinate:  # the baselines never predict
+        moved = jax.vmap(advance, in_axes=(0, 0, None, None, None))(state.replace(pending=jnp.zeros_like(state.pending)),
+                                                                  tasks, sp, model, False)
+        ready = (state.status == st.RUNNING) & state.booked
+        return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
     running = state.status == st.RUNNING
     due = running & state.pending
     k = cfg.slots(b)
@@ -808,7 +861,7 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
     """Like run_chunk, but records every iteration (see `runner.trace`)."""
 
     def body(s, _):
-        before = jax.vmap(bookkeeping, in_axes=(0, 0, None, None))(s, tasks, sp, cfg.mode)
+        before = jax.vmap(bookkeeping, in_axes=(0, 0, None, None, None))(s, tasks, sp, cfg.mode, cfg.model)
         new = _iteration(cfg, sp, tasks, s)
         valid = (before.status == st.RUNNING) & (new.t > s.t)
         rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.slow, estop=new.estop, held=new.held,
@@ -838,6 +891,7 @@ def to_device_tasks(arrs: TaskArrays, dtype=jnp.float32) -> Task:
         leg_kind=i(cat(arrs.leg_kind, np.full((b, 2), KIND_SCRIPTED))),
         start=f(arrs.start),
         objects=f(arrs.objects),
+        side=i(arrs.side),
         script_legs=i(arrs.script_legs),
         script_pauses=i(arrs.script_pauses),
         initial_pause=i(arrs.initial_pause),

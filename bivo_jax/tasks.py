@@ -205,6 +205,7 @@ class TaskArrays:
     leg_kind: (B, L) int32 KIND_*.
     start: (B, 2, 3).
     objects: (B, N, 3) (N = 0 for scripted batches).
+    side: (B, N) int32, the arm owning each object under HCSM (`hcsm_sides`).
     script_legs, script_pauses: (B, 2, P) int32.
     initial_pause: (B, 2) int32.
     """
@@ -216,6 +217,7 @@ class TaskArrays:
     leg_kind: np.ndarray
     start: np.ndarray
     objects: np.ndarray
+    side: np.ndarray
     script_legs: np.ndarray
     script_pauses: np.ndarray
     initial_pause: np.ndarray
@@ -233,6 +235,17 @@ class TaskArrays:
         return dataclasses.replace(
             self, **{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self) if f.name != "mode"}
         )
+
+
+def hcsm_sides(objects: np.ndarray, n: int | None = None) -> np.ndarray:
+    """HCSM's side split (SPEC §7): arm 1 (home at +y) owns the objects at or above
+    the median y, arm 2 the rest; padded to n entries."""
+    objects = np.asarray(objects).reshape(-1, 3)
+    n = len(objects) if n is None else n
+    side = np.zeros(n, np.int32)
+    if len(objects):
+        side[: len(objects)] = np.where(objects[:, 1] >= np.median(objects[:, 1]), 0, 1)
+    return side
 
 
 def polyline_arrays(pts: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -283,6 +296,7 @@ def stack_tasks(tasks: Sequence[TrialTask], waypoints: int = 32) -> TaskArrays:
         leg_kind=kind,
         start=np.stack([t.start for t in tasks]),
         objects=objects,
+        side=np.stack([hcsm_sides(t.objects, n_obj) for t in tasks]).astype(np.int32),
         script_legs=sl,
         script_pauses=sp,
         initial_pause=np.stack([t.initial_pause for t in tasks]).astype(np.int32),

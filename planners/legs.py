@@ -224,3 +224,8 @@ def plan_around_sphere(
     """
     return plan_escape(start, goal, center, "sphere", radius, escape, obstacles, bounds_low, bounds_high,
                        settings, seed, max_replans, cache)
+
+
+def plan_escape_job(kwargs: dict) -> PlanResult:
+    """`plan_escape(**kwargs)`: a module-level entry point for process pools."""
+    return plan_escape(**kwargs)
