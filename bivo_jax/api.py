@@ -16,7 +16,7 @@ import numpy as np
 
 from .oracle import ReplanRequest
 from .params import Params
-from .scene import Scene, sample_objects, trial_rng
+from .scene import DEFAULT_SCENE as DEFAULT_SCENE_, Scene, sample_objects, trial_rng
 from .tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, stack_tasks
 
 # Requests are quantised before planning so that the float32 simulator and the
@@ -177,24 +177,89 @@ def run_pick_and_place(config, progress: bool = True):
 
     from planners import PlanCache
 
+    spec = {
+        "model": "vo",
+        "scenario": "pick_and_place",
+        "seed": config.seed,
+        "params": config.params.validate().to_dict(),
+        "planner": dict(config.planner),
+    }
+    cache = PlanCache()
+    batch = config.batch_size or 4096
+    frames = [
+        run_cell(spec, trial_range=(lo, min(lo + batch, config.n_trials)), progress=progress, workers=config.workers,
+                 cache=cache, scene=config.scene)
+        for lo in range(0, config.n_trials, batch)
+    ]
+    return pd.concat(frames, ignore_index=True)
+
+
+def cell_params(spec: dict) -> Params:
+    """A cell's parameters: the scenario's defaults (SPEC §9), then the spec's."""
+    from .scenarios import SCENARIO_PARAMS, check_scenario
+
+    scenario = check_scenario(spec.get("scenario", "pick_and_place"))
+    return Params.from_mapping({**SCENARIO_PARAMS[scenario], **dict(spec.get("params", {}))})
+
+
+def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False, workers: Optional[int] = None,
+             cache=None, scene: Optional[Scene] = None, precision: str = "auto"):
+    """Simulate trials [lo, hi) of one sweep cell; one row per trial (SPEC §8).
+
+    spec: model ("vo", "independent", "hcsm", "sequential"), scenario
+    ("pick_and_place", "double_intersection", "common_goal", "deadlock"),
+    seed, params (Params fields), planner (PlannerSettings fields). Rows
+    depend on (spec, trial index) only, however the range is split (SPEC §11).
+    All models of one seed run on the same planned legs, so model differences
+    are paired.
+    """
+    import pandas as pd
+    from planners import PlannerSettings
+
+    from . import scenarios as sc
+    from . import sim
     from .results import to_dataframe
     from .runner import simulate
 
-    params, scene = config.params.validate(), config.scene
-    planner = config.planner_settings()
-    cache = PlanCache() if getattr(config, "cache", True) else None
-    batch = config.batch_size or 4096
-    frames = []
-    trials = np.arange(config.n_trials)
-    for lo in range(0, config.n_trials, batch):
-        ids = trials[lo : lo + batch]
-        t0 = time.perf_counter()
-        tasks = build_pick_and_place(scene, params, seed=config.seed, trials=ids, planner=planner,
-                                     workers=config.workers, cache=cache, progress=progress)
-        replanner = HostReplanner(scene, params, config.seed, planner, cache)
-        final = simulate(stack_tasks(tasks, planner.max_waypoints), params, obstacles=scene.obstacles,
-                         replanner=replanner, trial_ids=ids, chunk=config.chunk_ticks or 4096, progress=progress)
-        final["planning_time_s"] = np.array([t.planning_time_s for t in tasks])
-        frames.append(to_dataframe(final, params, seed=config.seed, trial_index=ids, scene=scene.name, model="vo",
-                                   extra={"predictions": final["predictions"]}))
-    return pd.concat(frames, ignore_index=True)
+    unknown = sorted(set(spec) - {"model", "scenario", "seed", "params", "planner"})
+    if unknown:
+        raise ValueError(f"cell spec: unknown key(s) {', '.join(unknown)}")
+    model = spec.get("model", "vo")
+    if model not in sim.MODELS:
+        raise ValueError(f"model = {model!r}: must be one of {', '.join(sim.MODELS)}")
+    scenario = sc.check_scenario(spec.get("scenario", "pick_and_place"))
+    if scenario != "pick_and_place" and model in ("hcsm", "sequential"):
+        raise ValueError(f"model = {model!r}: needs objects and a bowl; scenario {scenario!r} has none")
+    seed = int(spec.get("seed", 0))
+    lo, hi = trial_range
+    if not 0 <= lo <= hi:
+        raise ValueError(f"trial_range = {trial_range!r}: must be 0 <= lo <= hi")
+    p = cell_params(spec)
+    planner = PlannerSettings(**dict(spec.get("planner", {})))
+    world = sc.scenario_scene(scenario, scene or DEFAULT_SCENE_)
+    ids = np.arange(lo, hi)
+    if len(ids) == 0:
+        return pd.DataFrame()
+    extra = {"scenario": np.full(len(ids), scenario)}
+    if scenario == "pick_and_place":
+        tasks = build_pick_and_place(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache,
+                                     progress=progress)
+    elif scenario == "double_intersection":
+        tasks, initial = sc.build_double_intersection(p, seed=seed, trials=ids)
+    elif scenario == "common_goal":
+        tasks = sc.build_common_goal(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
+    else:
+        tasks = sc.build_deadlock(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
+    replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or 1)
+    try:
+        final = simulate(stack_tasks(tasks, planner.max_waypoints), p, obstacles=world.obstacles, replanner=replanner,
+                         trial_ids=ids, cfg=sim.SimConfig(mode=tasks[0].mode, model=sim.MODELS[model]),
+                         precision=precision, progress=progress, desc=f"{model}/{scenario}")
+    finally:
+        replanner.close()
+    final["planning_time_s"] = np.array([t.planning_time_s + replanner.per_trial_s.get(int(i), 0.0)
+                                         for t, i in zip(tasks, ids)])
+    extra["predictions"] = final["predictions"]
+    if scenario == "double_intersection":
+        extra["category"] = sc.classify_double_intersection(final["marks_hit"], initial)
+    return to_dataframe(final, p, seed=seed, trial_index=ids, scene=world.name, model=model, extra=extra)

@@ -218,6 +218,7 @@ def final_metrics(state: sim.State) -> dict[str, np.ndarray]:
     for c in sim.COUNTERS:
         out[c] = np.asarray(getattr(host, c), np.int64)
     out["min_separation_m"] = np.asarray(host.min_separation, np.float64)
+    out["marks_hit"] = np.asarray(host.marks_hit, np.int64)
     return out
 
 

@@ -136,6 +136,7 @@ class Task:
     start: jax.Array  # (2, 3)
     objects: jax.Array  # (N, 3)
     side: jax.Array  # (N,) arm that owns each object under HCSM's side split
+    marks: jax.Array  # (M, 3) points of interest (double-intersection crossings); M may be 0
     script_legs: jax.Array  # (2, P)
     script_pauses: jax.Array  # (2, P)
     initial_pause: jax.Array  # (2,)
@@ -204,6 +205,7 @@ class State:
     collisions_arm_arm: jax.Array
     collisions_arm_env: jax.Array
     predictions: jax.Array
+    marks_hit: jax.Array
     min_separation: jax.Array
 
     def replace(self, **kw) -> "State":
@@ -359,6 +361,7 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         req_size=jnp.asarray(0, dtype),
         n_replans=i0,
         **{c: i0 for c in COUNTERS},
+        marks_hit=i0,
         min_separation=_dist(task.start[0], task.start[1]),
     )
 
@@ -663,6 +666,11 @@ def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_d
     mu = jnp.minimum(k_c.astype(rem.dtype) * sp.s0, rem[slow])
     c_fast = jnp.where(moving[fast], jnp.minimum(st_.s[fast] + k_c.astype(rem.dtype) * sp.s0, st_.path_len[fast]), jnp.inf)
     st_ = _slow_down(st_, slow, mu, c_fast, path_case)
+    if task.marks.shape[0]:
+        # which crossing this response is about: the mark nearest the slow arm's collision point
+        cp = arm_point(task, st_.path[slow], st_.s[slow] + mu)
+        m = jnp.argmin(_dist(task.marks, cp[None, :])).astype(jnp.int32)
+        st_ = st_.replace(marks_hit=jnp.where(path_case, st_.marks_hit | (1 << m), st_.marks_hit))
     common = ~found & both & (_dist(goal[0], goal[1]) <= sp.detection_range)
     slow_cg = jnp.where(rem[0] >= rem[1], 0, 1).astype(jnp.int32)
     st_ = _slow_down(st_, slow_cg, rem[slow_cg], jnp.asarray(jnp.inf, rem.dtype), common)
@@ -892,6 +900,7 @@ def to_device_tasks(arrs: TaskArrays, dtype=jnp.float32) -> Task:
         start=f(arrs.start),
         objects=f(arrs.objects),
         side=i(arrs.side),
+        marks=f(arrs.marks),
         script_legs=i(arrs.script_legs),
         script_pauses=i(arrs.script_pauses),
         initial_pause=i(arrs.initial_pause),

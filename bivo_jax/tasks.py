@@ -112,6 +112,7 @@ class TrialTask:
     initial_pause: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(2, np.int32))
     planning_time_s: float = 0.0
     obstacles: tuple = ()  # static obstacles (scene.Box / scene.Sphere), for arm-env collisions
+    marks: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))  # points of interest
 
     def leg_kind(self, leg: int) -> int:
         if self.mode == SCRIPTED:
@@ -218,6 +219,7 @@ class TaskArrays:
     start: np.ndarray
     objects: np.ndarray
     side: np.ndarray
+    marks: np.ndarray
     script_legs: np.ndarray
     script_pauses: np.ndarray
     initial_pause: np.ndarray
@@ -235,6 +237,13 @@ class TaskArrays:
         return dataclasses.replace(
             self, **{f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self) if f.name != "mode"}
         )
+
+
+def _stack_marks(tasks: Sequence[TrialTask]) -> np.ndarray:
+    m = {len(t.marks) for t in tasks}
+    if len(m) != 1:
+        raise ValueError("stack_tasks: all trials of a batch must have the same number of marks")
+    return np.stack([np.asarray(t.marks, float).reshape(-1, 3) for t in tasks])
 
 
 def hcsm_sides(objects: np.ndarray, n: int | None = None) -> np.ndarray:
@@ -297,6 +306,7 @@ def stack_tasks(tasks: Sequence[TrialTask], waypoints: int = 32) -> TaskArrays:
         start=np.stack([t.start for t in tasks]),
         objects=objects,
         side=np.stack([hcsm_sides(t.objects, n_obj) for t in tasks]).astype(np.int32),
+        marks=_stack_marks(tasks),
         script_legs=sl,
         script_pauses=sp,
         initial_pause=np.stack([t.initial_pause for t in tasks]).astype(np.int32),
