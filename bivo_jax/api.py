@@ -252,7 +252,8 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
         tasks = sc.build_deadlock(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
     replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or 1)
     try:
-        final = simulate(stack_tasks(tasks, planner.max_waypoints), p, obstacles=world.obstacles, replanner=replanner,
+        final = simulate(stack_tasks(tasks), p, obstacles=world.obstacles, replanner=replanner,
+                         max_waypoints=planner.max_waypoints + 2,  # + start and retreat point
                          trial_ids=ids, cfg=sim.SimConfig(mode=tasks[0].mode, model=sim.MODELS[model]),
                          precision=precision, progress=progress, desc=f"{model}/{scenario}")
     finally:

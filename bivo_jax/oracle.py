@@ -417,6 +417,12 @@ class Oracle:
                     return
                 if self.r.status != st.RUNNING:
                     return
+            elif other.phase == DONE:
+                # this leg was already detoured around the DONE arm (at most once): a goal
+                # within δc of it can only be reached through δc, so the detour is the
+                # response and the arm goes on at v0 (the safety radius still applies)
+                run = None
+        if run is not None:
             arm = self.arms[slow]
             mu = min(k_c * self.s0, arm.remaining())
             c_fast = min(other.s + k_c * self.s0, other.path.length) if other.moving else math.inf

@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import base64
 import dataclasses
-import datetime
 import html
 import math
 import re
@@ -328,6 +327,7 @@ def _ordered(values: Iterable[Any], order: Sequence[Any]) -> list[Any]:
 def prepare(df: pd.DataFrame) -> pd.DataFrame:
     """Derived columns the report uses: `collisions` (arm-arm + arm-environment), `status` as str."""
     df = df.copy()
+    df.attrs = {}  # pandas deep-copies attrs on every operation
     if "collisions_arm_arm" in df.columns or "collisions_arm_env" in df.columns:
         df["collisions"] = df.get("collisions_arm_arm", 0) + df.get("collisions_arm_env", 0)
     if "status" in df.columns:
@@ -405,7 +405,8 @@ class Context:
 
     def save_figure(self, fig, name: str, caption: str) -> Path:
         path = self.out / name
-        fig.savefig(path, format="png", bbox_inches="tight", metadata={"Software": None})
+        # Figures lay themselves out (constrained layout); "tight" cropping would draw them twice.
+        fig.savefig(path, format="png", metadata={"Software": None})
         self.figures.append(path)
         self.doc.figure(path, caption)
         return path
@@ -687,8 +688,9 @@ def section_table_4_4_1(ctx: Context) -> None:
         doc.table(_paired_display(paired, model_name),
                   "Paired differences between models on the same trials (same seed and trial index, so the same "
                   "objects and planned legs):")
-    else:
-        doc.para("_Only one model: no paired comparison._")
+    elif len(models) < 2:
+        doc.para(f"_Only the {model_name(models[0])} in the results: no comparison. Run "
+                 "`bivo sweep sweeps/table_4_4_1.toml` for the comparison models._")
 
     means = {m: _cell(summary, "completion_time_s", model=m)["mean"] for m in models}
     ind = "independent" if "independent" in models else ("fsm" if "fsm" in models else None)
@@ -829,12 +831,13 @@ def _double_intersection_categories(ctx: Context, rows: pd.DataFrame) -> None:
     cats = _ordered(rows["category"].unique(), CATEGORY_ORDER)
     summary = ctx.summary(rows, ["completion_time_s", "velocity_adjustments", "emergency_stops"], ["category"])
     table = []
-    for c in cats:
+    for c in _ordered([*CATEGORY_ORDER, *cats], CATEGORY_ORDER):  # the thesis' four, even when empty
         t = _cell(summary, "completion_time_s", category=c)
         v = _cell(summary, "velocity_adjustments", category=c)
-        table.append({"category": c, "trials": t["n"], "share": f"{100 * t['n'] / len(rows):.1f} %",
-                      "completion time (s)": fmt_mean_sd(t["mean"], t["sd"], "completion_time_s"),
-                      "95% CI": fmt_ci(t["ci_low"], t["ci_high"], "completion_time_s"),
+        n = t["n"] if t else 0
+        table.append({"category": c, "trials": n, "share": f"{100 * n / len(rows):.1f} %",
+                      "completion time (s)": fmt_mean_sd(t["mean"], t["sd"], "completion_time_s") if t else "–",
+                      "95% CI": fmt_ci(t["ci_low"], t["ci_high"], "completion_time_s") if t else "–",
                       "velocity adjustments": fmt(v["mean"]) if v else "–"})
     ctx.doc.table(pd.DataFrame(table), "Per category (fig. 4.3.4; the thesis gives this only as a chart):")
     fig, axes = _figure(5.5, 3.2)
@@ -1006,7 +1009,7 @@ def section_trace(ctx: Context) -> None:
         return
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.5, 5.5), dpi=110)
+    fig = Figure(figsize=(6.5, 5.5), dpi=110, layout="constrained")
     ax = fig.add_subplot(projection="3d")
     for arm in range(2):
         ax.plot(pos[:, arm, 0], pos[:, arm, 1], pos[:, arm, 2], color=ARM_COLORS[arm], linewidth=1.2,
@@ -1016,11 +1019,14 @@ def section_trace(ctx: Context) -> None:
         if "estop" in data:
             stopped = np.asarray(data["estop"], bool)[:, arm]
             if stopped.any():
-                ax.scatter(*pos[stopped, arm].T, color="red", s=4, label="e-stopped" if arm == 0 else None)
+                ax.scatter(*pos[stopped, arm].T, color="red", s=6, depthshade=False, label="e-stopped")
     if "collision_points" in data:
         cp = np.asarray(data["collision_points"], float).reshape(-1, 3)
+        cp = cp[np.all(np.isfinite(cp), axis=1)]
+        cp = np.unique(np.round(cp, 3), axis=0)  # re-predictions repeat points: one marker per millimetre
         if cp.size:
-            ax.scatter(*cp.T, color="cyan", edgecolor="k", s=30, label="collision points")
+            ax.scatter(*cp.T, color="cyan", edgecolor="teal", linewidth=0.4, s=14, depthshade=False,
+                       label=f"collision points ({len(cp)})")
     if "temp_box_center" in data:
         centers = np.asarray(data["temp_box_center"], float).reshape(-1, 3)
         halves = _box_halves(data["temp_box_half"] if "temp_box_half" in data else Params().deadlock_box, len(centers))
@@ -1069,7 +1075,8 @@ def section_closing(ctx: Context) -> None:
     doc = ctx.doc
     doc.heading("Closing note")
     h = ctx.headline
-    if h.get("models"):
+    models = h.get("models", [])
+    if "vo" in models and any(m in models for m in ("independent", "fsm", "hcsm")):
         bits = []
         names = [m for m in ("vo", "independent", "fsm", "hcsm") if m in h["models"]]
         ref = THESIS_REFERENCE["table_4_4_1"]
@@ -1086,7 +1093,8 @@ def section_closing(ctx: Context) -> None:
                  + f"Collisions per trial: {coll} (thesis: VO 0, Independent FSM 3.2, HCSM 0.95). "
                  + f"Task error per trial: {te} (thesis: 0.15, 3.2, 0.95).")
     else:
-        doc.para("_No model comparison in the results (table 4.4.1)._")
+        doc.para("_No model comparison in the results (table 4.4.1: the VO framework and at least one of "
+                 "Independent FSM and HCSM)._")
     rows = sweep_wall_times(ctx.cells, ctx.sweeps)
     if not rows.empty:
         doc.table(rows, "Wall time of each sweep (compute: the run_cell calls of its cells, summed; a cell shared "

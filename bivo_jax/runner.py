@@ -49,13 +49,14 @@ def _x64(precision: str):
     return jax.enable_x64(precision == "float64")
 
 
-def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: Optional[sim.SimConfig]):
+def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: Optional[sim.SimConfig],
+             slot_waypoints: int = 32):
     from .scene import Box, Sphere
 
     boxes = [o for o in obstacles if isinstance(o, Box)]
     spheres = [o for o in obstacles if isinstance(o, Sphere)]
     sp = sim.SimParams.build(params, boxes, spheres, dtype)
-    tasks = sim.to_device_tasks(arrs, dtype)
+    tasks = sim.to_device_tasks(arrs, dtype, slot_waypoints)
     cfg = cfg or sim.SimConfig(mode=arrs.mode)
     if cfg.mode != arrs.mode:
         cfg = dataclasses.replace(cfg, mode=arrs.mode)
@@ -77,8 +78,8 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
         dict(kind=state.req_kind[idx], arm=state.req_arm[idx], center=state.req_center[idx], size=state.req_size[idx],
              pos=state.pos[idx], goal=state.goal[idx], t=state.t[idx], n_replans=state.n_replans[idx])
     )
-    w = tasks.legs_pts.shape[-2]
-    n_leg = tasks.legs_pts.shape[1] - 2
+    w = tasks.slot_pts.shape[-2]
+    n_leg = tasks.legs_pts.shape[1]
     dtype = tasks.legs_pts.dtype
     upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "n", "fail_idx", "fail_status", "fail_tick",
                           "fail_unres")}
@@ -133,10 +134,10 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
         slot = n_leg + oa
         tasks = dataclasses.replace(
             tasks,
-            legs_pts=tasks.legs_pts.at[oi, slot].set(f(upd["pts"])),
-            legs_cum=tasks.legs_cum.at[oi, slot].set(f(upd["cum"])),
-            legs_n=tasks.legs_n.at[oi, slot].set(jnp.asarray(upd["n"], jnp.int32)),
-            legs_len=tasks.legs_len.at[oi, slot].set(s_len),
+            slot_pts=tasks.slot_pts.at[oi, oa].set(f(upd["pts"])),
+            slot_cum=tasks.slot_cum.at[oi, oa].set(f(upd["cum"])),
+            slot_n=tasks.slot_n.at[oi, oa].set(jnp.asarray(upd["n"], jnp.int32)),
+            slot_len=tasks.slot_len.at[oi, oa].set(s_len),
         )
         state = state.replace(
             path=state.path.at[oi, oa].set(slot.astype(jnp.int32)),
@@ -173,6 +174,7 @@ def simulate(
     precision="auto",
     progress: bool = False,
     desc: str = "simulating",
+    max_waypoints: int = 16,
 ) -> dict[str, np.ndarray]:
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
@@ -180,36 +182,71 @@ def simulate(
     """
     precision = resolve_precision(precision)
     with _x64(precision):
-        return _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc)
+        return _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc,
+                         max_waypoints)
 
 
-def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc):
+def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc, max_waypoints):
     dtype = jnp.dtype(precision)
     params.validate()
     if chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be a positive number of iterations")
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
-    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg)
+    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=arrs.n_trials, desc=desc, unit="trial", smoothing=0.1)
+    results: dict[str, np.ndarray] = {}
+    where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
     finished = 0
     while True:
         state = sim.run_chunk(cfg, sp, tasks, state, chunk)
-        state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids)
+        state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids[np.maximum(where, 0)])
         status = np.asarray(state.status)
-        now = int(np.sum((status != st.RUNNING) & (status != st.SUSPENDED)))
+        live = (status == st.RUNNING) | (status == st.SUSPENDED)
+        now = arrs.n_trials - int(np.sum(live & (where >= 0)))
         if bar is not None:
             bar.update(now - finished)
             bar.set_postfix(tick=int(np.max(np.asarray(state.t))))
         finished = now
         if now == arrs.n_trials:
             break
+        n_live = int(live.sum())
+        if len(where) >= COMPACT_MIN and n_live * COMPACT_FACTOR <= len(where):
+            # stragglers: carry on with the live trials only (a smaller batch, one more compile)
+            _collect(results, state, where, ~live, arrs.n_trials)
+            keep = np.nonzero(live)[0]
+            size = max(8, 1 << (n_live - 1).bit_length())
+            pad = np.full(size - len(keep), np.nonzero(~live)[0][0])  # finished rows: inert
+            rows = jnp.asarray(np.concatenate([keep, pad]))
+            state = jax.tree.map(lambda x: x[rows], state)
+            tasks = jax.tree.map(lambda x: x[rows], tasks)
+            where = np.concatenate([where[keep], np.full(len(pad), -1)])
     if bar is not None:
         bar.close()
-    return final_metrics(state)
+    _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials)
+    return results
+
+
+# Once at most 1/COMPACT_FACTOR of a batch of at least COMPACT_MIN rows still
+# runs, the live trials move to a batch of the next power of two. A trial's
+# result never depends on its batch (SPEC §11), so this only saves time.
+COMPACT_FACTOR = 8
+COMPACT_MIN = 256
+
+
+def _collect(results: dict, state: sim.State, where: np.ndarray, rows: np.ndarray, n: int) -> None:
+    """Copy the final metrics of batch rows `rows` into `results` (indexed by trial position)."""
+    sel = rows & (where >= 0)
+    if not sel.any():
+        return
+    metrics = final_metrics(state)
+    for k, v in metrics.items():
+        if k not in results:
+            results[k] = np.zeros(n, v.dtype)
+        results[k][where[sel]] = v[sel]
 
 
 def final_metrics(state: sim.State) -> dict[str, np.ndarray]:
@@ -233,6 +270,7 @@ def trace(
     chunk: int = 2048,
     precision="auto",
     max_ticks: Optional[int] = None,
+    max_waypoints: int = 16,
 ) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
     """Simulate a few trials recording every tick: (final metrics, one trajectory dict per trial).
 
@@ -243,12 +281,13 @@ def trace(
     """
     precision = resolve_precision(precision)
     with _x64(precision):
-        return _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, jnp.dtype(precision), max_ticks)
+        return _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, jnp.dtype(precision), max_ticks,
+                      max_waypoints)
 
 
-def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max_ticks):
+def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max_ticks, max_waypoints):
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
-    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg)
+    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
     records = []
     limit = max_ticks if max_ticks is not None else params.max_ticks + 1
     while True:

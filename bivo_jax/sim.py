@@ -127,12 +127,16 @@ class SimParams:
 class Task:
     """One trial's task on the device (see `bivo_jax.tasks.TaskArrays`)."""
 
-    legs_pts: jax.Array  # (L + 2, W, 3); the last two rows are the arms' replan slots
-    legs_cum: jax.Array  # (L + 2, W), +inf padded
-    legs_n: jax.Array  # (L + 2,) waypoints in use
-    legs_len: jax.Array  # (L + 2,)
-    legs_ok: jax.Array  # (L + 2,)
-    leg_kind: jax.Array  # (L + 2,)
+    legs_pts: jax.Array  # (L, W, 3) planned legs, W = the batch's longest leg
+    legs_cum: jax.Array  # (L, W), +inf padded
+    legs_n: jax.Array  # (L,) waypoints in use
+    legs_len: jax.Array  # (L,)
+    legs_ok: jax.Array  # (L,)
+    leg_kind: jax.Array  # (L,)
+    slot_pts: jax.Array  # (2, Wr, 3) each arm's replan slot (path row L + arm), Wr = max_waypoints
+    slot_cum: jax.Array  # (2, Wr)
+    slot_n: jax.Array  # (2,)
+    slot_len: jax.Array  # (2,)
     start: jax.Array  # (2, 3)
     objects: jax.Array  # (N, 3)
     side: jax.Array  # (N,) arm that owns each object under HCSM's side split
@@ -265,7 +269,11 @@ def point_at(pts: jax.Array, cum: jax.Array, n: jax.Array, s: jax.Array) -> jax.
 
 def arm_point(task: Task, path: jax.Array, s: jax.Array) -> jax.Array:
     """Position at arc length s along row `path` of the task's legs."""
-    return point_at(task.legs_pts[path], task.legs_cum[path], task.legs_n[path], s)
+    n_leg = task.legs_pts.shape[0]
+    leg, slot = jnp.minimum(path, n_leg - 1), jnp.clip(path - n_leg, 0, 1)
+    on_leg = point_at(task.legs_pts[leg], task.legs_cum[leg], task.legs_n[leg], s)
+    on_slot = point_at(task.slot_pts[slot], task.slot_cum[slot], task.slot_n[slot], s)
+    return jnp.where(path >= n_leg, on_slot, on_leg)
 
 
 def _dist(a, b):
@@ -310,7 +318,7 @@ def arm_distance(st_: State, a: int, x: jax.Array, sp: SimParams) -> jax.Array:
 def init_state(task: Task, sp: SimParams, mode: int) -> State:
     dtype = task.legs_pts.dtype
     n = task.objects.shape[0]
-    n_leg = task.legs_pts.shape[0] - 2
+    n_leg = task.legs_pts.shape[0]
     z2f = jnp.zeros(2, dtype)
     z2i = jnp.zeros(2, jnp.int32)
     f2 = jnp.zeros(2, bool)
@@ -532,11 +540,8 @@ def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel,
     moving = st_.phase == MOVE
     dtype = st_.s.dtype
 
-    def future(a):
-        row = st_.path[a]
-        pts, cum, n = task.legs_pts[row], task.legs_cum[row], task.legs_n[row]
-        length = st_.path_len[a]
-        raw = st_.s[a] + k.astype(dtype) * sp.s0
+    def along(pts, cum, n, length, s0_arc, a):
+        raw = s0_arc + k.astype(dtype) * sp.s0
         s = jnp.minimum(raw, length)
         p = jax.vmap(point_at, in_axes=(None, None, None, 0))(pts, cum, n, s)
         seg = jnp.clip(jax.vmap(lambda v: jnp.sum(cum[1:] <= v))(s), 0, n - 2)
@@ -544,9 +549,20 @@ def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel,
         seg_len = cum[seg + 1] - cum[seg]
         # exact per-tick step: S0 while short of the end; the remainder, then 0, at the end
         ds = jnp.where(raw[1:] <= length, sp.s0, s[1:] - s[:-1])
-        along = e[:-1] * (ds / jnp.where(seg_len[:-1] > 0, seg_len[:-1], 1))[:, None]
+        step = e[:-1] * (ds / jnp.where(seg_len[:-1] > 0, seg_len[:-1], 1))[:, None]
         same = seg[1:] == seg[:-1]
-        dp = jnp.where(same[:, None], along, p[1:] - p[:-1])
+        return p, jnp.where(same[:, None], step, p[1:] - p[:-1])
+
+    n_leg = task.legs_pts.shape[0]
+
+    def future(a):
+        row = st_.path[a]
+        leg, slot = jnp.minimum(row, n_leg - 1), jnp.clip(row - n_leg, 0, 1)
+        length = st_.path_len[a]
+        pl, dl = along(task.legs_pts[leg], task.legs_cum[leg], task.legs_n[leg], length, st_.s[a], a)
+        ps, ds_ = along(task.slot_pts[slot], task.slot_cum[slot], task.slot_n[slot], length, st_.s[a], a)
+        on_slot = row >= n_leg
+        p, dp = jnp.where(on_slot, ps, pl), jnp.where(on_slot, ds_, dl)
         p = jnp.where(moving[a], p, st_.pos[a][None, :])
         dp = jnp.where(moving[a], dp, 0)
         return p, dp
@@ -662,6 +678,9 @@ def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_d
         req_center=jnp.where(ask, st_.pos[fast], st_.req_center),
         req_size=jnp.where(ask, radius, st_.req_size),
     )
+    # a leg already detoured around the DONE arm goes on at v0: the detour was the response
+    detoured = found & (st_.phase[fast] == DONE) & st_.done_replanned[slow] & replan_done_arm
+    found = found & ~detoured
     path_case = found & ~done_case
     mu = jnp.minimum(k_c.astype(rem.dtype) * sp.s0, rem[slow])
     c_fast = jnp.where(moving[fast], jnp.minimum(st_.s[fast] + k_c.astype(rem.dtype) * sp.s0, st_.path_len[fast]), jnp.inf)
@@ -880,23 +899,25 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
     return jax.lax.scan(body, state, None, length=chunk)
 
 
-def to_device_tasks(arrs: TaskArrays, dtype=jnp.float32) -> Task:
-    """Device form of a batch, with two empty replan slots appended to the legs."""
-    b, _, w, _ = arrs.legs_pts.shape
-    slot_pts = np.repeat(arrs.start[:, :, None, :], w, axis=2)  # (B, 2, W, 3)
-    slot_cum = np.full((b, 2, w), np.inf)
+def to_device_tasks(arrs: TaskArrays, dtype=jnp.float32, slot_waypoints: int = 32) -> Task:
+    """Device form of a batch, with each arm's (empty) replan slot of `slot_waypoints` points."""
+    b = arrs.legs_pts.shape[0]
+    slot_pts = np.repeat(arrs.start[:, :, None, :], slot_waypoints, axis=2)  # (B, 2, Wr, 3)
+    slot_cum = np.full((b, 2, slot_waypoints), np.inf)
     slot_cum[:, :, :2] = 0.0
     f = lambda a: jnp.asarray(a, dtype)
     i = lambda a: jnp.asarray(a, jnp.int32)
-    cat = lambda x, y: np.concatenate([x, y], axis=1)
-    cum = cat(arrs.legs_cum, slot_cum)
     return Task(
-        legs_pts=f(cat(arrs.legs_pts, slot_pts)),
-        legs_cum=f(cum),
-        legs_n=i(np.sum(np.isfinite(cum), axis=-1)),
-        legs_len=f(cat(arrs.legs_len, np.zeros((b, 2)))),
-        legs_ok=jnp.asarray(cat(arrs.legs_ok, np.zeros((b, 2), bool))),
-        leg_kind=i(cat(arrs.leg_kind, np.full((b, 2), KIND_SCRIPTED))),
+        legs_pts=f(arrs.legs_pts),
+        legs_cum=f(arrs.legs_cum),
+        legs_n=i(np.sum(np.isfinite(arrs.legs_cum), axis=-1)),
+        legs_len=f(arrs.legs_len),
+        legs_ok=jnp.asarray(arrs.legs_ok),
+        leg_kind=i(arrs.leg_kind),
+        slot_pts=f(slot_pts),
+        slot_cum=f(slot_cum),
+        slot_n=i(np.full((b, 2), 2)),
+        slot_len=f(np.zeros((b, 2))),
         start=f(arrs.start),
         objects=f(arrs.objects),
         side=i(arrs.side),

@@ -270,30 +270,53 @@ def polyline_arrays(pts: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndar
     return out_pts, out_cum, float(cum[-1])
 
 
-def stack_tasks(tasks: Sequence[TrialTask], waypoints: int = 32) -> TaskArrays:
-    """Pad and stack trials. All tasks must share a mode, leg count and N."""
+def _pow2(n: int) -> int:
+    return 1 << max(1, int(n - 1).bit_length())
+
+
+def stack_tasks(tasks: Sequence[TrialTask], waypoints: int | None = None) -> TaskArrays:
+    """Pad and stack trials. All tasks must share a mode; legs are padded to
+    `waypoints` points (default: the batch's longest leg, rounded up to a power
+    of two, so that few batch shapes compile). Padding never changes a result.
+    """
     if not tasks:
         raise ValueError("stack_tasks: no tasks given")
     mode = tasks[0].mode
+    if any(t.mode != mode for t in tasks):
+        raise ValueError("stack_tasks: all trials of a batch must have the same mode")
     n_leg = max(len(t.legs) for t in tasks)
     n_obj = max(len(t.objects) for t in tasks)
     p = max(t.script_legs.shape[1] for t in tasks)
     b = len(tasks)
+    longest = max(len(leg) for t in tasks for leg in t.legs)
+    if waypoints is None:
+        waypoints = _pow2(longest)
+    if longest > waypoints:
+        raise ValueError(f"a path has {longest} waypoints, more than max_waypoints = {waypoints}")
     pts = np.zeros((b, n_leg, waypoints, 3))
     cum = np.full((b, n_leg, waypoints), np.inf)
     length = np.zeros((b, n_leg))
     ok = np.zeros((b, n_leg), bool)
     kind = np.zeros((b, n_leg), np.int32)
+    same = all(len(t.legs) == n_leg and all(len(leg) == longest for leg in t.legs) for t in tasks)
+    if same:
+        # the common case (e.g. every leg a straight segment): no per-leg Python
+        legs = np.asarray([t.legs for t in tasks], dtype=np.float64)  # (B, L, n, 3)
+        pts[:, :, :longest] = legs
+        pts[:, :, longest:] = legs[:, :, -1:]
+        c = np.concatenate([np.zeros((b, n_leg, 1)), np.cumsum(np.linalg.norm(np.diff(legs, axis=2), axis=-1), axis=-1)], -1)
+        cum[:, :, :longest] = c
+        length[:] = c[:, :, -1]
+    for i, t in enumerate(tasks):
+        if not same:
+            for j, leg in enumerate(t.legs):
+                pts[i, j], cum[i, j], length[i, j] = polyline_arrays(leg, waypoints)
+        ok[i, : len(t.legs)] = t.legs_ok
+        kind[i, : len(t.legs)] = [t.leg_kind(j) for j in range(len(t.legs))]
     objects = np.zeros((b, n_obj, 3))
     sl = np.full((b, 2, p), -1, np.int32)
     sp = np.zeros((b, 2, p), np.int32)
     for i, t in enumerate(tasks):
-        if t.mode != mode:
-            raise ValueError("stack_tasks: all trials of a batch must have the same mode")
-        for j, leg in enumerate(t.legs):
-            pts[i, j], cum[i, j], length[i, j] = polyline_arrays(leg, waypoints)
-            ok[i, j] = t.legs_ok[j]
-            kind[i, j] = t.leg_kind(j)
         objects[i, : len(t.objects)] = t.objects
         sl[i, :, : t.script_legs.shape[1]] = t.script_legs
         sp[i, :, : t.script_pauses.shape[1]] = t.script_pauses

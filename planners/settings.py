@@ -113,7 +113,7 @@ class PlannerSettings:
     max_wall_s: float = 10.0
     range: float | None = None
     clearance: float = 0.0
-    max_waypoints: int = 32
+    max_waypoints: int = 14  # with the retreat prefix, a replan fits the 16-point replan slot
     simplify: bool = False
 
     def __post_init__(self):

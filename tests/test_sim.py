@@ -92,3 +92,20 @@ def test_swapping_the_arms_swaps_nothing_in_the_counts():
     for key in ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops"):
         assert one[key][0] == one[key][1], key
     assert one["velocity_adjustments"][0] >= 1
+
+
+def test_straggler_compaction_changes_no_row(trials64, monkeypatch):
+    """Moving the last live trials to a smaller batch (runner.COMPACT_*) leaves every row as it was."""
+    from bivo_jax import runner
+
+    ids = np.arange(64)
+    whole = run(trials64, ids, chunk=500)
+    monkeypatch.setattr(runner, "COMPACT_MIN", 16)
+    monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
+    calls = []
+    real = runner._collect
+    monkeypatch.setattr(runner, "_collect", lambda *a: (calls.append(len(a[2])), real(*a))[1])
+    compacted = run(trials64, ids, chunk=500)
+    assert len(calls) >= 3 and calls[1] < 64  # it did shrink the batch, more than once
+    for key, v in whole.items():
+        np.testing.assert_array_equal(compacted[key], v, err_msg=key)

@@ -1,0 +1,121 @@
+"""Simulator throughput at large batch sizes (for GPU runs; works on CPU too).
+
+    python -m sweeps.gpu_throughput --sizes 10000,100000,1000000 --precision float32
+
+Builds default pick-and-place trials (straight legs, which is what the
+default scene's planner returns) with vectorised NumPy, so that 10^6 trials
+are ready in seconds, then measures: compile time, steady-state trial-ticks/s
+over a fixed number of iterations past the tick-0 prediction burst, and the
+wall time of simulating every trial to its end (with a deterministic
+stand-in replanner for deadlock escapes). Prints one JSON line per size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def vector_trials(b: int, n_obj: int, seed: int = 0):
+    """TaskArrays of b straight-leg pick-and-place trials, objects >= 4 cm apart."""
+    from bivo_jax.scene import DEFAULT_SCENE as sc
+    from bivo_jax.tasks import KIND_TO_BOWL, KIND_TO_HOME, KIND_TO_OBJECT, PICK_AND_PLACE, TaskArrays
+
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(sc.object_low), np.asarray(sc.object_high)
+    cand = rng.uniform(lo, hi, size=(b, 64, 3))
+    objs = np.zeros((b, n_obj, 3))
+    count = np.zeros(b, int)
+    for c in range(cand.shape[1]):
+        p = cand[:, c]
+        d = np.linalg.norm(objs - p[:, None], axis=-1)
+        ok = np.all((d >= sc.object_spacing) | (np.arange(n_obj)[None] >= count[:, None]), axis=1) & (count < n_obj)
+        objs[ok, count[ok]] = p[ok]
+        count += ok
+    assert np.all(count == n_obj), "object sampling ran out of candidates"
+    homes, bowl = np.asarray(sc.homes), np.asarray(sc.bowl)
+    hb = np.broadcast_to(homes[None], (b, 2, 3))
+    bw = np.broadcast_to(bowl, (b, n_obj, 3))
+    starts = np.concatenate([np.repeat(hb[:, :1], n_obj, 1), np.repeat(hb[:, 1:], n_obj, 1), objs, bw, bw[:, :2]], 1)
+    goals = np.concatenate([objs, objs, bw, objs, hb], 1)
+    n_leg = starts.shape[1]
+    pts = np.stack([starts, goals], axis=2)
+    length = np.linalg.norm(goals - starts, axis=-1)
+    cum = np.stack([np.zeros_like(length), length], axis=-1)
+    kind = np.array([KIND_TO_OBJECT] * (2 * n_obj) + [KIND_TO_BOWL] * n_obj + [KIND_TO_OBJECT] * n_obj + [KIND_TO_HOME] * 2)
+    return TaskArrays(
+        legs_pts=pts, legs_cum=cum, legs_len=length, legs_ok=np.ones((b, n_leg), bool),
+        leg_kind=np.broadcast_to(kind, (b, n_leg)).astype(np.int32), start=np.broadcast_to(homes, (b, 2, 3)).copy(),
+        objects=objs, side=np.where(objs[:, :, 1] >= np.median(objs[:, :, 1], axis=1, keepdims=True), 0, 1).astype(np.int32),
+        marks=np.zeros((b, 0, 3)), script_legs=np.full((b, 2, 1), -1, np.int32), script_pauses=np.zeros((b, 2, 1), np.int32),
+        initial_pause=np.zeros((b, 2), np.int32), mode=PICK_AND_PLACE,
+    ), sc
+
+
+def retreat_straight(req):
+    away = req.start - req.center
+    away = away / (np.linalg.norm(away) or 1.0)
+    up = np.array([0.0, 0.0, 0.08])
+    return np.stack([req.start, req.start + 0.08 * away, req.start + 0.08 * away + up, req.goal + up, req.goal])
+
+
+def measure(b: int, precision: str, iters: int, warm: int, full: bool) -> dict:
+    import jax
+
+    from bivo_jax import runner, sim
+    from bivo_jax.params import Params
+
+    p = Params()
+    t0 = time.perf_counter()
+    arrs, sc = vector_trials(b, p.n_objects)
+    build_s = time.perf_counter() - t0
+    prec = runner.resolve_precision(precision)
+    out = {"trials": b, "precision": prec, "device": jax.devices()[0].device_kind, "build_s": round(build_s, 2)}
+    with runner._x64(prec):
+        sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), None)
+        out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
+        t0 = time.perf_counter()
+        state = sim.run_chunk(cfg, sp, tasks, state, 1)
+        jax.block_until_ready(state)
+        out["compile_s"] = round(time.perf_counter() - t0, 2)
+        state = sim.run_chunk(cfg, sp, tasks, state, warm)
+        jax.block_until_ready(state)
+        before = int(np.asarray(state.t, np.int64).sum())
+        t0 = time.perf_counter()
+        state = sim.run_chunk(cfg, sp, tasks, state, iters)
+        jax.block_until_ready(state)
+        el = time.perf_counter() - t0
+        ticks = int(np.asarray(state.t, np.int64).sum()) - before
+        out["trial_ticks_per_s"] = ticks / el
+        out["iterations_per_s"] = iters / el
+        out["stall_fraction"] = 1 - ticks / (iters * b)
+    if full:
+        t0 = time.perf_counter()
+        fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=retreat_straight, precision=prec, chunk=8192)
+        out["full_run_s"] = round(time.perf_counter() - t0, 2)
+        out["mean_ticks_per_trial"] = float(fin["end_tick"].mean())
+        out["statuses"] = {int(k): int(v) for k, v in zip(*np.unique(fin["status"], return_counts=True))}
+        try:
+            out["peak_bytes"] = jax.devices()[0].memory_stats().get("peak_bytes_in_use")
+        except Exception:  # CPU backends keep no stats
+            pass
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1000,10000")
+    ap.add_argument("--precision", default="auto")
+    ap.add_argument("--iters", type=int, default=2000)
+    ap.add_argument("--warm", type=int, default=1500)
+    ap.add_argument("--no-full", action="store_true", help="skip the run-to-the-end timing")
+    args = ap.parse_args(argv)
+    for b in (int(v) for v in args.sizes.split(",")):
+        print(json.dumps(measure(b, args.precision, args.iters, args.warm, not args.no_full)), flush=True)
+
+
+if __name__ == "__main__":
+    main()

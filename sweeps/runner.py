@@ -1,0 +1,833 @@
+"""A resumable sweep runner: a TOML grid of cells, each computed in atomic Parquet parts.
+
+A sweep file:
+
+```toml
+[sweep]
+name = "table_4_2_4"        # default: the file's stem
+description = "..."         # optional, shown in the report
+trials = 10000              # trials per cell, indices 0 … trials-1 (default 10000)
+chunk = 1000                # trials per part (default 1000)
+out = "runs/sweeps"         # output directory (default runs/sweeps), relative to the cwd
+
+[grid]                      # the cross product of these lists gives the cells
+model = ["vo"]              # default "vo"
+scenario = ["pick_and_place"]   # default "pick_and_place"
+seed = [0]                  # default 0
+velocity_function = ["step", "quadratic", "natlog"]   # any Params field
+reset_point = ["first", "last"]
+
+[params]                    # Params fields fixed for every cell
+n_objects = 6
+
+[planner]                   # planners.PlannerSettings fields, fixed for every cell
+max_iterations = 5000
+```
+
+A grid value that is not a list is one value. A key may be in [grid] or in
+[params], not both.
+
+**Cells.** Each grid point is a *spec*, the argument of
+`bivo_jax.api.run_cell`: `{"model", "scenario", "seed", "params", "planner"}`
+where `params` holds *every* `Params` field: the sweep's values over the
+scenario's defaults (`bivo_jax.scenarios.SCENARIO_PARAMS`, e.g. the double
+intersection's δc = 0.1) over the `Params` defaults, so that what is hashed is
+what runs. Its id is a readable slug plus a hash of its *key*, the spec
+with the parameters that equal `Params` defaults left out, so that the same
+cell reached from two sweep files (e.g. VO/natlog/first in tables 4.2.4 and
+4.4.1) has one id and is computed once when both write to the same `out`. The
+number of trials is not part of the id. A changed default or simulator makes
+existing cells stale: use a new `out`.
+
+**Files**, under `out`:
+
+| path                                   | what                                               |
+|----------------------------------------|----------------------------------------------------|
+| `<cell_id>/part-<lo>-<hi>.parquet`     | rows of trials [lo, hi), compute time in metadata  |
+| `<cell_id>/spec.json`                  | the cell's spec, written when it starts            |
+| `<cell_id>.parquet`                    | the finished cell: all rows, sorted by trial       |
+| `<cell_id>.json`                       | its manifest (spec, trials, parts, compute time)   |
+| `sweeps/<name>.json`                   | the sweep: its file, cells and runs (wall times)   |
+
+Every file is written to a temporary file in its directory and renamed into
+place, and a cell's manifest is written last: a cell is finished exactly when
+its manifest says so, with at least the trials asked for (a cell is never
+shrunk: a sweep asking 2,000 trials of a cell another sweep ran with 10,000
+uses all 10,000; one asking more extends it). A rerun skips finished cells
+and the parts already written, so a killed sweep resumes without losing or
+duplicating a row (rows are deterministic per (spec, trial), SPEC §11). Part
+files are kept after consolidation (a run with more trials reuses them when
+the chunk is the same). One sweep process at a time per `out` (a lock file
+says so).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import datetime
+import hashlib
+import importlib
+import itertools
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from bivo_jax.params import Params
+
+TABLES = ("sweep", "grid", "params", "planner")
+SWEEP_KEYS = ("name", "description", "trials", "chunk", "out")
+SPECIAL_KEYS = ("model", "scenario", "seed")
+SPECIAL_DEFAULTS = {"model": "vo", "scenario": "pick_and_place", "seed": 0}
+DEFAULT_TRIALS = 10_000
+DEFAULT_CHUNK = 1000
+DEFAULT_OUT = "runs/sweeps"
+CELL_FORMAT = "bivo-sweep-cell/1"
+PARTIAL_FORMAT = "bivo-sweep-partial/1"
+SWEEP_FORMAT = "bivo-sweep/1"
+PART_META_KEY = b"bivo_sweep_part"
+LOCK_NAME = ".sweep.lock"
+HASH_CHARS = 10
+SLUG_MAX = 96
+
+RunCell = Callable[..., pd.DataFrame]
+
+
+class SweepError(RuntimeError):
+    """A cell could not be computed or its rows are not what was asked for."""
+
+
+# ---- Params fields --------------------------------------------------------------------------
+
+
+def _field_kinds() -> dict[str, str]:
+    return {
+        f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+        for f in dataclasses.fields(Params)
+    }
+
+
+PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
+
+
+def _coerce_param(name: str, value: Any) -> Any:
+    """TOML writes 1 for 1.0: make the integers of float fields floats."""
+    if _field_kinds().get(name) == "float" and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+# ---- cells ----------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One grid point.
+
+    spec: what `run_cell` gets (every Params field). key: the spec without
+    default-valued parameters (what the id hashes). cell_id: slug + hash.
+    """
+
+    spec: Mapping[str, Any]
+    key: Mapping[str, Any]
+    cell_id: str
+
+    @property
+    def model(self) -> str:
+        return self.spec["model"]
+
+    @property
+    def scenario(self) -> str:
+        return self.spec["scenario"]
+
+
+def _canonical_json(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def _slug_value(value: Any) -> str:
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], planner: Mapping[str, Any]) -> Cell:
+    """The cell of one grid point; `params` are the given Params fields (validated here).
+
+    The scenario's own defaults (`scenario_defaults`, e.g. δc = 0.1 for the
+    double intersection) apply under the given values, then Params defaults;
+    the spec holds the result, every field. Raises ValueError (naming the
+    field) when the parameters are invalid.
+    """
+    params = {**scenario_defaults(scenario), **{k: _coerce_param(k, v) for k, v in params.items()}}
+    full = Params.from_mapping(params).to_dict()
+    defaults = Params().to_dict()
+    changed = {k: full[k] for k in PARAM_FIELDS if full[k] != defaults[k]}
+    planner = {k: planner[k] for k in sorted(planner)}
+    spec = {"model": model, "scenario": scenario, "seed": int(seed), "params": full, "planner": dict(planner)}
+    key = {"model": model, "scenario": scenario, "seed": int(seed), "params": changed, "planner": dict(planner)}
+    digest = hashlib.sha256(_canonical_json(key).encode()).hexdigest()[:HASH_CHARS]
+    parts = [scenario, model, f"s{seed}"] + [f"{k}={_slug_value(v)}" for k, v in changed.items()]
+    if planner:
+        parts.append("planner")
+    slug = re.sub(r"[^A-Za-z0-9._=+-]+", "_", "-".join(parts))[:SLUG_MAX].rstrip("-_")
+    return Cell(spec=spec, key=key, cell_id=f"{slug}-{digest}")
+
+
+def part_ranges(trials: int, chunk: int) -> list[tuple[int, int]]:
+    """[(0, chunk), (chunk, 2 chunk), …, (…, trials)]."""
+    return [(lo, min(lo + chunk, trials)) for lo in range(0, trials, chunk)]
+
+
+# ---- sweep files ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """A validated sweep: its cells and how to compute them."""
+
+    name: str
+    description: str
+    trials: int
+    chunk: int
+    out: Path
+    cells: tuple[Cell, ...]
+    source: str = "<mapping>"
+    document: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def _known_names(kind: str) -> tuple[str, ...] | None:
+    """The models (`bivo_jax.sim.MODELS`) or scenarios (`bivo_jax.scenarios.SCENARIOS`) the simulator knows.
+
+    None when that module is unimportable here: run_cell then checks the name.
+    """
+    module, attr = {"model": ("bivo_jax.sim", "MODELS"), "scenario": ("bivo_jax.scenarios", "SCENARIOS")}[kind]
+    try:
+        names = getattr(importlib.import_module(module), attr, None)
+    except Exception:
+        return None
+    return tuple(names) if names else None
+
+
+def scenario_defaults(scenario: str) -> dict[str, Any]:
+    """Parameter values a scenario changes (`bivo_jax.scenarios.SCENARIO_PARAMS`, SPEC §9), if known."""
+    try:
+        from bivo_jax.scenarios import SCENARIO_PARAMS
+    except Exception:
+        return {}
+    return dict(SCENARIO_PARAMS.get(scenario, {}))
+
+
+def _check_planner(planner: Mapping[str, Any], where: str) -> None:
+    try:
+        from planners import PlannerSettings
+    except ImportError:
+        return
+    if dataclasses.is_dataclass(PlannerSettings):
+        known = {f.name for f in dataclasses.fields(PlannerSettings)}
+        unknown = sorted(set(planner) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown key {unknown[0]!r} in [planner]; known keys: {', '.join(sorted(known))}")
+    try:
+        PlannerSettings(**planner)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: [planner] {exc}") from None
+
+
+def _int_option(where: str, name: str, value: Any, lo: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise ValueError(f"{where}: {name} = {value!r}: must be an integer >= {lo}")
+    return value
+
+
+def sweep_from_mapping(
+    document: Mapping[str, Any],
+    *,
+    where: str = "<mapping>",
+    default_name: str = "sweep",
+    trials: int | None = None,
+    chunk: int | None = None,
+    out: str | os.PathLike | None = None,
+    check_names: bool = True,
+) -> SweepConfig:
+    """Validate a parsed sweep file and expand its grid into cells.
+
+    `trials`, `chunk` and `out`, when given, override the file. Every error is
+    a ValueError that names `where` and the offending table, key or value.
+    """
+    for table in document:
+        if table not in TABLES:
+            raise ValueError(f"{where}: unknown table {table!r}; known tables: {', '.join(TABLES)}")
+        if not isinstance(document[table], Mapping):
+            raise ValueError(f"{where}: {table} must be a table ([{table}])")
+    sweep = dict(document.get("sweep", {}))
+    for key in sweep:
+        if key not in SWEEP_KEYS:
+            raise ValueError(f"{where}: unknown key {key!r} in [sweep]; known keys: {', '.join(SWEEP_KEYS)}")
+    name = sweep.get("name", default_name)
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name):
+        raise ValueError(f"{where}: name = {name!r}: must be letters, digits, '.', '_' or '-'")
+    description = sweep.get("description", "")
+    if not isinstance(description, str):
+        raise ValueError(f"{where}: description = {description!r}: must be a string")
+    n_trials = _int_option(where, "trials", trials if trials is not None else sweep.get("trials", DEFAULT_TRIALS))
+    n_chunk = _int_option(where, "chunk", chunk if chunk is not None else sweep.get("chunk", DEFAULT_CHUNK))
+    out_dir = out if out is not None else sweep.get("out", DEFAULT_OUT)
+    if not isinstance(out_dir, (str, os.PathLike)) or str(out_dir) == "":
+        raise ValueError(f"{where}: out = {out_dir!r}: must be a directory path")
+
+    grid = dict(document.get("grid", {}))
+    fixed = dict(document.get("params", {}))
+    planner = dict(document.get("planner", {}))
+    for key in [*grid, *fixed]:
+        if key not in PARAM_FIELDS and key not in SPECIAL_KEYS:
+            raise ValueError(
+                f"{where}: unknown key {key!r}; grid keys are model, scenario, seed or a Params field "
+                f"({', '.join(PARAM_FIELDS)})"
+            )
+    for key in fixed:
+        if key in SPECIAL_KEYS:
+            raise ValueError(f"{where}: {key!r} belongs in [grid], not [params]")
+        if key in grid:
+            raise ValueError(f"{where}: {key!r} is both in [grid] and in [params]")
+    axes: dict[str, list[Any]] = {}
+    for key, values in grid.items():
+        values = list(values) if isinstance(values, list) else [values]
+        if not values:
+            raise ValueError(f"{where}: grid {key} = []: needs at least one value")
+        values = [_coerce_param(key, v) for v in values]
+        if len({_canonical_json(v) for v in values}) != len(values):
+            raise ValueError(f"{where}: grid {key} = {values!r}: repeated value")
+        axes[key] = values
+    for key in SPECIAL_KEYS:
+        axes.setdefault(key, [SPECIAL_DEFAULTS[key]])
+    for value in axes["model"] + axes["scenario"]:
+        if not isinstance(value, str) or not value:
+            raise ValueError(f"{where}: model/scenario {value!r}: must be a non-empty string")
+    for value in axes["seed"]:
+        _int_option(where, "seed", value, lo=0)
+    if check_names:
+        for key in ("model", "scenario"):
+            known = _known_names(key)
+            for value in axes[key] if known else []:
+                if value not in known:
+                    raise ValueError(f"{where}: {key} = {value!r}: known {key}s are {', '.join(known)}")
+    if planner:
+        _check_planner(planner, where)
+
+    keys = list(axes)
+    cells: list[Cell] = []
+    seen: dict[str, dict] = {}
+    for combo in itertools.product(*(axes[k] for k in keys)):
+        point = dict(zip(keys, combo))
+        params = {**fixed, **{k: v for k, v in point.items() if k in PARAM_FIELDS}}
+        try:
+            cell = make_cell(point["model"], point["scenario"], point["seed"], params, planner)
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{where}: grid point {point}: {exc}") from None
+        if cell.cell_id in seen:
+            raise ValueError(f"{where}: grid points {seen[cell.cell_id]} and {point} are the same cell")
+        seen[cell.cell_id] = point
+        cells.append(cell)
+    return SweepConfig(
+        name=name, description=description, trials=n_trials, chunk=n_chunk, out=Path(out_dir),
+        cells=tuple(cells), source=where, document=json.loads(json.dumps(document, default=str)),
+    )
+
+
+def load_sweep(
+    path: str | os.PathLike,
+    *,
+    trials: int | None = None,
+    chunk: int | None = None,
+    out: str | os.PathLike | None = None,
+    check_names: bool = True,
+) -> SweepConfig:
+    """Read and validate a sweep file (see the module docstring); ValueError names the file."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            document = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: sweep file not found") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read sweep file ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    return sweep_from_mapping(document, where=str(path), default_name=path.stem, trials=trials, chunk=chunk,
+                              out=out, check_names=check_names)
+
+
+# ---- files ----------------------------------------------------------------------------------
+
+
+def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
+    """Write through a temporary file in the same directory, fsync, then os.replace it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)
+        write(tmp_path)
+        with open(tmp_path, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp_path, path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _write_json(path: Path, obj: Any) -> Path:
+    text = json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n"
+    return _atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_parquet(path: Path, df: pd.DataFrame, meta: Mapping[str, Any] | None = None) -> Path:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    def write(tmp: Path):
+        table = pa.Table.from_pandas(df, preserve_index=False)
+        if meta is not None:
+            schema_meta = dict(table.schema.metadata or {})
+            schema_meta[PART_META_KEY] = json.dumps(meta).encode()
+            table = table.replace_schema_metadata(schema_meta)
+        pq.write_table(table, tmp)
+
+    return _atomic_write(path, write)
+
+
+def part_metadata(path: str | os.PathLike) -> dict:
+    """The metadata a part file was written with (lo, hi, wall_s, …)."""
+    import pyarrow.parquet as pq
+
+    meta = pq.read_schema(path).metadata or {}
+    raw = meta.get(PART_META_KEY)
+    return json.loads(raw) if raw else {}
+
+
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+@contextlib.contextmanager
+def _sweep_lock(out: Path):
+    """Exclusive lock on `out` for the life of one sweep process (released if it dies)."""
+    import fcntl
+
+    out.mkdir(parents=True, exist_ok=True)
+    fh = open(out / LOCK_NAME, "a+")
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SweepError(f"{out}: another sweep is writing to this directory") from None
+        yield
+    finally:
+        fh.close()
+
+
+# ---- cell state -----------------------------------------------------------------------------
+
+
+def cell_paths(out: Path, cell: Cell) -> dict[str, Path]:
+    out = Path(out)
+    return {
+        "dir": out / cell.cell_id,
+        "parquet": out / f"{cell.cell_id}.parquet",
+        "manifest": out / f"{cell.cell_id}.json",
+    }
+
+
+def part_path(out: Path, cell: Cell, lo: int, hi: int) -> Path:
+    return Path(out) / cell.cell_id / f"part-{lo}-{hi}.parquet"
+
+
+def cell_finished(out: Path, cell: Cell, trials: int) -> bool:
+    """Whether `cell` is consolidated with at least `trials` trials (a cell is never shrunk)."""
+    paths = cell_paths(out, cell)
+    manifest = _read_json(paths["manifest"])
+    return (
+        manifest is not None
+        and manifest.get("format") == CELL_FORMAT
+        and manifest.get("cell_id") == cell.cell_id
+        and isinstance(manifest.get("trials"), int)
+        and manifest["trials"] >= trials
+        and paths["parquet"].exists()
+    )
+
+
+def cell_progress(out: Path, cell: Cell, trials: int, chunk: int) -> tuple[int, int]:
+    """(trials of the first `trials` already computed, trials) for one cell."""
+    if cell_finished(out, cell, trials):
+        return trials, trials
+    done = sum(hi - lo for lo, hi in part_ranges(trials, chunk) if part_path(out, cell, lo, hi).exists())
+    return done, trials
+
+
+def _check_part(df: Any, cell: Cell, lo: int, hi: int) -> pd.DataFrame:
+    if not isinstance(df, pd.DataFrame):
+        raise SweepError(f"{cell.cell_id}: run_cell returned {type(df).__name__}, not a DataFrame")
+    if "trial" not in df.columns:
+        raise SweepError(f"{cell.cell_id}: run_cell returned no 'trial' column")
+    df = df.sort_values("trial", kind="mergesort").reset_index(drop=True)
+    got = df["trial"].to_numpy()
+    if len(got) != hi - lo or not np.array_equal(got, np.arange(lo, hi)):
+        raise SweepError(
+            f"{cell.cell_id}: run_cell for trials [{lo}, {hi}) returned {len(got)} rows with trials "
+            f"{got[:3].tolist()}…{got[-3:].tolist()}; expected each of {lo} … {hi - 1} once"
+        )
+    return df
+
+
+def _spec_columns(df: pd.DataFrame, cell: Cell) -> pd.DataFrame:
+    """Add the cell id and any spec value the rows do not carry themselves."""
+    df = df.copy()
+    n = len(df)
+    for key in ("model", "scenario", "seed"):
+        if key not in df.columns:
+            df[key] = [cell.spec[key]] * n
+    for key, value in cell.spec["params"].items():
+        if key not in df.columns:
+            df[key] = [value] * n
+    df["cell_id"] = [cell.cell_id] * n
+    return df
+
+
+def consolidate_cell(out: Path, cell: Cell, trials: int, chunk: int, extra: Mapping[str, Any] | None = None) -> Path:
+    """Join a cell's parts into `<cell_id>.parquet` and write its manifest (last).
+
+    Requires every part of `part_ranges(trials, chunk)`. The old manifest is
+    removed first, so that no reader sees a manifest that disagrees with the
+    data. Returns the consolidated file.
+    """
+    paths = cell_paths(out, cell)
+    frames, parts = [], []
+    for lo, hi in part_ranges(trials, chunk):
+        path = part_path(out, cell, lo, hi)
+        frames.append(pd.read_parquet(path))
+        meta = part_metadata(path)
+        parts.append({"lo": lo, "hi": hi, "wall_s": meta.get("wall_s"), "written_at": meta.get("written_at")})
+    df = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
+    trial = df["trial"].to_numpy()
+    if not np.array_equal(trial, np.arange(trials)):
+        raise SweepError(f"{cell.cell_id}: the parts do not hold trials 0 … {trials - 1} exactly once")
+    df = _spec_columns(df, cell)
+    paths["manifest"].unlink(missing_ok=True)
+    _write_parquet(paths["parquet"], df)
+    wall = [p["wall_s"] for p in parts if isinstance(p["wall_s"], (int, float))]
+    manifest = {
+        "format": CELL_FORMAT,
+        "cell_id": cell.cell_id,
+        "key": cell.key,
+        "spec": cell.spec,
+        "trials": trials,
+        "chunk": chunk,
+        "rows": int(len(df)),
+        "parts": parts,
+        "compute_wall_s": float(sum(wall)) if wall else None,
+        "finished_at": _utc_now(),
+        **dict(extra or {}),
+    }
+    _write_json(paths["manifest"], manifest)
+    return paths["parquet"]
+
+
+def _resolve_run_cell(run_cell: RunCell | None) -> RunCell:
+    if run_cell is not None:
+        return run_cell
+    api = importlib.import_module("bivo_jax.api")
+    fn = getattr(api, "run_cell", None)
+    if fn is None:
+        raise SweepError("bivo_jax.api has no run_cell yet")
+    return fn
+
+
+def compute_cell(
+    out: Path,
+    cell: Cell,
+    trials: int,
+    chunk: int,
+    *,
+    run_cell: RunCell | None = None,
+    on_part: Callable[[int], None] | None = None,
+    inner_progress: bool = False,
+    sweep: str | None = None,
+) -> str:
+    """Compute the missing parts of one cell, then consolidate it.
+
+    Returns "finished" (nothing to do), or "computed". `on_part(n)` is called
+    after each new part with its trial count.
+    """
+    if cell_finished(out, cell, trials):
+        return "finished"
+    paths = cell_paths(out, cell)
+    paths["dir"].mkdir(parents=True, exist_ok=True)
+    spec_file = paths["dir"] / "spec.json"
+    if not spec_file.exists():
+        _write_json(spec_file, {"format": PARTIAL_FORMAT, "cell_id": cell.cell_id, "key": cell.key, "spec": cell.spec})
+    fn = None
+    for lo, hi in part_ranges(trials, chunk):
+        path = part_path(out, cell, lo, hi)
+        if path.exists():
+            continue
+        fn = fn or _resolve_run_cell(run_cell)
+        start = time.perf_counter()
+        df = fn(dict(cell.spec, params=dict(cell.spec["params"]), planner=dict(cell.spec["planner"])),
+                trial_range=(lo, hi), progress=inner_progress)
+        wall = time.perf_counter() - start
+        df = _check_part(df, cell, lo, hi)
+        _write_parquet(path, df, meta={"cell_id": cell.cell_id, "lo": lo, "hi": hi, "wall_s": wall,
+                                       "written_at": _utc_now()})
+        if on_part is not None:
+            on_part(hi - lo)
+    consolidate_cell(out, cell, trials, chunk, extra={"sweep": sweep} if sweep else None)
+    return "computed"
+
+
+# ---- sweeps ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SweepResult:
+    """What one `run_sweep` did."""
+
+    name: str
+    out: Path
+    cells: int = 0
+    finished_before: int = 0
+    computed: int = 0
+    failed: list[tuple[str, str]] = dataclasses.field(default_factory=list)
+    trials_computed: int = 0
+    elapsed_s: float = 0.0
+
+    @property
+    def trials_per_s(self) -> float:
+        return self.trials_computed / self.elapsed_s if self.elapsed_s > 0 else math.nan
+
+
+def sweep_manifest_path(out: Path, name: str) -> Path:
+    return Path(out) / "sweeps" / f"{name}.json"
+
+
+def run_sweep(
+    config: SweepConfig,
+    *,
+    run_cell: RunCell | None = None,
+    progress: bool = True,
+    keep_going: bool = False,
+    inner_progress: bool = False,
+) -> SweepResult:
+    """Compute every unfinished cell of `config` (see the module docstring).
+
+    run_cell: the simulation, `bivo_jax.api.run_cell` unless given (tests pass
+    a fake). keep_going: a cell whose run_cell raises is recorded in
+    `SweepResult.failed` and the sweep goes on; otherwise the error propagates
+    (the parts written so far stay, so a rerun resumes). inner_progress is
+    passed to run_cell as `progress` (its own bars, e.g. planning).
+    """
+    from tqdm.auto import tqdm
+
+    out = Path(config.out)
+    result = SweepResult(name=config.name, out=out, cells=len(config.cells))
+    started_at, start = _utc_now(), time.perf_counter()
+    with _sweep_lock(out):
+        manifest_path = sweep_manifest_path(out, config.name)
+        manifest = _read_json(manifest_path) or {}
+        runs = list(manifest.get("runs", [])) if manifest.get("format") == SWEEP_FORMAT else []
+        body = {
+            "format": SWEEP_FORMAT,
+            "name": config.name,
+            "description": config.description,
+            "source": config.source,
+            "document": config.document,
+            "trials": config.trials,
+            "chunk": config.chunk,
+            "cells": [c.cell_id for c in config.cells],
+        }
+        _write_json(manifest_path, {**body, "runs": runs})
+
+        done = {c.cell_id: cell_progress(out, c, config.trials, config.chunk)[0] for c in config.cells}
+        total = config.trials * len(config.cells)
+        bar = tqdm(total=total, initial=sum(done.values()), unit="trial", desc=config.name, disable=not progress,
+                   dynamic_ncols=True, smoothing=0.05)
+
+        def on_part(n: int) -> None:
+            result.trials_computed += n
+            bar.update(n)
+
+        try:
+            for cell in config.cells:
+                bar.set_postfix_str(cell.cell_id, refresh=True)
+                try:
+                    status = compute_cell(out, cell, config.trials, config.chunk, run_cell=run_cell,
+                                          on_part=on_part, inner_progress=inner_progress, sweep=config.name)
+                except Exception as exc:
+                    if not keep_going:
+                        raise
+                    result.failed.append((cell.cell_id, f"{type(exc).__name__}: {exc}"))
+                    continue
+                if status == "finished":
+                    result.finished_before += 1
+                else:
+                    result.computed += 1
+        finally:
+            bar.close()
+            result.elapsed_s = time.perf_counter() - start
+            runs.append({
+                "started_at": started_at,
+                "finished_at": _utc_now(),
+                "elapsed_s": result.elapsed_s,
+                "trials_computed": result.trials_computed,
+                "cells_computed": result.computed,
+                "cells_failed": [cid for cid, _ in result.failed],
+                "complete": result.computed + result.finished_before == len(config.cells),
+            })
+            _write_json(manifest_path, {**body, "runs": runs})
+    return result
+
+
+# ---- reading results ---------------------------------------------------------------------------
+
+
+def load_cells(out_dir: str | os.PathLike) -> list[dict]:
+    """Manifests of every finished cell under `out_dir` (any depth), sorted by cell id.
+
+    Each manifest gets a `path` key (its Parquet file). A cell found twice
+    (two sweep directories under one root) is listed once: the copy with more
+    rows.
+    """
+    root = Path(out_dir)
+    found: dict[str, dict] = {}
+    for manifest_path in sorted(root.rglob("*.json")):
+        if manifest_path.name.startswith("."):
+            continue
+        manifest = _read_json(manifest_path)
+        if not manifest or manifest.get("format") != CELL_FORMAT:
+            continue
+        parquet = manifest_path.with_suffix(".parquet")
+        if not parquet.exists():
+            continue
+        manifest = dict(manifest, path=str(parquet))
+        prev = found.get(manifest["cell_id"])
+        if prev is None or manifest.get("rows", 0) > prev.get("rows", 0):
+            found[manifest["cell_id"]] = manifest
+    return [found[k] for k in sorted(found)]
+
+
+def load_sweeps(out_dir: str | os.PathLike) -> list[dict]:
+    """Every sweep manifest (`sweeps/<name>.json`) under `out_dir`, sorted by name."""
+    root = Path(out_dir)
+    sweeps = []
+    for path in sorted(root.rglob("sweeps/*.json")):
+        manifest = _read_json(path)
+        if manifest and manifest.get("format") == SWEEP_FORMAT:
+            sweeps.append(dict(manifest, path=str(path)))
+    return sorted(sweeps, key=lambda m: (m.get("name", ""), m["path"]))
+
+
+def load_results(out_dir: str | os.PathLike) -> pd.DataFrame:
+    """All rows of every finished cell under `out_dir`, with `cell_id` and the spec's columns.
+
+    Cells in progress are left out. `status` is a plain string column. No
+    finished cell gives an empty frame. The cells' manifests (specs, compute
+    times) are `load_cells(out_dir)`; they are not put in `df.attrs`, which
+    pandas deep-copies on every operation.
+    """
+    cells = load_cells(out_dir)
+    frames = []
+    for manifest in cells:
+        df = pd.read_parquet(manifest["path"])
+        if len(df) != manifest.get("rows", len(df)):
+            continue  # rewritten after its manifest was read: skip rather than mix
+        if "status" in df.columns:
+            df["status"] = df["status"].astype(str)
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True, sort=False) if frames else pd.DataFrame()
+
+
+# ---- command line -------------------------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bivo sweep",
+        description="Run sweep files: every cell of each grid, resumably (finished cells and parts are skipped).",
+    )
+    parser.add_argument("files", nargs="+", metavar="FILE.toml", help="sweep file(s)")
+    parser.add_argument("--trials", type=int, metavar="N", help="trials per cell (overrides the files)")
+    parser.add_argument("--chunk", type=int, metavar="N", help="trials per part (overrides the files)")
+    parser.add_argument("--out", metavar="DIR", help="output directory (overrides the files)")
+    parser.add_argument("--dry-run", action="store_true", help="list the cells and how far each is; compute nothing")
+    parser.add_argument("--keep-going", action="store_true", help="go on with the other cells when one fails")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _error(message: object) -> int:
+    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
+    return 2
+
+
+def sweep_main(argv: Sequence[str] | None = None, *, run_cell: RunCell | None = None) -> int:
+    """`bivo sweep FILE.toml [FILE.toml …] [--trials N] [--chunk N] [--out DIR] [--dry-run] …`.
+
+    Exit status 0 when every cell is finished, 1 when some failed
+    (`--keep-going`), 2 on a bad sweep file or option.
+    """
+    args = _parser().parse_args(argv)
+    try:
+        configs = [load_sweep(f, trials=args.trials, chunk=args.chunk, out=args.out) for f in args.files]
+    except ValueError as exc:
+        return _error(exc)
+    status = 0
+    for config in configs:
+        if args.dry_run:
+            print(f"{config.name}: {len(config.cells)} cells × {config.trials} trials "
+                  f"(parts of {config.chunk}) -> {config.out}")
+            for cell in config.cells:
+                done, total = cell_progress(config.out, cell, config.trials, config.chunk)
+                state = "finished" if cell_finished(config.out, cell, config.trials) else f"{done}/{total}"
+                print(f"  {state:>13}  {cell.cell_id}")
+            continue
+        print(f"{config.name}: {len(config.cells)} cells × {config.trials} trials -> {config.out}", flush=True)
+        try:
+            result = run_sweep(config, run_cell=run_cell, progress=not args.no_progress, keep_going=args.keep_going)
+        except SweepError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        rate = f", {result.trials_per_s:.1f} trials/s" if result.trials_computed else ""
+        print(f"{config.name}: {result.computed} cells computed, {result.finished_before} already finished, "
+              f"{len(result.failed)} failed; {result.trials_computed} trials in {result.elapsed_s:.1f} s{rate}")
+        for cell_id, message in result.failed:
+            print(f"  failed {cell_id}: {message}", file=sys.stderr)
+        if result.failed:
+            status = 1
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(sweep_main())

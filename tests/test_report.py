@@ -1,0 +1,234 @@
+"""bivo report: a small synthetic results directory -> report.md, report.html and PNG figures."""
+
+from __future__ import annotations
+
+import base64
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bivo_jax import report
+from sweeps import runner
+from sweeps.synthetic import synthetic_run_cell
+
+PNG = b"\x89PNG\r\n\x1a\n"
+EXPERIMENTS = ("table_4_2_4", "table_4_4_1", "double_intersection", "common_goal", "deadlock")
+
+
+def run_experiments(out: Path, names=EXPERIMENTS, trials: int = 40, **overrides):
+    for name in names:
+        config = runner.load_sweep(Path(runner.__file__).parent / f"{name}.toml", trials=trials, chunk=20, out=out,
+                                   check_names=False)
+        runner.run_sweep(config, run_cell=synthetic_run_cell, progress=False)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("results")
+    run_experiments(out)
+    # A small sensitivity grid (the shipped one has 24 cells).
+    doc = {"sweep": {"name": "sensitivity", "trials": 40, "chunk": 20},
+           "grid": {"model": ["vo", "independent"], "n_objects": [2, 6], "collision_distance": [0.01, 0.02]}}
+    runner.run_sweep(runner.sweep_from_mapping(doc, out=out, check_names=False), run_cell=synthetic_run_cell,
+                     progress=False)
+    t = np.linspace(0.0, 1.0, 50)
+    pos = np.stack([np.stack([t * 0.1, 0.1 - 0.2 * t, 0.2 - 0.1 * t], 1),
+                    np.stack([0.1 - 0.1 * t, 0.2 * t - 0.1, 0.1 + 0.05 * t], 1)], axis=1)
+    np.savez(out / "trace.npz", pos=pos, t=t, collision_points=pos[25], temp_box_center=pos[30, 1],
+             temp_box_half=0.06, estop=np.zeros((50, 2), bool))
+    return out
+
+
+@pytest.fixture(scope="module")
+def full_report(results, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    assert report.report_main([str(results), "--out", str(out), "--resamples", "200", "--title", "Test report"]) == 0
+    return out, (out / "report.md").read_text(), (out / "report.html").read_text()
+
+
+def test_report_has_every_section_and_thesis_numbers(full_report):
+    out, md, _ = full_report
+    assert md.startswith("# Test report\n")
+    headings = re.findall(r"^#+ (.+)$", md, flags=re.M)
+    for expected in ("Table 4.2.4 — velocity function × velocity reset point",
+                     "Table 4.4.1 — the VO framework against the comparison models",
+                     "Table 4.3.2 — double intersection", "Table 4.3.4 — common goal location",
+                     "Table 4.3.6 — deadlock resolution", "Sensitivity — objects per trial and collision distance",
+                     "Where ours differs from the thesis", "Closing note"):
+        assert expected in headings
+    assert "_No results" not in md
+    # Thesis numbers beside ours (SPEC §10), from the one reference dict.
+    for ref in ("13.58 ± 0.41", "12.64 ± 0.48", "10.52 ± 0.59", "9.27 ± 0.79", "11.93 ± 0.72", "3.200 ± 0.980",
+                "5.69 ± 1.63", "4.04 ± 0.81", "3.25 ± 0.23", "95.31 %"):
+        assert ref in md, ref
+    # Paired comparisons between models and between velocity functions, with p-values.
+    assert "| VO framework − Independent FSM | completion time (s) | 40 |" in md
+    assert "| natlog/first − step/first | completion time (s) | 40 |" in md
+    assert "Wilcoxon p" in md and "t-test p" in md
+    # Double-intersection categories, sensitivity rows, wall times.
+    assert "| Successive |" in md and "| Independent FSM | 2 | 0.010 |" in md
+    assert re.search(r"\| table_4_2_4 \| 6/6 \| 40 \|", md)
+
+
+def test_report_numbers_are_ours(full_report, results):
+    _, md, _ = full_report
+    rows = runner.load_results(results)
+    vo = rows[(rows["scenario"] == "pick_and_place") & (rows["model"] == "vo")
+              & (rows["velocity_function"] == "step") & (rows["reset_point"] == "first")
+              & (rows["n_objects"] == 6) & (rows["collision_distance"] == 0.02)]
+    t = vo["completion_time_s"]
+    assert len(t) == 40
+    assert f"| first | step | 13.58 ± 0.41 | {t.mean():.2f} ± {t.std():.2f} |" in md
+
+
+def test_figures_are_pngs_and_inline_in_html(full_report):
+    out, md, htm = full_report
+    figures = sorted(p.name for p in out.glob("fig_*.png"))
+    assert figures == sorted(["fig_table_4_2_4_metrics.png", "fig_table_4_4_1_metrics.png",
+                              "fig_completion_time_by_model.png", "fig_double_intersection_categories.png",
+                              "fig_sensitivity.png", "fig_velocity_functions.png", "fig_trace_3d.png"])
+    for name in figures:
+        assert (out / name).read_bytes().startswith(PNG)
+        assert f"]({name})" in md
+    inline = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', htm)
+    assert len(inline) == len(figures)
+    assert {base64.b64decode(b) for b in inline} == {(out / n).read_bytes() for n in figures}
+    assert ".png\"" not in htm  # nothing refers to a file
+    assert "<table>" in htm and "<h2>Closing note</h2>" in htm
+
+
+def test_findings_agree_with_a_thesis_shaped_result(full_report):
+    _, md, _ = full_report
+    section = md.split("## Where ours differs from the thesis")[1].split("\n## ")[0]
+    assert "| completion time by velocity function, first reset point | natlog < quadratic < step |" in section
+    line = next(l for l in section.splitlines() if l.startswith("| completion time: Independent FSM < VO < HCSM"))
+    assert line.endswith("| agrees |")
+    line = next(l for l in section.splitlines() if l.startswith("| the VO framework has no collisions"))
+    assert line.endswith("| agrees |")
+
+
+def test_findings_say_where_we_differ(results, tmp_path):
+    rows = runner.load_results(results)
+    rows = rows[rows["cell_id"].isin(set(rows.loc[rows["n_objects"] == 6, "cell_id"]))
+                & (rows["scenario"] == "pick_and_place")]  # tables 4.2.4 and 4.4.1 only: fewer figures
+    # Make step the fastest and give the VO framework a collision: both claims must now read "differs".
+    step = (rows["model"] == "vo") & (rows["velocity_function"] == "step")
+    rows.loc[step, "completion_time_s"] = 1.0
+    vo = rows.index[(rows["model"] == "vo") & (rows["scenario"] == "pick_and_place")][0]
+    rows.loc[vo, "collisions_arm_arm"] += 1
+    report.build_report(results, tmp_path, n_resamples=100, df=rows)
+    md = (tmp_path / "report.md").read_text()
+    section = md.split("## Where ours differs from the thesis")[1].split("\n## ")[0]
+    line = next(l for l in section.splitlines() if l.startswith("| completion time by velocity function, first"))
+    assert "| step <" in line and line.endswith("| **differs** |")
+    line = next(l for l in section.splitlines() if l.startswith("| the VO framework has no collisions"))
+    assert "1 of" in line and line.endswith("| **differs** |")
+    assert "differ: " in section
+
+
+def test_missing_data_is_said_not_crashed_on(tmp_path):
+    results = tmp_path / "results"
+    run_experiments(results, names=("table_4_2_4",), trials=10)
+    out = tmp_path / "report"
+    assert report.report_main([str(results), "--out", str(out), "--resamples", "50"]) == 0
+    md = (out / "report.md").read_text()
+    assert "Table 4.2.4" in md and "13.58 ± 0.41" in md
+    # Table 4.2.4 holds the VO default cell, so table 4.4.1 shows VO alone and says what is missing.
+    assert "_Only the VO framework in the results: no comparison." in md
+    assert "bivo sweep sweeps/table_4_4_1.toml" in md
+    assert "_No results for table 4.3.2" in md and "_No results for the sensitivity sweep" in md
+    assert "_No trace file" in md
+    assert "_No model comparison in the results" in md
+    assert not (out / "fig_sensitivity.png").exists() and not (out / "fig_double_intersection_categories.png").exists()
+    assert (out / "fig_table_4_2_4_metrics.png").exists() and (out / "fig_velocity_functions.png").exists()
+
+
+def test_empty_and_absent_results(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert report.report_main([str(empty), "--out", str(tmp_path / "r"), "--resamples", "10"]) == 0
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "_No finished sweep cells" in md and "_No thesis claim could be checked" in md
+    assert report.report_main([str(tmp_path / "nowhere"), "--out", str(tmp_path / "r2")]) == 2
+    assert "no such results directory" in capsys.readouterr().err
+
+
+def test_unreadable_trace_is_reported(tmp_path):
+    np.savez(tmp_path / "trace.npz", pos=np.zeros((5, 3)))
+    ctx = report.Context(df=pd.DataFrame(), out=tmp_path, doc=report.Document("t"), results_dir=tmp_path,
+                         cells=[], sweeps=[])
+    report.section_trace(ctx)
+    assert "unreadable" in ctx.doc.markdown() and "(T, 2, 3)" in ctx.doc.markdown()
+
+
+def test_document_escapes_tables_and_html():
+    doc = report.Document("a <b> & c")
+    doc.para("use `x < y` and **bold**")
+    doc.table(pd.DataFrame({"col": ["p|q", "<i>"]}))
+    md, htm = doc.markdown(), doc.html()
+    assert "| p\\|q |" in md
+    assert "<title>a &lt;b&gt; &amp; c</title>" in htm
+    assert "<code>x &lt; y</code>" in htm and "<strong>bold</strong>" in htm
+    assert "<td>&lt;i&gt;</td>" in htm
+
+
+def test_velocity_profile_arrivals_follow_spec_formulas(tmp_path):
+    ctx = report.Context(df=pd.DataFrame(), out=tmp_path, doc=report.Document("t"), results_dir=tmp_path,
+                         cells=[], sweeps=[])
+    report.section_velocity_profiles(ctx, mu=0.05)
+    text = ctx.doc.markdown()
+    # SPEC §6 with defaults: step reaches 50 mm after ceil(0.05 / 0.00013) = 385 ticks; natlog after
+    # T ln((1+m)/m) ticks with T = -1/ln(1 - S0/K), K = 0.051.
+    assert "0.193 s (step)" in text
+    t_natlog = -1 / np.log(1 - 0.00016 / 0.051)
+    assert f"{np.ceil(t_natlog * np.log(1.02 / 0.02)) * 0.0005:.3f} s (natlog)" in text
+    assert (tmp_path / "fig_velocity_functions.png").read_bytes().startswith(PNG)
+
+
+def test_thesis_reference_matches_spec_table_4_2_4():
+    ref = report.THESIS_REFERENCE["table_4_2_4"]
+    assert ref[("first", "natlog")] == (10.52, 0.59) and ref[("last", "step")] == (13.31, 0.37)
+    assert report.THESIS_REFERENCE["table_4_4_1"]["vo"]["completion_time_s"] == ref[("first", "natlog")]
+
+
+def test_recording_oracle_trace_of_a_head_on_deadlock(tmp_path):
+    """sweeps.trace records what the 3D figure draws; checked on the head-on scene (one deadlock, one box)."""
+    from bivo_jax.api import HostReplanner
+    from bivo_jax.params import Params
+    from bivo_jax.scene import Scene
+    from bivo_jax.tasks import scripted_task
+    from sweeps.trace import RecordingOracle, write_trace
+
+    p = Params()
+    legs = [[np.array([[-0.15, 0, 0.1], [0.15, 0, 0.1]])], [np.array([[0.15, 0, 0.1], [-0.15, 0, 0.1]])]]
+    task = scripted_task(legs, p.tau)
+    oracle = RecordingOracle(task, p, HostReplanner(Scene(obstacles=()), p, seed=0), True)
+    result = oracle.run()
+    pos = np.asarray(result.trace)
+    assert len(oracle.estops) == len(pos)
+    deadlocks = [e for e in result.events if e[1] == "deadlock"]
+    assert len(deadlocks) == 1 and len(oracle.box_centers) == 1 and oracle.box_halves == [p.deadlock_box]
+    tick, _, stopped = deadlocks[0]
+    np.testing.assert_allclose(oracle.box_centers[0], pos[tick, stopped])  # the box sits on the stopped arm
+    assert oracle.estops[tick][stopped]
+    cps = np.asarray(oracle.collision_points)
+    assert len(cps) == len(oracle.collision_ticks) == result.adjustment_updates >= 1
+    before = cps[np.asarray(oracle.collision_ticks) <= tick]
+    finite = before[np.isfinite(before).all(axis=2)]
+    assert len(finite) >= 1
+    # Until the replan both arms are on the head-on segment y = 0, z = 0.1: so are their collision points.
+    np.testing.assert_allclose(finite[:, 1:], np.tile([0.0, 0.1], (len(finite), 1)), atol=1e-9)
+    assert np.all(np.abs(finite[:, 0]) <= 0.15 + 1e-9)
+
+    results = tmp_path / "results"
+    write_trace(results / "trace.npz", {"pos": pos, "estop": np.asarray(oracle.estops),
+                                        "collision_points": cps, "temp_box_center": np.asarray(oracle.box_centers),
+                                        "temp_box_half": np.asarray(oracle.box_halves)})
+    ctx = report.Context(df=pd.DataFrame(), out=tmp_path, doc=report.Document("t"), results_dir=results,
+                         cells=[], sweeps=[])
+    report.section_trace(ctx)
+    assert "fig_trace_3d.png" in ctx.doc.markdown()
+    assert (tmp_path / "fig_trace_3d.png").read_bytes().startswith(PNG)
