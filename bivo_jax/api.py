@@ -261,6 +261,7 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     final["planning_time_s"] = np.array([t.planning_time_s + replanner.per_trial_s.get(int(i), 0.0)
                                          for t, i in zip(tasks, ids)])
     extra["predictions"] = final["predictions"]
+    extra["collisions_detected"] = final["collisions_detected"]
     if scenario == "double_intersection":
         extra["category"] = sc.classify_double_intersection(final["marks_hit"], initial)
     return to_dataframe(final, p, seed=seed, trial_index=ids, scene=world.name, model=model, extra=extra)

@@ -9,6 +9,13 @@ top), runs `bivo_jax.api.run_pick_and_place`, prints the summary and the final
 status counts, and writes `trials.parquet`, `trials.csv`, `summary.csv` and
 `status_counts.csv` into the output directory. A bad configuration exits with
 status 2 and a one-line `error: ...` on stderr.
+
+    bivo bench [--sizes B,B,...] [--precision {auto,float32,float64}] [--quick]
+               [--out FILE.json] [--markdown [FILE.md]] [--skip-planning] [--skip-e2e]
+               [--oracle-trials K] [--e2e-trials N] ...
+
+`bivo bench` measures simulator, oracle, planning and end-to-end throughput
+(`bivo_jax.bench`, issue 4), prints a table and writes a JSON report.
 """
 
 from __future__ import annotations
@@ -46,6 +53,15 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--workers", type=int, metavar="N", help="host planning processes (default: automatic)")
     run.add_argument("--batch-size", type=int, metavar="N", help="trials simulated at once (default: automatic)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    bench = commands.add_parser(
+        "bench",
+        help="measure throughput: simulator, NumPy oracle, planning, end to end",
+        description="Measure simulator, oracle, planning and end-to-end throughput (docs/benchmarks.md).",
+    )
+    importlib.import_module("bivo_jax.bench").add_arguments(bench)
+    commands.add_parser("sweep", help="run a TOML sweep grid (bivo sweep FILE.toml --help)", add_help=False)
+    commands.add_parser("report", help="Markdown/HTML report from sweep results (bivo report DIR --help)",
+                        add_help=False)
     return parser
 
 
@@ -108,9 +124,17 @@ def _run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # `sweep` and `report` parse their own options
+    if argv and argv[0] == "sweep":
+        return importlib.import_module("sweeps.runner").sweep_main(argv[1:])
+    if argv and argv[0] == "report":
+        return importlib.import_module("bivo_jax.report").report_main(argv[1:])
     args = parser.parse_args(argv)
     if args.command == "run":
         return _run(args)
+    if args.command == "bench":
+        return importlib.import_module("bivo_jax.bench").run_from_args(args)
     parser.print_help(sys.stderr)
     return 2
 

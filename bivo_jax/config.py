@@ -19,10 +19,10 @@ by the key check of `[planner]`, never at import time.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 from typing import Any, Mapping
 
+from bivo_jax.io import load_toml
 from bivo_jax.params import Params
 from bivo_jax.scene import DEFAULT_SCENE, Scene
 
@@ -126,15 +126,7 @@ def _check_planner(planner: Mapping[str, Any], where: str) -> None:
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Parse a config file; unreadable or malformed files raise ValueError naming the file."""
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: config file not found") from None
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read config file ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    data = load_toml(path, "config file")
     for key, value in data.items():
         if key not in TABLES:
             raise ValueError(f"{path}: unknown table or key {key!r}; known tables: {', '.join(TABLES)}")

@@ -144,6 +144,7 @@ class OracleResult:
     collisions_arm_env: int = 0
     min_separation_m: float = math.inf
     predictions: int = 0
+    collisions_detected: int = 0  # predictions that found a run (thesis table 4.3.2)
     near_boundary: list = dataclasses.field(default_factory=list)
     trace: Optional[np.ndarray] = None  # (ticks, 2, 3) positions at the start of each tick
     events: list = dataclasses.field(default_factory=list)
@@ -407,6 +408,7 @@ class Oracle:
         run = self.collision_run(t) if (a1.moving or a2.moving) else None
         self.r.predictions += 1
         if run is not None:
+            self.r.collisions_detected += 1
             both = a1.moving and a2.moving
             k_c = run[1] if (both and self.p.reset_point == "last") else run[0]
             slow = self.choose_slow_arm()
@@ -422,6 +424,7 @@ class Oracle:
                 # within δc of it can only be reached through δc, so the detour is the
                 # response and the arm goes on at v0 (the safety radius still applies)
                 run = None
+                self.r.collisions_detected -= 1
         if run is not None:
             arm = self.arms[slow]
             mu = min(k_c * self.s0, arm.remaining())

@@ -26,13 +26,13 @@ import dataclasses
 import math
 import os
 import statistics
-import tempfile
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
+from bivo_jax.io import atomic_write
 from bivo_jax.params import Params
 from bivo_jax.status import FINAL_STATUSES, STATUS_NAMES
 
@@ -396,23 +396,7 @@ def format_summary(summary: pd.DataFrame, counts: pd.DataFrame | None = None) ->
 
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     """Write through a temporary file in the same directory, then os.replace it into place."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        # mkstemp makes the file 0600; give it the mode an ordinary open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp_path, 0o666 & ~umask)
-        write(tmp_path)
-        with open(tmp_path, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp_path, path)
-    except BaseException:
-        tmp_path.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, write)
 
 
 def write_csv(df: pd.DataFrame, path: str | os.PathLike) -> Path:

@@ -209,6 +209,7 @@ class State:
     collisions_arm_arm: jax.Array
     collisions_arm_env: jax.Array
     predictions: jax.Array
+    collisions_detected: jax.Array
     marks_hit: jax.Array
     min_separation: jax.Array
 
@@ -225,6 +226,7 @@ COUNTERS = (
     "collisions_arm_arm",
     "collisions_arm_env",
     "predictions",
+    "collisions_detected",
 )
 
 
@@ -682,6 +684,7 @@ def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_d
     detoured = found & (st_.phase[fast] == DONE) & st_.done_replanned[slow] & replan_done_arm
     found = found & ~detoured
     path_case = found & ~done_case
+    st_ = st_.replace(collisions_detected=st_.collisions_detected + found)
     mu = jnp.minimum(k_c.astype(rem.dtype) * sp.s0, rem[slow])
     c_fast = jnp.where(moving[fast], jnp.minimum(st_.s[fast] + k_c.astype(rem.dtype) * sp.s0, st_.path_len[fast]), jnp.inf)
     st_ = _slow_down(st_, slow, mu, c_fast, path_case)

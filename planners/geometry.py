@@ -41,6 +41,22 @@ class PackedObstacles(NamedTuple):
     spheres: tuple[tuple[float, float, float, float], ...]
 
 
+def as_point(name: str, value) -> np.ndarray:
+    """`value` as a (3,) float64 array; ValueError naming `name` unless it is three finite numbers."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} = {value!r}: must be three finite numbers (x, y, z) in metres")
+    return arr
+
+
+def as_bounds(bounds_low, bounds_high) -> tuple[np.ndarray, np.ndarray]:
+    """A planning volume as two (3,) arrays; ValueError unless low < high on every axis."""
+    lo, hi = as_point("bounds_low", bounds_low), as_point("bounds_high", bounds_high)
+    if np.any(lo >= hi):
+        raise ValueError(f"bounds_low = {bounds_low!r}: must be below bounds_high = {bounds_high!r} on every axis")
+    return lo, hi
+
+
 def pack_obstacles(obstacles: Iterable[Box | Sphere], clearance: float = 0.0) -> PackedObstacles:
     """Pack obstacles, growing each by `clearance` (box half extents, sphere radius).
 

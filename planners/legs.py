@@ -22,6 +22,8 @@ import numpy as np
 
 from planners.cache import PlanCache
 from planners.geometry import (
+    as_bounds,
+    as_point,
     pack_obstacles,
     point_in_bounds,
     point_in_obstacles,
@@ -39,27 +41,13 @@ TEMP_SHAPES = ("box", "sphere")
 SEED_DEPENDENT = ("no_path", "timeout", "too_many_waypoints")
 
 
-def _point(name: str, value) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} = {value!r}: must be three finite numbers (x, y, z) in metres")
-    return arr
-
-
-def _bounds(bounds_low, bounds_high) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = _point("bounds_low", bounds_low), _point("bounds_high", bounds_high)
-    if np.any(lo >= hi):
-        raise ValueError(f"bounds_low = {bounds_low!r}: must be below bounds_high = {bounds_high!r} on every axis")
-    return lo, hi
-
-
 def quick_answer(start, goal, obstacles, bounds_low, bounds_high, settings: PlannerSettings) -> PlanResult | None:
     """The answer when OMPL is not needed: an invalid endpoint or a free straight segment.
 
     Returns None when the leg needs OMPL.
     """
-    s, g = _point("start", start), _point("goal", goal)
-    lo, hi = _bounds(bounds_low, bounds_high)
+    s, g = as_point("start", start), as_point("goal", goal)
+    lo, hi = as_bounds(bounds_low, bounds_high)
     packed = pack_obstacles(obstacles, settings.clearance)
     low, high = tuple(lo.tolist()), tuple(hi.tolist())
     a, b = tuple(s.tolist()), tuple(g.tolist())
@@ -164,9 +152,9 @@ def plan_escape(
         raise ValueError(f"temp_shape = {temp_shape!r}: must be one of {', '.join(TEMP_SHAPES)}")
     if isinstance(max_replans, bool) or not isinstance(max_replans, (int, np.integer)) or not 1 <= max_replans <= 1000:
         raise ValueError(f"max_replans = {max_replans!r}: must be an integer in [1, 1000]")
-    s, g = _point("start", start), _point("goal", goal)
-    c = _point("avoid_point", avoid_point)
-    lo, hi = _bounds(bounds_low, bounds_high)
+    s, g = as_point("start", start), as_point("goal", goal)
+    c = as_point("avoid_point", avoid_point)
+    lo, hi = as_bounds(bounds_low, bounds_high)
     volume = temporary_obstacle(temp_shape, c, half_extent)
     static = tuple(obstacles)
 

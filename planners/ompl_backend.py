@@ -42,6 +42,8 @@ from ompl import util as ou
 
 from planners.geometry import (
     PackedObstacles,
+    as_bounds,
+    as_point,
     pack_obstacles,
     path_free,
     point_in_bounds,
@@ -59,20 +61,6 @@ MOTION_RESOLUTION_M = 0.005
 # Rounds of vertex reduction when simplifying; each round is bounded by the
 # path size, so this bounds the simplifier's work without a clock.
 SIMPLIFY_ROUNDS = 8
-
-
-def as_point(name: str, value) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} = {value!r}: must be three finite numbers (x, y, z) in metres")
-    return arr
-
-
-def as_bounds(bounds_low, bounds_high) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = as_point("bounds_low", bounds_low), as_point("bounds_high", bounds_high)
-    if np.any(lo >= hi):
-        raise ValueError(f"bounds_low = {bounds_low!r}: must be below bounds_high = {bounds_high!r} on every axis")
-    return lo, hi
 
 
 def ompl_seed(seed: int, *stream: int) -> int:

@@ -75,15 +75,14 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
-import tomllib
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
+from bivo_jax.io import atomic_write, load_toml
 from bivo_jax.params import Params
 
 TABLES = ("sweep", "grid", "params", "planner")
@@ -356,15 +355,7 @@ def load_sweep(
 ) -> SweepConfig:
     """Read and validate a sweep file (see the module docstring); ValueError names the file."""
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            document = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: sweep file not found") from None
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read sweep file ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    document = load_toml(path, "sweep file")
     return sweep_from_mapping(document, where=str(path), default_name=path.stem, trials=trials, chunk=chunk,
                               out=out, check_names=check_names)
 
@@ -374,23 +365,7 @@ def load_sweep(
 
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     """Write through a temporary file in the same directory, fsync, then os.replace it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp_path, 0o666 & ~umask)
-        write(tmp_path)
-        with open(tmp_path, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp_path, path)
-    except BaseException:
-        tmp_path.unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, write, make_parents=True)
 
 
 def _write_json(path: Path, obj: Any) -> Path:

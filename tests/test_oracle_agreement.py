@@ -29,7 +29,8 @@ from bivo_jax.scene import DEFAULT_SCENE
 from bivo_jax.tasks import stack_tasks
 
 FIELDS = ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops",
-          "path_recalculations", "unresolved_deadlocks", "collisions_arm_arm", "collisions_arm_env", "predictions")
+          "path_recalculations", "unresolved_deadlocks", "collisions_arm_arm", "collisions_arm_env", "predictions",
+          "collisions_detected")
 COMBOS = [(vf, rp) for vf in ("step", "quadratic", "natlog") for rp in ("first", "last")]
 TRIALS = 200
 WINDOW = 4000  # ticks: the longest horizon over which one prediction's outcome acts

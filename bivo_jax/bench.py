@@ -1,0 +1,1010 @@
+"""`bivo bench`: the measurements of issue 4, taken side by side in one run.
+
+| part        | what is measured                                                           |
+|-------------|----------------------------------------------------------------------------|
+| `simulator` | per batch size B: compile time, steady-state trial-ticks/s, trials/s,      |
+|             | tick efficiency, bytes of state and of task table per trial, peak memory   |
+| `oracle`    | the NumPy oracle's trial-ticks/s on the first K trials of the same batch;  |
+|             | the simulator/oracle ratio at every B                                      |
+| `planning`  | plans/s per planner x scene x workers x shortcut x cache (cold, warm)      |
+| `e2e`       | one pick-and-place cell, split into planning (legs, then deadlock          |
+|             | replans), simulation and reporting                                         |
+
+Methodology (docs/benchmarks.md repeats it for readers of the numbers):
+
+* Trials are the default pick-and-place trials of seed `seed`, built with
+  `api.build_pick_and_place` (every leg of the default scene is a free
+  straight segment, so no OMPL) and padded with `stack_tasks` to the
+  production waypoint capacity. At most `unique_trials` distinct trials are
+  built; a larger B repeats them (tiled on the device), because sampling and
+  stacking 10^6 trials on the host takes longer than simulating them.
+* Simulator timings drive the jitted core directly: `runner._prepare`, then
+  `sim.run_chunk` compiled ahead of time (`.lower().compile()`, which is the
+  compile time), a warm-up of `warmup` iterations that drains the tick-0
+  prediction burst, then `iterations` iterations in chunks of `chunk`, each
+  call closed by `block_until_ready`. trial-ticks = the sum over trials of
+  the advance of their clocks `state.t` (a trial waiting for a prediction slot,
+  suspended or finished does not advance). Between chunks suspended trials are
+  served by `runner._serve_replans` with `stand_in_replanner` (deterministic,
+  no OMPL), whose host time is reported apart (`serve_s`).
+* trials/s: for B <= `full_run_max` the batch is run on to its end and
+  trials/s = B / (device + serve wall from tick 0); otherwise
+  trial-ticks/s / (mean ticks of a finished trial, from the largest full run,
+  else from the oracle trials), marked `estimated`.
+* Peak memory is the process-wide maximum so far (host RSS from `getrusage`,
+  device `peak_bytes_in_use`); sizes run in increasing order.
+
+Public API: `BenchSettings`, `run_benchmark(settings) -> dict` (the report),
+the parts `bench_simulator`, `bench_oracle`, `bench_planning`, `bench_e2e`,
+`evaluate_targets`, `format_report`, `write_markdown`, and `main(argv)` /
+`add_arguments` + `run_from_args` for the CLI. Nothing here is jitted; JAX and
+OMPL are imported inside the functions so that `bivo --help` stays light.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import gc
+import hashlib
+import json
+import math
+import os
+import platform
+import re
+import resource
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+DEFAULT_SIZES = (100, 1000, 10_000)
+QUICK_SIZES = (4, 16)
+MAX_SIZE = 10_000_000
+DEFAULT_OUT = Path("runs/bench/bench.json")
+DEFAULT_DOC = Path("docs/benchmarks.md")
+SCHEMA = 1
+
+# Issue 4's targets (measured here, never asserted in a test).
+TARGET_CPU_TICKS = 5e6  # trial-ticks/s at 10^4 trials, 2 CPU cores
+TARGET_CPU_ORACLE_RATIO = 300.0
+TARGET_GPU_TICKS = 5e8  # trial-ticks/s at >= 10^5 trials
+TARGET_GPU_MILLION_S = 60.0  # 10^6 trials simulated within
+TARGET_PLANNING_FRACTION = 0.5  # of the end-to-end time of the 10^4-trial cell
+TARGET_STATE_BYTES = 4096
+
+MARK_MACHINES_BEGIN = "<!-- bench:machines:begin -->"
+MARK_MACHINES_END = "<!-- bench:machines:end -->"
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchSettings:
+    """What one `bivo bench` run measures.
+
+    Attributes:
+      sizes: batch sizes B of the simulator part, run in increasing order.
+      precision: "auto" (float64 on CPU, float32 on GPU), "float32" or "float64".
+      iterations: steady-state loop iterations measured per B.
+      warmup: iterations run (and timed apart) before them.
+      chunk: iterations per device call in the steady state.
+      full_run_max: batches up to this size are also run to their end.
+      unique_trials: distinct trials built; larger batches repeat them.
+      oracle_trials: trials (the first ones) the NumPy oracle runs.
+      seed: sweep seed of the trials.
+      waypoints: waypoint capacity of the padded legs (None: PlannerSettings().max_waypoints).
+      planning: run the planning part; plan_requests: start/goal pairs per case;
+      plan_workers: worker counts tried.
+      e2e: run the end-to-end part; e2e_trials, e2e_batch: its trials and batch size;
+      e2e_workers: planning processes (None: automatic).
+    """
+
+    sizes: tuple[int, ...] = DEFAULT_SIZES
+    precision: str = "auto"
+    iterations: int = 2000
+    warmup: int = 256
+    chunk: int = 500
+    full_run_max: int = 1000
+    unique_trials: int = 10_000
+    oracle_trials: int = 20
+    seed: int = 0
+    waypoints: Optional[int] = None
+    planning: bool = True
+    plan_requests: int = 20
+    plan_workers: tuple[int, ...] = (1, 2)
+    e2e: bool = True
+    e2e_trials: int = 10_000
+    e2e_batch: int = 4096
+    e2e_workers: Optional[int] = None
+
+    def __post_init__(self):
+        sizes = tuple(sorted({int(b) for b in self.sizes}))
+        if not sizes or sizes[0] < 1 or sizes[-1] > MAX_SIZE:
+            raise ValueError(f"sizes = {self.sizes!r}: must be batch sizes in [1, {MAX_SIZE}]")
+        object.__setattr__(self, "sizes", sizes)
+        for name, lo in [("iterations", 1), ("warmup", 0), ("chunk", 1), ("full_run_max", 0), ("unique_trials", 1),
+                         ("oracle_trials", 0), ("plan_requests", 1), ("e2e_trials", 1), ("e2e_batch", 1)]:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{name} = {v!r}: must be an integer >= {lo}")
+        if self.precision not in ("auto", "float32", "float64"):
+            raise ValueError(f"precision = {self.precision!r}: must be auto, float32 or float64")
+        if not self.plan_workers or any(int(w) < 1 for w in self.plan_workers):
+            raise ValueError(f"plan_workers = {self.plan_workers!r}: must be integers >= 1")
+
+    @classmethod
+    def quick(cls, **changes) -> "BenchSettings":
+        """Tiny sizes for tests and smoke runs: seconds, not minutes (plus compiles)."""
+        base = dict(sizes=QUICK_SIZES, iterations=200, warmup=64, chunk=100, full_run_max=16, unique_trials=16,
+                    oracle_trials=2, plan_requests=2, plan_workers=(1,), e2e_trials=50, e2e_batch=50)
+        base.update(changes)
+        return cls(**base)
+
+
+# ---- small helpers --------------------------------------------------------------------
+
+
+def _log(msg: str) -> None:
+    print(f"[bench] {msg}", file=sys.stderr, flush=True)
+
+
+def _host_peak_rss_bytes() -> int:
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak if sys.platform == "darwin" else peak * 1024)  # bytes on macOS, KiB on Linux
+
+
+def _device_memory() -> dict[str, Optional[int]]:
+    import jax
+
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # some backends do not implement it
+        stats = {}
+    return {"device_peak_bytes": stats.get("peak_bytes_in_use"), "device_bytes_in_use": stats.get("bytes_in_use")}
+
+
+def _tree_bytes(tree) -> int:
+    import jax
+
+    return int(sum(leaf.nbytes for leaf in jax.tree.leaves(tree)))
+
+
+def _file_digest(path: Path) -> Optional[str]:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    except OSError:
+        return None
+
+
+def _git(*args: str) -> Optional[str]:
+    try:
+        out = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
+                             timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.rstrip("\n") if out.returncode == 0 else None
+
+
+def machine_label(device_kind: str, backend: str, cpu_count: int) -> str:
+    """The docs section a run belongs to: "CPU (2 cores)", "GPU (H100)", ..."""
+    if backend == "cpu":
+        return f"CPU ({cpu_count} cores)"
+    m = re.search(r"\b([A-Z]\d{2,4}[A-Za-z]?)\b", device_kind or "")
+    return f"GPU ({m.group(1) if m else device_kind})"
+
+
+def command_line(argv: Optional[Sequence[str]] = None) -> str:
+    """This process's command line, as the user would retype it."""
+    argv = list(sys.argv if argv is None else argv)
+    prog = Path(argv[0]).name if argv else "bivo"
+    prog = {"cli.py": "python -m bivo_jax.cli", "bench.py": "python -m bivo_jax.bench"}.get(prog, prog)
+    return shlex.join([prog, *argv[1:]]).replace(shlex.quote(prog), prog, 1)
+
+
+def environment() -> dict[str, Any]:
+    """Machine, software and code identity of this run."""
+    import jax
+    import numpy as np
+
+    dev = jax.devices()[0]
+    backend = jax.default_backend()
+    cpu = os.cpu_count() or 1
+    pkg = Path(__file__).resolve().parent
+    try:
+        import jaxlib
+
+        jaxlib_version = jaxlib.__version__
+    except Exception:
+        jaxlib_version = None
+    try:
+        load = list(os.getloadavg())
+    except OSError:
+        load = None
+    return {
+        "date_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": command_line(),
+        "argv": list(sys.argv),
+        "machine": {
+            "label": machine_label(dev.device_kind, backend, cpu),
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": cpu,
+            "backend": backend,
+            "device_kind": dev.device_kind,
+            "device_count": jax.device_count(),
+            "load_average_start": load,
+        },
+        "software": {
+            "python": platform.python_version(),
+            "jax": jax.__version__,
+            "jaxlib": jaxlib_version,
+            "numpy": np.__version__,
+        },
+        "code": {
+            "git_commit": (_git("rev-parse", "--short", "HEAD") or "").strip() or None,
+            "git_dirty": sorted(line[3:] for line in (_git("status", "--porcelain", "--", str(pkg)) or "").splitlines()),
+            "sim_py_sha256": _file_digest(pkg / "sim.py"),
+            "runner_py_sha256": _file_digest(pkg / "runner.py"),
+        },
+    }
+
+
+def stand_in_replanner(req):
+    """A deterministic, OMPL-free escape for timing: back off 8 cm horizontally from
+    the avoided point, rise 8 cm, cross above the goal, descend onto it.
+
+    Used by the simulator and the oracle parts alike, so both serve the same
+    requests with the same paths and the host planner's cost stays out of the
+    simulator's numbers (the e2e part uses the real `HostReplanner`).
+    """
+    import numpy as np
+
+    start, goal = np.asarray(req.start, float), np.asarray(req.goal, float)
+    away = start - np.asarray(req.center, float)
+    away[2] = 0.0
+    norm = float(np.linalg.norm(away))
+    away = away / norm if norm > 0 else np.array([1.0, 0.0, 0.0])
+    up = np.array([0.0, 0.0, 0.08])
+    back = start + 0.08 * away
+    return np.stack([start, back, back + up, goal + up, goal])
+
+
+# ---- 1. the simulator -----------------------------------------------------------------
+
+
+def build_trials(n: int, seed: int = 0, waypoints: Optional[int] = None, params=None, scene=None):
+    """The first n default pick-and-place trials of `seed`: (list of TrialTask, TaskArrays, build s)."""
+    from planners import PlannerSettings
+
+    from .api import build_pick_and_place
+    from .params import Params
+    from .scene import DEFAULT_SCENE
+    from .tasks import stack_tasks
+
+    params = params or Params()
+    scene = scene or DEFAULT_SCENE
+    planner = PlannerSettings()
+    t0 = time.perf_counter()
+    tasks = build_pick_and_place(scene, params, seed=seed, trials=range(n), planner=planner, workers=1, cache=None,
+                                 progress=False)
+    arrs = stack_tasks(tasks, waypoints or planner.max_waypoints)
+    return tasks, arrs, time.perf_counter() - t0
+
+
+def _finished(state) -> "Any":
+    import numpy as np
+
+    from . import status as st
+
+    s = np.asarray(state.status)
+    return (s != st.RUNNING) & (s != st.SUSPENDED)
+
+
+def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obstacles=None, replanner=None) -> dict:
+    """Throughput, compile time and memory of the jitted simulator at batch size `batch`.
+
+    arrs: TaskArrays of the distinct trials; the batch is their first `batch`
+    rows, or them repeated (on the device) when `batch` exceeds their count.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import runner, sim
+    from . import status as st
+    from .params import Params
+    from .scene import DEFAULT_SCENE
+
+    params = params or Params()
+    obstacles = DEFAULT_SCENE.obstacles if obstacles is None else obstacles
+    replanner = replanner or stand_in_replanner
+    precision = runner.resolve_precision(settings.precision)
+    dtype = jnp.dtype(precision)
+    n_unique = arrs.n_trials
+    row: dict[str, Any] = {"batch": batch, "precision": precision, "distinct_trials": min(batch, n_unique)}
+    with jax.enable_x64(precision == "float64"):
+        base = arrs.take(np.arange(batch)) if batch <= n_unique else arrs
+        t0 = time.perf_counter()
+        sp, tasks, cfg, state = runner._prepare(base, params, obstacles, dtype, None)
+        if batch > n_unique:
+            idx = jnp.arange(batch) % n_unique
+            tasks = jax.tree.map(lambda x: x[idx], tasks)
+            state = jax.tree.map(lambda x: x[idx], state)
+        jax.block_until_ready((tasks, state))
+        row["prepare_s"] = time.perf_counter() - t0
+        row["state_bytes_per_trial"] = _tree_bytes(state) / batch
+        row["task_bytes_per_trial"] = _tree_bytes(tasks) / batch
+        row["predict_slots"] = cfg.slots(batch) if hasattr(cfg, "slots") else None
+        trial_ids = np.arange(batch)
+
+        t0 = time.perf_counter()
+        compiled = sim.run_chunk.lower(cfg, sp, tasks, state, settings.chunk).compile()
+        row["compile_s"] = time.perf_counter() - t0
+        try:
+            cost = compiled.cost_analysis()
+            cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+            row["cost_flops_per_iteration_body"] = float(cost.get("flops")) if cost and "flops" in cost else None
+        except Exception:
+            row["cost_flops_per_iteration_body"] = None
+
+        acc = {"device_s": 0.0, "serve_s": 0.0, "ticks": 0, "slots": 0, "iterations": 0}
+
+        def advance(state, tasks, n):
+            t_before = np.asarray(state.t).astype(np.int64)
+            running = int(np.sum(np.asarray(state.status) == st.RUNNING))
+            t0 = time.perf_counter()
+            state = compiled(sp, tasks, state, n)
+            jax.block_until_ready(state)
+            dt = time.perf_counter() - t0
+            ticks = int(np.sum(np.asarray(state.t).astype(np.int64) - t_before))
+            t0 = time.perf_counter()
+            state, tasks = runner._serve_replans(state, tasks, params, replanner, trial_ids)
+            serve = time.perf_counter() - t0
+            acc["device_s"] += dt
+            acc["serve_s"] += serve
+            acc["ticks"] += ticks
+            acc["slots"] += running * n
+            acc["iterations"] += n
+            return state, tasks, dt, serve, ticks, running * n
+
+        # Warm-up: the first call (the compiled executable's first run) and the
+        # tick-0 burst, when every trial wants a prediction and there are B/64 slots.
+        t0 = time.perf_counter()
+        state, tasks, dt, serve, ticks, _ = advance(state, tasks, max(1, settings.warmup))
+        row["warmup_iterations"] = max(1, settings.warmup)
+        row["warmup_s"] = dt
+        row["warmup_trial_ticks_per_s"] = ticks / dt if dt > 0 else None
+
+        steady = {"device_s": 0.0, "serve_s": 0.0, "ticks": 0, "slots": 0, "iterations": 0}
+        while steady["iterations"] < settings.iterations and not np.all(_finished(state)):
+            n = min(settings.chunk, settings.iterations - steady["iterations"])
+            state, tasks, dt, serve, ticks, slots = advance(state, tasks, n)
+            for k, v in (("device_s", dt), ("serve_s", serve), ("ticks", ticks), ("slots", slots), ("iterations", n)):
+                steady[k] += v
+        row["steady_iterations"] = steady["iterations"]
+        row["steady_device_s"] = steady["device_s"]
+        row["steady_serve_s"] = steady["serve_s"]
+        row["trial_ticks"] = steady["ticks"]
+        dev_s, all_s = steady["device_s"], steady["device_s"] + steady["serve_s"]
+        row["trial_ticks_per_s"] = steady["ticks"] / dev_s if dev_s > 0 and steady["ticks"] else None
+        row["trial_ticks_per_s_with_host"] = steady["ticks"] / all_s if all_s > 0 and steady["ticks"] else None
+        row["iterations_per_s"] = steady["iterations"] / dev_s if dev_s > 0 else None
+        # Fraction of (running trial x iteration) slots that advanced a clock:
+        # the rest waited for a prediction slot (or were suspended mid-chunk).
+        row["tick_efficiency"] = steady["ticks"] / steady["slots"] if steady["slots"] else None
+
+        row["full_run"] = None
+        if batch <= settings.full_run_max:
+            while not np.all(_finished(state)):
+                state, tasks, *_ = advance(state, tasks, 4096)
+            end = np.asarray(state.end_tick).astype(np.int64)
+            status = np.asarray(state.status)
+            wall = acc["device_s"] + acc["serve_s"]
+            row["full_run"] = {
+                "wall_s": wall,
+                "device_s": acc["device_s"],
+                "serve_s": acc["serve_s"],
+                "iterations_requested": acc["iterations"],  # the loop stops early once nothing runs
+                "trial_ticks": int(end.sum()),
+                "trials_per_s": batch / wall if wall > 0 else None,
+                "trial_ticks_per_s": float(end.sum()) / wall if wall > 0 else None,
+                "mean_ticks_per_trial": float(end.mean()),
+                "max_ticks_per_trial": int(end.max()),
+                "ok": int(np.sum(status == st.OK)),
+                "end_tick": end.tolist()[: max(settings.oracle_trials, 0)],
+                "status": status.astype(int).tolist()[: max(settings.oracle_trials, 0)],
+            }
+        del state, tasks, compiled
+    gc.collect()
+    row["host_peak_rss_bytes"] = _host_peak_rss_bytes()
+    row.update(_device_memory())
+    return row
+
+
+# ---- 2. the oracle ----------------------------------------------------------------------
+
+
+def bench_oracle(tasks: Sequence, params=None, replanner=None) -> dict:
+    """The NumPy oracle's throughput on `tasks` (trial i of the sweep is tasks[i])."""
+    from .oracle import simulate_trial
+    from .params import Params
+
+    params = params or Params()
+    replanner = replanner or stand_in_replanner
+    ends, statuses = [], []
+    t0 = time.perf_counter()
+    for i, task in enumerate(tasks):
+        res = simulate_trial(task, params, replanner, trial=i)
+        ends.append(int(res.end_tick))
+        statuses.append(int(res.status))
+    wall = time.perf_counter() - t0
+    ticks = sum(ends)
+    return {
+        "trials": len(tasks),
+        "wall_s": wall,
+        "trial_ticks": ticks,
+        "trial_ticks_per_s": ticks / wall if wall > 0 and ticks else None,
+        "trials_per_s": len(tasks) / wall if wall > 0 and tasks else None,
+        "mean_ticks_per_trial": ticks / len(tasks) if tasks else None,
+        "end_tick": ends,
+        "status": statuses,
+    }
+
+
+# ---- 3. planning ------------------------------------------------------------------------
+
+
+def planning_scenes():
+    """The default scene, and one with a wall across the table that forces detours."""
+    from .scene import DEFAULT_SCENE, Box
+
+    wall = Box(center=(0.03, 0.0, 0.10), half_extents=(0.015, 0.25, 0.085))
+    return {"default": DEFAULT_SCENE, "wall": dataclasses.replace(DEFAULT_SCENE, name="wall",
+                                                                  obstacles=DEFAULT_SCENE.obstacles + (wall,))}
+
+
+def planning_requests(scene_name: str, scene, n: int, seed: int = 0) -> list:
+    """n seeded random start/goal pairs. In the wall scene every pair straddles the
+    wall below its top, so its straight segment is blocked and OMPL must detour."""
+    import numpy as np
+
+    rng = np.random.default_rng([seed, 4, 0 if scene_name == "default" else 1])
+
+    def draw(lo, hi):
+        while True:
+            p = rng.uniform(lo, hi)
+            if not scene.inside_obstacle(p):
+                return p
+
+    reqs = []
+    for i in range(n):
+        if scene_name == "wall":
+            a = draw([-0.15, -0.20, 0.04], [-0.01, 0.20, 0.15])
+            b = draw([0.07, -0.20, 0.04], [0.15, 0.20, 0.15])
+        else:
+            a, b = draw([-0.15, -0.25, 0.04], [0.15, 0.25, 0.30]), draw([-0.15, -0.25, 0.04], [0.15, 0.25, 0.30])
+        reqs.append((a, b, scene.obstacles, (scene.bounds_low, scene.bounds_high), i))
+    return reqs
+
+
+def bench_planning(settings: BenchSettings, planners_: Sequence[str] = ("RRTstar", "RRTConnect")) -> list[dict]:
+    """plans/s for each planner x scene x shortcut x workers, cold then warm cache."""
+    from planners import PlanCache, PlannerSettings, plan_batch
+
+    rows = []
+    for scene_name, scene in planning_scenes().items():
+        for name in planners_:
+            for shortcut in (True, False):
+                reqs = planning_requests(scene_name, scene, settings.plan_requests, settings.seed)
+                ps = PlannerSettings(planner=name, force_planner=not shortcut)
+                for workers in settings.plan_workers:
+                    with tempfile.TemporaryDirectory(prefix="bivo-bench-cache-") as tmp:
+                        cache = PlanCache(tmp)
+                        for state in ("cold", "warm"):
+                            t0 = time.perf_counter()
+                            res = plan_batch(reqs, ps, workers=int(workers), cache=cache, progress=False)
+                            wall = time.perf_counter() - t0
+                            rows.append({
+                                "scene": scene_name,
+                                "planner": name,
+                                "shortcut": shortcut,
+                                "workers": int(workers),
+                                "cache": state,
+                                "requests": len(reqs),
+                                "ompl_plans": sum(1 for r in res if r.planner not in ("straight", "") and not r.cache_hit),
+                                "cache_hits": sum(1 for r in res if r.cache_hit),
+                                "ok": sum(1 for r in res if r.ok),
+                                "wall_s": wall,
+                                "plans_per_s": len(reqs) / wall if wall > 0 else None,
+                                "mean_iterations": sum(r.iterations for r in res) / max(1, len(res)),
+                            })
+                            _log(f"planning {scene_name}/{name} shortcut={shortcut} workers={workers} {state}: "
+                                 f"{rows[-1]['plans_per_s']:.3g} plans/s")
+    return rows
+
+
+# ---- 4. end to end ------------------------------------------------------------------------
+
+
+def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
+    """One pick-and-place cell, the pieces of `bivo run` timed one by one.
+
+    planning = legs planned up front (`build_pick_and_place`, cold temporary
+    cache); replanning = deadlock escapes planned while simulating
+    (`HostReplanner.wall_s`); simulation = `simulate` wall minus replanning
+    (compiles included); reporting = DataFrame, summary, status counts and files.
+    """
+    import numpy as np
+    import pandas as pd
+    from planners import PlanCache, PlannerSettings
+
+    from . import results
+    from .api import HostReplanner, build_pick_and_place
+    from .params import Params
+    from .runner import simulate
+    from .scene import DEFAULT_SCENE
+    from .tasks import stack_tasks
+
+    params, scene, planner = Params(), DEFAULT_SCENE, PlannerSettings()
+    t = {"planning_s": 0.0, "simulate_s": 0.0, "replanning_s": 0.0, "reporting_s": 0.0}
+    replans = 0
+    frames = []
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="bivo-bench-e2e-") as tmp:
+        cache = PlanCache(Path(tmp) / "cache")
+        for lo in range(0, n_trials, settings.e2e_batch):
+            ids = np.arange(lo, min(n_trials, lo + settings.e2e_batch))
+            t0 = time.perf_counter()
+            tasks = build_pick_and_place(scene, params, seed=settings.seed, trials=ids, planner=planner,
+                                         workers=settings.e2e_workers, cache=cache, progress=False)
+            t["planning_s"] += time.perf_counter() - t0
+            replanner = HostReplanner(scene, params, settings.seed, planner, cache)
+            t0 = time.perf_counter()
+            try:
+                final = simulate(stack_tasks(tasks, planner.max_waypoints), params, obstacles=scene.obstacles,
+                                 replanner=replanner, trial_ids=ids, precision=settings.precision)
+            finally:
+                if hasattr(replanner, "close"):
+                    replanner.close()
+            t["simulate_s"] += time.perf_counter() - t0
+            t["replanning_s"] += replanner.wall_s
+            replans += replanner.calls
+            t0 = time.perf_counter()
+            final["planning_time_s"] = np.array([task.planning_time_s for task in tasks])
+            frames.append(results.to_dataframe(final, params, seed=settings.seed, trial_index=ids, scene=scene.name,
+                                               model="vo"))
+            t["reporting_s"] += time.perf_counter() - t0
+            _log(f"e2e: {ids[-1] + 1}/{n_trials} trials, {time.perf_counter() - start:.0f} s")
+        t0 = time.perf_counter()
+        df = pd.concat(frames, ignore_index=True)
+        summary = results.summarize(df)
+        counts = results.status_counts(df)
+        results.format_summary(summary, counts)
+        out = Path(tmp) / "out"
+        results.write_results(df, out, stem="trials")
+        results.write_csv(summary, out / "summary.csv")
+        results.write_csv(counts, out / "status_counts.csv")
+        t["reporting_s"] += time.perf_counter() - t0
+    total = time.perf_counter() - start
+    simulation = t["simulate_s"] - t["replanning_s"]
+    planning_all = t["planning_s"] + t["replanning_s"]
+    return {
+        "trials": n_trials,
+        "batch": settings.e2e_batch,
+        "total_s": total,
+        "planning_s": t["planning_s"],
+        "replanning_s": t["replanning_s"],
+        "replans": replans,
+        "simulation_s": simulation,
+        "reporting_s": t["reporting_s"],
+        "planning_fraction": planning_all / total if total > 0 else None,
+        "status_counts": {str(k): int(v) for k, v in counts.iloc[0].items()},
+        "mean_completion_time_s": float(df["completion_time_s"].mean()),
+    }
+
+
+# ---- the whole run ------------------------------------------------------------------------
+
+
+def run_benchmark(settings: BenchSettings) -> dict:
+    """Every part of the benchmark; returns the report (JSON-serialisable)."""
+    import numpy as np
+
+    from .runner import resolve_precision
+
+    report: dict[str, Any] = {"schema": SCHEMA, **environment()}
+    report["settings"] = dataclasses.asdict(settings)
+    report["precision"] = resolve_precision(settings.precision)
+    start = time.perf_counter()
+
+    n_unique = min(max(settings.sizes), settings.unique_trials)
+    n_unique = max(n_unique, settings.oracle_trials)
+    _log(f"building {n_unique} distinct trials (seed {settings.seed})")
+    tasks, arrs, build_s = build_trials(n_unique, settings.seed, settings.waypoints)
+    report["trials"] = {"distinct": n_unique, "build_s": build_s, "build_trials_per_s": n_unique / build_s,
+                        "waypoints": int(arrs.waypoints), "legs": int(arrs.legs_pts.shape[1])}
+
+    oracle = None
+    if settings.oracle_trials:
+        _log(f"oracle: {settings.oracle_trials} trials")
+        oracle = bench_oracle(tasks[: settings.oracle_trials])
+        _log(f"oracle: {oracle['trial_ticks_per_s']:.3g} trial-ticks/s")
+    report["oracle"] = oracle
+
+    rows = []
+    for batch in settings.sizes:
+        _log(f"simulator: B = {batch}")
+        try:
+            row = bench_simulator(arrs, batch, settings)
+        except Exception as exc:  # e.g. out of memory at the largest size: keep the rest
+            _log(f"simulator: B = {batch} failed: {type(exc).__name__}: {exc}")
+            rows.append({"batch": batch, "precision": report["precision"], "error": f"{type(exc).__name__}: {exc}"})
+            gc.collect()
+            continue
+        rows.append(row)
+        _log(f"simulator: B = {batch}: {row['trial_ticks_per_s'] or 0:.3g} trial-ticks/s, compile {row['compile_s']:.1f} s")
+    _fill_trials_per_s(rows, oracle)
+    report["simulator"] = rows
+    report["agreement"] = _agreement(rows, oracle)
+
+    if settings.planning:
+        _log("planning")
+        report["planning"] = bench_planning(settings)
+    else:
+        report["planning"] = None
+    if settings.e2e:
+        _log(f"e2e: {settings.e2e_trials} trials")
+        report["e2e"] = bench_e2e(settings.e2e_trials, settings)
+    else:
+        report["e2e"] = None
+    report["wall_s"] = time.perf_counter() - start
+    try:
+        report["machine"]["load_average_end"] = list(os.getloadavg())
+    except OSError:
+        pass
+    report["targets"] = evaluate_targets(report)
+    return json.loads(json.dumps(report, default=_json_default))
+
+
+def _json_default(x):
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON-serialisable: {type(x).__name__}")
+
+
+def _fill_trials_per_s(rows: list[dict], oracle: Optional[dict]) -> None:
+    """trials/s and the oracle ratio for every row (estimated where no full run was made)."""
+    full = [r for r in rows if r.get("full_run")]
+    ref_ticks, ref_src = None, None
+    if full:
+        ref = max(full, key=lambda r: r["batch"])
+        ref_ticks, ref_src = ref["full_run"]["mean_ticks_per_trial"], f"full run at B = {ref['batch']}"
+    elif oracle and oracle.get("mean_ticks_per_trial"):
+        ref_ticks, ref_src = oracle["mean_ticks_per_trial"], f"oracle's {oracle['trials']} trials"
+    for r in rows:
+        if "error" in r:
+            continue
+        if r.get("full_run"):
+            r["trials_per_s"] = r["full_run"]["trials_per_s"]
+            r["trials_per_s_source"] = "measured (full run)"
+        elif ref_ticks and r.get("trial_ticks_per_s"):
+            r["trials_per_s"] = r["trial_ticks_per_s"] / ref_ticks
+            r["trials_per_s_source"] = f"estimated (mean ticks/trial {ref_ticks:.0f}, {ref_src})"
+        else:
+            r["trials_per_s"], r["trials_per_s_source"] = None, "unknown"
+        ot = oracle.get("trial_ticks_per_s") if oracle else None
+        r["oracle_ratio"] = r["trial_ticks_per_s"] / ot if ot and r.get("trial_ticks_per_s") else None
+
+
+def _agreement(rows: list[dict], oracle: Optional[dict]) -> Optional[dict]:
+    """Do simulator and oracle end the oracle's trials alike? (informational; the test
+    suite is the place for agreement claims)."""
+    if not oracle:
+        return None
+    for r in rows:
+        fr = r.get("full_run")
+        if fr and len(fr["end_tick"]) >= 1:
+            k = min(len(fr["end_tick"]), oracle["trials"])
+            same = sum(1 for i in range(k) if fr["end_tick"][i] == oracle["end_tick"][i]
+                       and fr["status"][i] == oracle["status"][i])
+            return {"batch": r["batch"], "precision": r["precision"], "trials": k, "same_status_and_end_tick": same}
+    return None
+
+
+# ---- targets ------------------------------------------------------------------------------
+
+
+def evaluate_targets(report: dict) -> list[dict]:
+    """Issue 4's targets against this report: met (True/False) or None where not measured here."""
+    backend = report["machine"]["backend"]
+    rows = [r for r in report.get("simulator") or [] if "error" not in r]
+    out = []
+
+    def add(name, value, threshold, met, note=""):
+        out.append({"target": name, "value": value, "threshold": threshold, "met": met, "note": note})
+
+    if backend == "cpu":
+        at = [r for r in rows if r["batch"] == 10_000]
+        v = at[0]["trial_ticks_per_s"] if at else None
+        add("CPU: trial-ticks/s at 10^4 trials", v, f">= {TARGET_CPU_TICKS:.0e}",
+            None if v is None else v >= TARGET_CPU_TICKS,
+            f"{report['machine']['cpu_count']} cores" + ("" if at else "; B = 10^4 not run"))
+        v = at[0].get("oracle_ratio") if at else None
+        add("CPU: simulator / oracle at 10^4 trials", v, f">= {TARGET_CPU_ORACLE_RATIO:.0f}x",
+            None if v is None else v >= TARGET_CPU_ORACLE_RATIO)
+    else:
+        big = [r for r in rows if r["batch"] >= 100_000 and r.get("trial_ticks_per_s")]
+        v = max((r["trial_ticks_per_s"] for r in big), default=None)
+        add("GPU: trial-ticks/s at >= 10^5 trials", v, f">= {TARGET_GPU_TICKS:.0e}",
+            None if v is None else v >= TARGET_GPU_TICKS)
+        million = [r for r in rows if r["batch"] >= 1_000_000 and r.get("trials_per_s")]
+        v = 1_000_000 / million[0]["trials_per_s"] if million else None
+        add("GPU: 10^6 trials simulated, s", v, f"<= {TARGET_GPU_MILLION_S:.0f}",
+            None if v is None else v <= TARGET_GPU_MILLION_S,
+            million[0]["trials_per_s_source"] if million else "B = 10^6 not run")
+    e2e = report.get("e2e")
+    v = e2e["planning_fraction"] if e2e else None
+    add("planning share of the end-to-end cell", v, f"<= {TARGET_PLANNING_FRACTION}",
+        None if v is None else v <= TARGET_PLANNING_FRACTION,
+        (f"{e2e['trials']} trials (target is stated for 10^4)" if e2e and e2e["trials"] != 10_000 else "")
+        if e2e else "e2e not run")
+    v = max((r["state_bytes_per_trial"] for r in rows), default=None)
+    add("state per trial, bytes", v, f"< {TARGET_STATE_BYTES}", None if v is None else v < TARGET_STATE_BYTES,
+        "state bytes per trial is the same at every B: memory grows with trials, not trials x ticks")
+    return out
+
+
+# ---- output ---------------------------------------------------------------------------------
+
+
+def _g(x, digits: int = 3) -> str:
+    """A number for a table: 3 significant digits, '-' for missing."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int) and abs(x) < 100_000:
+        return str(x)
+    ax = abs(x)
+    if ax != 0 and (ax >= 1e5 or ax < 1e-2):
+        m, e = f"{x:.{digits - 1}e}".split("e")
+        return f"{m}e{int(e)}"
+    return f"{x:.{digits}g}"
+
+
+def _mib(x) -> str:
+    return "–" if x is None else f"{x / 2**20:.0f} MiB"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], markdown: bool) -> str:
+    if markdown:
+        lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join(lines)
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(header)]
+    fmt = lambda r: "  ".join(c.rjust(w) for c, w in zip(r, widths))
+    return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(r) for r in rows)])
+
+
+def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]:
+    """(title, table) pairs: simulator, oracle, planning, e2e, targets."""
+    out = []
+    sim_rows = []
+    for r in report.get("simulator") or []:
+        if "error" in r:
+            sim_rows.append([_g(r["batch"]), r["precision"], "error: " + r["error"][:60]] + [""] * 9)
+            continue
+        sim_rows.append([
+            _g(r["batch"]), r["precision"], _g(r["compile_s"]), _g(r["trial_ticks_per_s"]),
+            _g(r["tick_efficiency"]), _g(r["trials_per_s"]) + ("" if r.get("full_run") else " (est.)"),
+            _g(r.get("oracle_ratio")), _g(r["state_bytes_per_trial"]), _g(r["task_bytes_per_trial"]),
+            _mib(r["host_peak_rss_bytes"]), _mib(r.get("device_peak_bytes")),
+            _g(r["full_run"]["wall_s"]) if r.get("full_run") else "–",
+        ])
+    out.append(("Simulator", _table(
+        ["B", "precision", "compile s", "trial-ticks/s", "tick eff.", "trials/s", "× oracle", "state B/trial",
+         "task B/trial", "host peak RSS", "device peak", "full run s"], sim_rows, markdown)))
+    o = report.get("oracle")
+    if o:
+        out.append(("NumPy oracle", _table(
+            ["trials", "trial-ticks", "wall s", "trial-ticks/s", "trials/s", "mean ticks/trial"],
+            [[_g(o["trials"]), _g(o["trial_ticks"]), _g(o["wall_s"]), _g(o["trial_ticks_per_s"]),
+              _g(o["trials_per_s"]), _g(o["mean_ticks_per_trial"])]], markdown)))
+    if report.get("planning"):
+        out.append(("Planning", _table(
+            ["scene", "planner", "shortcut", "workers", "cache", "requests", "OMPL plans", "wall s", "plans/s"],
+            [[p["scene"], p["planner"], _g(p["shortcut"]), _g(p["workers"]), p["cache"], _g(p["requests"]),
+              _g(p["ompl_plans"]), _g(p["wall_s"]), _g(p["plans_per_s"])] for p in report["planning"]], markdown)))
+    e = report.get("e2e")
+    if e:
+        out.append(("End to end", _table(
+            ["trials", "total s", "planning s", "replanning s (replans)", "simulation s", "reporting s",
+             "planning share"],
+            [[_g(e["trials"]), _g(e["total_s"]), _g(e["planning_s"]), f"{_g(e['replanning_s'])} ({e['replans']})",
+              _g(e["simulation_s"]), _g(e["reporting_s"]), _g(e["planning_fraction"])]], markdown)))
+    if report.get("targets"):
+        out.append(("Targets (issue 4)", _table(
+            ["target", "value", "threshold", "met", "note"],
+            [[t["target"], _g(t["value"]), t["threshold"], "–" if t["met"] is None else ("yes" if t["met"] else "no"),
+              t["note"]] for t in report["targets"]], markdown)))
+    return out
+
+
+def format_report(report: dict) -> str:
+    m = report["machine"]
+    head = (f"bivo bench · {m['label']} · {m['device_kind']} · jax {report['software']['jax']} · "
+            f"{report['precision']} · {report['date_utc']}")
+    parts = [head]
+    for title, table in report_tables(report):
+        parts += ["", title, table]
+    a = report.get("agreement")
+    if a:
+        parts += ["", f"oracle vs simulator (B = {a['batch']}, {a['precision']}): {a['same_status_and_end_tick']}"
+                      f"/{a['trials']} trials with the same status and end tick"]
+    return "\n".join(parts)
+
+
+def markdown_run_block(report: dict) -> str:
+    """The dated block of one run (one machine, one precision)."""
+    m, s = report["machine"], report["software"]
+    c = report["code"]
+    lines = [
+        f"### {report['precision']} · {report['date_utc'][:10]}",
+        "",
+        f"- command: `{report['command']}`",
+        f"- date: {report['date_utc']} (UTC); wall time of the run {_g(report.get('wall_s'))} s",
+        f"- machine: {m['platform']}, {m['cpu_count']} CPU cores, device {m['device_kind']} "
+        f"({m['backend']}, {m['device_count']} device(s)); load average at start {m.get('load_average_start')}",
+        f"- software: Python {s['python']}, jax {s['jax']}, jaxlib {s['jaxlib']}, numpy {s['numpy']}",
+        f"- code: commit {c['git_commit']}" + (f", uncommitted changes in {', '.join(c['git_dirty'])}" if c['git_dirty']
+                                               else "") + f"; sim.py {c['sim_py_sha256']}, runner.py {c['runner_py_sha256']}",
+        f"- trials: {report['trials']['distinct']} distinct default pick-and-place trials (seed "
+        f"{report['settings']['seed']}), {report['trials']['legs']} legs x {report['trials']['waypoints']} waypoints; "
+        f"steady state {report['settings']['iterations']} iterations after {report['settings']['warmup']}",
+    ]
+    for title, table in report_tables(report, markdown=True):
+        lines += ["", f"**{title}**", "", table]
+    a = report.get("agreement")
+    if a:
+        lines += ["", f"Oracle vs simulator on the oracle's trials (B = {a['batch']}, {a['precision']}): "
+                      f"{a['same_status_and_end_tick']}/{a['trials']} with the same status and end tick."]
+    return "\n".join(lines)
+
+
+def _block(kind: str, key: str) -> tuple[str, str]:
+    return f"<!-- bench:{kind} {key} -->", f"<!-- bench:end-{kind} {key} -->"
+
+
+def upsert_markdown(text: str, report: dict) -> str:
+    """Put this run's block into the document: one section per machine, one block per
+    precision within it; a block for the same machine and precision is replaced,
+    everything else (other machines, hand-written text) is kept."""
+    label = report["machine"]["label"]
+    run_key = f"{label} | {report['precision']}"
+    block = "\n".join([_block("run", run_key)[0], markdown_run_block(report), _block("run", run_key)[1]])
+    m_begin, m_end = _block("machine", label)
+    if MARK_MACHINES_BEGIN not in text:
+        text = text.rstrip("\n") + ("\n\n" if text.strip() else "") + f"{MARK_MACHINES_BEGIN}\n{MARK_MACHINES_END}\n"
+    if m_begin not in text:
+        section = f"{m_begin}\n## {label}\n\n{m_end}\n"
+        text = text.replace(MARK_MACHINES_END, section + MARK_MACHINES_END, 1)
+    i, j = text.index(m_begin), text.index(m_end)
+    section = text[i:j]
+    r_begin, r_end = _block("run", run_key)
+    if r_begin in section and r_end in section:
+        a, b = section.index(r_begin), section.index(r_end) + len(r_end)
+        section = section[:a] + block + section[b:]
+    else:
+        section = section.rstrip("\n") + "\n\n" + block + "\n"
+    return text[:i] + section + text[j:]
+
+
+def write_markdown(report: dict, path: str | os.PathLike = DEFAULT_DOC) -> Path:
+    path = Path(path)
+    text = path.read_text() if path.exists() else "# Benchmarks\n"
+    _atomic_write_text(path, upsert_markdown(text, report))
+    return path
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(report: dict, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    _atomic_write_text(path, json.dumps(report, indent=1, default=_json_default) + "\n")
+    return path
+
+
+# ---- command line ---------------------------------------------------------------------------
+
+
+def _sizes(text: str) -> tuple[int, ...]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--sizes {text!r}: expected comma-separated batch sizes, e.g. 100,1000,1e4")
+    if not values or any(v != int(v) or not 1 <= v <= MAX_SIZE for v in values):
+        raise argparse.ArgumentTypeError(f"--sizes {text!r}: batch sizes must be integers in [1, {MAX_SIZE}]")
+    return tuple(int(v) for v in values)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--sizes", type=_sizes, metavar="B,B,...",
+                        help="simulator batch sizes (default 100,1000,10000; up to 10^6 and beyond as memory allows)")
+    parser.add_argument("--precision", choices=("auto", "float32", "float64"), default="auto",
+                        help="simulator precision (default auto: float64 on CPU, float32 on GPU)")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes and counts (tests, smoke runs)")
+    parser.add_argument("--out", metavar="FILE.json", default=str(DEFAULT_OUT), help=f"JSON report (default {DEFAULT_OUT})")
+    parser.add_argument("--markdown", nargs="?", const=str(DEFAULT_DOC), metavar="FILE.md",
+                        help=f"write/replace this run's section in FILE.md (default {DEFAULT_DOC})")
+    parser.add_argument("--skip-planning", action="store_true", help="no planning part")
+    parser.add_argument("--skip-e2e", action="store_true", help="no end-to-end part")
+    parser.add_argument("--oracle-trials", type=int, metavar="K", help="trials the NumPy oracle runs (default 20)")
+    parser.add_argument("--e2e-trials", type=int, metavar="N", help="trials of the end-to-end cell (default 10000)")
+    parser.add_argument("--iterations", type=int, metavar="N", help="steady-state iterations per size (default 2000)")
+    parser.add_argument("--warmup", type=int, metavar="N", help="warm-up iterations per size (default 256)")
+    parser.add_argument("--full-run-max", type=int, metavar="B",
+                        help="also run batches up to this size to their end (default 1000)")
+    parser.add_argument("--unique-trials", type=int, metavar="N",
+                        help="distinct trials built; larger batches repeat them (default 10000)")
+    parser.add_argument("--plan-requests", type=int, metavar="N", help="start/goal pairs per planning case (default 20)")
+    parser.add_argument("--seed", type=int, metavar="S", help="seed of the trials (default 0)")
+    parser.add_argument("--from-json", metavar="FILE.json",
+                        help="measure nothing: print (and with --markdown, write) an earlier report")
+
+
+def settings_from_args(args: argparse.Namespace) -> BenchSettings:
+    changes = {
+        "sizes": args.sizes, "oracle_trials": args.oracle_trials, "e2e_trials": args.e2e_trials,
+        "iterations": args.iterations, "warmup": args.warmup, "full_run_max": args.full_run_max,
+        "unique_trials": args.unique_trials, "plan_requests": args.plan_requests, "seed": args.seed,
+    }
+    changes = {k: v for k, v in changes.items() if v is not None}
+    changes.update(precision=args.precision, planning=not args.skip_planning, e2e=not args.skip_e2e)
+    return BenchSettings.quick(**changes) if args.quick else BenchSettings(**changes)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """`bivo bench`: measure (or load), print, write the JSON and optionally the docs."""
+    try:
+        settings = None if args.from_json else settings_from_args(args)
+    except ValueError as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    if args.from_json:
+        report = json.loads(Path(args.from_json).read_text())
+    else:
+        report = run_benchmark(settings)
+        print(f"wrote {write_json(report, args.out)}", file=sys.stderr)
+    print(format_report(report))
+    if args.markdown:
+        print(f"wrote {write_markdown(report, args.markdown)}", file=sys.stderr)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bivo bench", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return run_from_args(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

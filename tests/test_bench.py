@@ -1,0 +1,126 @@
+"""`bivo bench` runs and reports what it promises. No wall-clock threshold is ever
+asserted here: the targets of issue 4 are measured by the benchmark, not tested."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from bivo_jax import bench, cli
+
+SIM_KEYS = {"batch", "precision", "compile_s", "trial_ticks", "trial_ticks_per_s", "trials_per_s",
+            "tick_efficiency", "oracle_ratio", "state_bytes_per_trial", "task_bytes_per_trial",
+            "host_peak_rss_bytes", "device_peak_bytes", "full_run"}
+
+
+def positive(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+@pytest.fixture(scope="module")
+def quick_report(tmp_path_factory):
+    """One quick run through the CLI (simulator at two sizes, oracle, planning; no e2e)."""
+    tmp = tmp_path_factory.mktemp("bench")
+    out, doc = tmp / "bench.json", tmp / "benchmarks.md"
+    doc.write_text("# Benchmarks\n\nHand-written text.\n")
+    rc = cli.main(["bench", "--quick", "--skip-e2e", "--sizes", "4,8", "--out", str(out), "--markdown", str(doc)])
+    assert rc == 0
+    return json.loads(out.read_text()), doc
+
+
+def test_report_has_every_part_with_positive_finite_numbers(quick_report):
+    report, _ = quick_report
+    for key in ("date_utc", "command", "machine", "software", "settings", "simulator", "oracle", "planning",
+                "targets"):
+        assert key in report, key
+    assert report["e2e"] is None
+    assert report["machine"]["device_kind"] and report["machine"]["cpu_count"] >= 1
+    assert report["software"]["jax"]
+    assert "bench" in report["command"]
+
+    rows = report["simulator"]
+    assert [r["batch"] for r in rows] == [4, 8]
+    for r in rows:
+        assert SIM_KEYS <= set(r), SIM_KEYS - set(r)
+        for key in ("compile_s", "trial_ticks", "trial_ticks_per_s", "trials_per_s", "oracle_ratio",
+                    "state_bytes_per_trial", "task_bytes_per_trial", "host_peak_rss_bytes"):
+            assert positive(r[key]), (r["batch"], key, r[key])
+        assert 0 < r["tick_efficiency"] <= 1
+        assert r["precision"] in ("float32", "float64")
+    # the state is the loop carry of one trial: the same size at every batch
+    assert rows[0]["state_bytes_per_trial"] == rows[1]["state_bytes_per_trial"]
+    # quick mode runs B = 4 to its end: measured trials/s, every trial finished
+    full = rows[0]["full_run"]
+    assert full is not None and positive(full["trials_per_s"]) and full["mean_ticks_per_trial"] > 0
+
+    o = report["oracle"]
+    assert o["trials"] == 2 and positive(o["trial_ticks_per_s"]) and positive(o["wall_s"])
+
+    plans = report["planning"]
+    assert {(p["scene"], p["planner"], p["shortcut"], p["cache"]) for p in plans} == {
+        (s, pl, sc, c) for s in ("default", "wall") for pl in ("RRTstar", "RRTConnect") for sc in (True, False)
+        for c in ("cold", "warm")}
+    for p in plans:
+        assert positive(p["plans_per_s"]) and p["ok"] == p["requests"]
+        if p["cache"] == "warm":
+            assert p["ompl_plans"] == 0  # a warm cache plans nothing
+    # every wall-scene pair is blocked: OMPL even with the shortcut
+    assert all(p["ompl_plans"] == p["requests"] for p in plans if p["scene"] == "wall" and p["cache"] == "cold")
+
+    names = [t["target"] for t in report["targets"]]
+    assert any("state per trial" in n for n in names)
+
+
+def test_markdown_block_is_replaced_not_duplicated_and_keeps_other_text(quick_report):
+    report, doc = quick_report
+    text = doc.read_text()
+    assert "Hand-written text." in text and ("## CPU (" in text or "## GPU (" in text)
+    again = bench.upsert_markdown(text, report)
+    assert again == text  # same machine and precision: replaced in place
+    other = json.loads(json.dumps(report))
+    other["precision"] = "float32" if report["precision"] == "float64" else "float64"
+    two = bench.upsert_markdown(text, other)
+    assert two.count(f"## {report['machine']['label']}") == 1  # one section per machine
+    assert two.count("<!-- bench:run ") == 2  # one block per precision
+    gpu = json.loads(json.dumps(report))
+    gpu["machine"] = dict(report["machine"], label="GPU (H100)")
+    three = bench.upsert_markdown(two, gpu)
+    assert "## GPU (H100)" in three and three.count("<!-- bench:run ") == 3
+    assert three.index(f"## {report['machine']['label']}") < three.index("## GPU (H100)")
+
+
+def test_from_json_renders_without_measuring(quick_report, tmp_path, capsys):
+    report, _ = quick_report
+    src = tmp_path / "r.json"
+    src.write_text(json.dumps(report))
+    doc = tmp_path / "doc.md"
+    assert cli.main(["bench", "--from-json", str(src), "--markdown", str(doc)]) == 0
+    assert "trial-ticks/s" in capsys.readouterr().out
+    assert "<!-- bench:machines:begin -->" in doc.read_text()
+
+
+def test_bad_sizes_exit_with_status_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["bench", "--sizes", "10,abc"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit):
+        cli.main(["bench", "--sizes", "0"])
+
+
+def test_e2e_part_splits_the_cell(tmp_path):
+    settings = bench.BenchSettings.quick(e2e_trials=3, e2e_batch=3)
+    e = bench.bench_e2e(3, settings)
+    assert e["trials"] == 3
+    for key in ("total_s", "simulation_s", "reporting_s"):
+        assert positive(e[key]), key
+    assert e["planning_s"] >= 0 and e["replanning_s"] >= 0
+    assert 0 <= e["planning_fraction"] <= 1
+    assert sum(e["status_counts"].get(k, 0) for k in e["status_counts"] if k != "total") == 3
+
+
+def test_machine_labels():
+    assert bench.machine_label("cpu", "cpu", 2) == "CPU (2 cores)"
+    assert bench.machine_label("NVIDIA H100 80GB HBM3", "gpu", 16) == "GPU (H100)"
+    assert bench.machine_label("NVIDIA H200", "gpu", 16) == "GPU (H200)"
