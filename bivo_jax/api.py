@@ -250,7 +250,9 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
         tasks = sc.build_common_goal(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
     else:
         tasks = sc.build_deadlock(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
-    replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or 1)
+    import os
+
+    replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or os.cpu_count() or 1)
     try:
         final = simulate(stack_tasks(tasks), p, obstacles=world.obstacles, replanner=replanner,
                          max_waypoints=planner.max_waypoints + 2,  # + start and retreat point

@@ -350,7 +350,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         except Exception:
             row["cost_flops_per_iteration_body"] = None
 
-        acc = {"device_s": 0.0, "serve_s": 0.0, "ticks": 0, "slots": 0, "iterations": 0}
+        acc = {"device_s": 0.0, "serve_s": 0.0, "ticks": 0, "slots": 0, "iterations": 0, "served": 0, "calls": 0}
 
         def advance(state, tasks, n):
             t_before = np.asarray(state.t).astype(np.int64)
@@ -360,6 +360,8 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             jax.block_until_ready(state)
             dt = time.perf_counter() - t0
             ticks = int(np.sum(np.asarray(state.t).astype(np.int64) - t_before))
+            acc["served"] += int(np.sum(np.asarray(state.status) == st.SUSPENDED))
+            acc["calls"] += 1
             t0 = time.perf_counter()
             state, tasks = runner._serve_replans(state, tasks, params, replanner, trial_ids)
             serve = time.perf_counter() - t0
@@ -407,7 +409,11 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
                 "wall_s": wall,
                 "device_s": acc["device_s"],
                 "serve_s": acc["serve_s"],
-                "iterations_requested": acc["iterations"],  # the loop stops early once nothing runs
+                # the loop stops early once nothing runs; a trial that suspends mid-call
+                # idles until the call ends, so iterations can far exceed the longest trial
+                "iterations_requested": acc["iterations"],
+                "device_calls": acc["calls"],
+                "replans_served": acc["served"],
                 "trial_ticks": int(end.sum()),
                 "trials_per_s": batch / wall if wall > 0 else None,
                 "trial_ticks_per_s": float(end.sum()) / wall if wall > 0 else None,
@@ -767,18 +773,18 @@ def evaluate_targets(report: dict) -> list[dict]:
 
 
 def _g(x, digits: int = 3) -> str:
-    """A number for a table: 3 significant digits, '-' for missing."""
+    """A number for a table: 3 significant digits (1.23e5 style), '–' for missing."""
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "–"
     if isinstance(x, bool):
         return "yes" if x else "no"
     if isinstance(x, int) and abs(x) < 100_000:
         return str(x)
-    ax = abs(x)
-    if ax != 0 and (ax >= 1e5 or ax < 1e-2):
-        m, e = f"{x:.{digits - 1}e}".split("e")
-        return f"{m}e{int(e)}"
-    return f"{x:.{digits}g}"
+    text = f"{x:.{digits}g}"
+    if "e" in text:
+        mantissa, exponent = text.split("e")
+        return f"{mantissa}e{int(exponent)}"
+    return text
 
 
 def _mib(x) -> str:
@@ -828,9 +834,11 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
     if e:
         out.append(("End to end", _table(
             ["trials", "total s", "planning s", "replanning s (replans)", "simulation s", "reporting s",
-             "planning share"],
+             "planning share", "final statuses"],
             [[_g(e["trials"]), _g(e["total_s"]), _g(e["planning_s"]), f"{_g(e['replanning_s'])} ({e['replans']})",
-              _g(e["simulation_s"]), _g(e["reporting_s"]), _g(e["planning_fraction"])]], markdown)))
+              _g(e["simulation_s"]), _g(e["reporting_s"]), _g(e["planning_fraction"]),
+              ", ".join(f"{k} {v}" for k, v in e.get("status_counts", {}).items() if v and k != "total")]],
+            markdown)))
     if report.get("targets"):
         out.append(("Targets (issue 4)", _table(
             ["target", "value", "threshold", "met", "note"],
@@ -863,7 +871,8 @@ def markdown_run_block(report: dict) -> str:
         f"- command: `{report['command']}`",
         f"- date: {report['date_utc']} (UTC); wall time of the run {_g(report.get('wall_s'))} s",
         f"- machine: {m['platform']}, {m['cpu_count']} CPU cores, device {m['device_kind']} "
-        f"({m['backend']}, {m['device_count']} device(s)); load average at start {m.get('load_average_start')}",
+        f"({m['backend']}, {m['device_count']} device(s)); load average (1, 5, 15 min) at start {_load(m.get('load_average_start'))}, "
+        f"at end {_load(m.get('load_average_end'))}",
         f"- software: Python {s['python']}, jax {s['jax']}, jaxlib {s['jaxlib']}, numpy {s['numpy']}",
         f"- code: commit {c['git_commit']}" + (f", uncommitted changes in {', '.join(c['git_dirty'])}" if c['git_dirty']
                                                else "") + f"; sim.py {c['sim_py_sha256']}, runner.py {c['runner_py_sha256']}",
@@ -873,11 +882,26 @@ def markdown_run_block(report: dict) -> str:
     ]
     for title, table in report_tables(report, markdown=True):
         lines += ["", f"**{title}**", "", table]
+        if title == "Simulator":
+            lines += [""] + [f"Full run at B = {r['batch']}: {_full_run_note(r['full_run'])}."
+                             for r in report.get("simulator") or [] if r.get("full_run")]
     a = report.get("agreement")
     if a:
         lines += ["", f"Oracle vs simulator on the oracle's trials (B = {a['batch']}, {a['precision']}): "
                       f"{a['same_status_and_end_tick']}/{a['trials']} with the same status and end tick."]
     return "\n".join(lines)
+
+
+def _full_run_note(f: dict) -> str:
+    calls = f.get("device_calls")
+    return (f"{f['iterations_requested']} loop iterations" + (f" in {calls} device calls" if calls else "")
+            + f" for a longest trial of {f['max_ticks_per_trial']} ticks (mean {f['mean_ticks_per_trial']:.0f}); "
+            + (f"{f['replans_served']} replans served, " if "replans_served" in f else "")
+            + f"device {_g(f['device_s'])} s + host serving {_g(f['serve_s'])} s; {f['ok']} trials ok")
+
+
+def _load(values) -> str:
+    return "–" if not values else " / ".join(f"{v:.2f}" for v in values)
 
 
 def _block(kind: str, key: str) -> tuple[str, str]:

@@ -665,8 +665,10 @@ def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_d
     fast = 1 - slow
     goal = st_.goal
     rem = st_.path_len - st_.s
-    # the other arm is DONE and will never move: replan around it (once per leg)
+    # the other arm is DONE and will never move: replan around it (once per leg); a leg
+    # already detoured around it goes on at v0: the detour was the response
     done_case = found & (st_.phase[fast] == DONE) & ~st_.done_replanned[slow] & replan_done_arm
+    detoured = found & (st_.phase[fast] == DONE) & st_.done_replanned[slow] & replan_done_arm
     g_to_done = _dist(goal[slow], st_.pos[fast])
     radius = jnp.where(g_to_done < sp.detection_range + 0.005, sp.safety_radius, sp.detection_range + 0.005)
     goal_blocked = done_case & (g_to_done < sp.safety_radius)
@@ -680,8 +682,6 @@ def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_d
         req_center=jnp.where(ask, st_.pos[fast], st_.req_center),
         req_size=jnp.where(ask, radius, st_.req_size),
     )
-    # a leg already detoured around the DONE arm goes on at v0: the detour was the response
-    detoured = found & (st_.phase[fast] == DONE) & st_.done_replanned[slow] & replan_done_arm
     found = found & ~detoured
     path_case = found & ~done_case
     st_ = st_.replace(collisions_detected=st_.collisions_detected + found)
@@ -896,7 +896,8 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
         valid = (before.status == st.RUNNING) & (new.t > s.t)
         rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.slow, estop=new.estop, held=new.held,
                    velocity_adjustments=new.velocity_adjustments, adjustment_updates=new.adjustment_updates,
-                   emergency_stops=new.emergency_stops, path_recalculations=new.path_recalculations, valid=valid)
+                   emergency_stops=new.emergency_stops, path_recalculations=new.path_recalculations,
+                   predictions=new.predictions, collisions_detected=new.collisions_detected, valid=valid)
         return new, rec
 
     return jax.lax.scan(body, state, None, length=chunk)
