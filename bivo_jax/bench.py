@@ -27,10 +27,12 @@ Methodology (docs/benchmarks.md repeats it for readers of the numbers):
   suspended or finished does not advance). Between chunks suspended trials are
   served by `runner._serve_replans` with `stand_in_replanner` (deterministic,
   no OMPL), whose host time is reported apart (`serve_s`).
-* trials/s: for B <= `full_run_max` the batch is run on to its end and
-  trials/s = B / (device + serve wall from tick 0); otherwise
-  trial-ticks/s / (mean ticks of a finished trial, from the largest full run,
-  else from the oracle trials), marked `estimated`.
+* trials/s: for B <= `full_run_max` the same batch is run again from tick 0 to
+  its last trial by the production loop, `runner.simulate` (same stand-in
+  replanner; the executable compiled above is reused from JAX's cache), and
+  trials/s = B / its wall time; otherwise trial-ticks/s / (mean ticks of a
+  finished trial, from the largest full run, else from the oracle trials),
+  marked `estimated`.
 * Peak memory is the process-wide maximum so far (host RSS from `getrusage`,
   device `peak_bytes_in_use`); sizes run in increasing order.
 
@@ -303,11 +305,73 @@ def _finished(state) -> "Any":
     return (s != st.RUNNING) & (s != st.SUSPENDED)
 
 
+def _prepare_like_simulate(runner, arrs, params, obstacles, dtype):
+    """`runner._prepare` with the replan-slot capacity `runner.simulate` uses, so that the
+    executable compiled here is the one `simulate` then finds in JAX's cache."""
+    import inspect
+
+    sim_default = inspect.signature(runner.simulate).parameters.get("max_waypoints")
+    n_params = len(inspect.signature(runner._prepare).parameters)
+    if sim_default is not None and n_params >= 6:
+        return runner._prepare(arrs, params, obstacles, dtype, None, sim_default.default)
+    return runner._prepare(arrs, params, obstacles, dtype, None)
+
+
+class _CountingReplanner:
+    """Wraps a replanner to count the requests it serves."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+
+    def __call__(self, req):
+        self.calls += 1
+        return self.inner(req)
+
+
+def _timed_serving(runner):
+    """Context manager timing `runner._serve_replans` (host serving) inside `simulate`."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def patch():
+        box = {"s": 0.0, "calls": 0}
+        original = getattr(runner, "_serve_replans", None)
+        if original is None:
+            yield box
+            return
+
+        def timed(*args, **kwargs):
+            import jax
+
+            jax.block_until_ready(args[0])  # the chunk before it ran asynchronously: not serving time
+            t0 = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                box["s"] += time.perf_counter() - t0
+                box["calls"] += 1
+
+        runner._serve_replans = timed
+        try:
+            yield box
+        finally:
+            runner._serve_replans = original
+
+    return patch()
+
+
 def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obstacles=None, replanner=None) -> dict:
     """Throughput, compile time and memory of the jitted simulator at batch size `batch`.
 
     arrs: TaskArrays of the distinct trials; the batch is their first `batch`
-    rows, or them repeated (on the device) when `batch` exceeds their count.
+    rows, or them repeated when `batch` exceeds their count (on the device for
+    the steady state, on the host for the full run).
+
+    Steady state: the core driven directly (`runner._prepare`, `sim.run_chunk`
+    compiled ahead of time). Full run (batch <= settings.full_run_max): the
+    production loop, `runner.simulate`, from tick 0 to the last trial, its
+    straggler handling included; the executable compiled here is reused from
+    JAX's cache, recompiles for smaller straggler batches are not.
     """
     import jax
     import jax.numpy as jnp
@@ -328,7 +392,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
     with jax.enable_x64(precision == "float64"):
         base = arrs.take(np.arange(batch)) if batch <= n_unique else arrs
         t0 = time.perf_counter()
-        sp, tasks, cfg, state = runner._prepare(base, params, obstacles, dtype, None)
+        sp, tasks, cfg, state = _prepare_like_simulate(runner, base, params, obstacles, dtype)
         if batch > n_unique:
             idx = jnp.arange(batch) % n_unique
             tasks = jax.tree.map(lambda x: x[idx], tasks)
@@ -350,9 +414,8 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         except Exception:
             row["cost_flops_per_iteration_body"] = None
 
-        acc = {"device_s": 0.0, "serve_s": 0.0, "ticks": 0, "slots": 0, "iterations": 0, "served": 0, "calls": 0}
-
         def advance(state, tasks, n):
+            """n loop iterations on the device, then host serving: (state, tasks, device s, serve s, ticks, slots)."""
             t_before = np.asarray(state.t).astype(np.int64)
             running = int(np.sum(np.asarray(state.status) == st.RUNNING))
             t0 = time.perf_counter()
@@ -360,22 +423,13 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             jax.block_until_ready(state)
             dt = time.perf_counter() - t0
             ticks = int(np.sum(np.asarray(state.t).astype(np.int64) - t_before))
-            acc["served"] += int(np.sum(np.asarray(state.status) == st.SUSPENDED))
-            acc["calls"] += 1
             t0 = time.perf_counter()
             state, tasks = runner._serve_replans(state, tasks, params, replanner, trial_ids)
-            serve = time.perf_counter() - t0
-            acc["device_s"] += dt
-            acc["serve_s"] += serve
-            acc["ticks"] += ticks
-            acc["slots"] += running * n
-            acc["iterations"] += n
-            return state, tasks, dt, serve, ticks, running * n
+            return state, tasks, dt, time.perf_counter() - t0, ticks, running * n
 
-        # Warm-up: the first call (the compiled executable's first run) and the
-        # tick-0 burst, when every trial wants a prediction and there are B/64 slots.
-        t0 = time.perf_counter()
-        state, tasks, dt, serve, ticks, _ = advance(state, tasks, max(1, settings.warmup))
+        # Warm-up: the executable's first run and the tick-0 burst, when every
+        # trial wants a prediction and there are only B/64 prediction slots.
+        state, tasks, dt, _, ticks, _ = advance(state, tasks, max(1, settings.warmup))
         row["warmup_iterations"] = max(1, settings.warmup)
         row["warmup_s"] = dt
         row["warmup_trial_ticks_per_s"] = ticks / dt if dt > 0 else None
@@ -397,33 +451,36 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         # Fraction of (running trial x iteration) slots that advanced a clock:
         # the rest waited for a prediction slot (or were suspended mid-chunk).
         row["tick_efficiency"] = steady["ticks"] / steady["slots"] if steady["slots"] else None
+        del state, tasks
+        gc.collect()
 
         row["full_run"] = None
         if batch <= settings.full_run_max:
-            while not np.all(_finished(state)):
-                state, tasks, *_ = advance(state, tasks, 4096)
-            end = np.asarray(state.end_tick).astype(np.int64)
-            status = np.asarray(state.status)
-            wall = acc["device_s"] + acc["serve_s"]
+            full_arrs = base if batch <= n_unique else arrs.take(np.arange(batch) % n_unique)
+            counting = _CountingReplanner(replanner)
+            with _timed_serving(runner) as serving:
+                t0 = time.perf_counter()
+                final = runner.simulate(full_arrs, params, obstacles=obstacles, replanner=counting,
+                                        trial_ids=np.arange(batch), precision=precision)
+                wall = time.perf_counter() - t0
+            end = np.asarray(final["end_tick"]).astype(np.int64)
+            status = np.asarray(final["status"])
+            k = max(settings.oracle_trials, 0)
             row["full_run"] = {
                 "wall_s": wall,
-                "device_s": acc["device_s"],
-                "serve_s": acc["serve_s"],
-                # the loop stops early once nothing runs; a trial that suspends mid-call
-                # idles until the call ends, so iterations can far exceed the longest trial
-                "iterations_requested": acc["iterations"],
-                "device_calls": acc["calls"],
-                "replans_served": acc["served"],
+                "serve_s": serving["s"],
+                "device_calls": serving["calls"],
+                "replans_served": counting.calls,
                 "trial_ticks": int(end.sum()),
                 "trials_per_s": batch / wall if wall > 0 else None,
                 "trial_ticks_per_s": float(end.sum()) / wall if wall > 0 else None,
                 "mean_ticks_per_trial": float(end.mean()),
                 "max_ticks_per_trial": int(end.max()),
                 "ok": int(np.sum(status == st.OK)),
-                "end_tick": end.tolist()[: max(settings.oracle_trials, 0)],
-                "status": status.astype(int).tolist()[: max(settings.oracle_trials, 0)],
+                "end_tick": end.tolist()[:k],
+                "status": status.astype(int).tolist()[:k],
             }
-        del state, tasks, compiled
+        del compiled
     gc.collect()
     row["host_peak_rss_bytes"] = _host_peak_rss_bytes()
     row.update(_device_memory())
@@ -883,8 +940,9 @@ def markdown_run_block(report: dict) -> str:
     for title, table in report_tables(report, markdown=True):
         lines += ["", f"**{title}**", "", table]
         if title == "Simulator":
-            lines += [""] + [f"Full run at B = {r['batch']}: {_full_run_note(r['full_run'])}."
-                             for r in report.get("simulator") or [] if r.get("full_run")]
+            for r in report.get("simulator") or []:
+                if r.get("full_run"):
+                    lines += ["", f"Full run at B = {r['batch']}: {_full_run_note(r['full_run'])}."]
     a = report.get("agreement")
     if a:
         lines += ["", f"Oracle vs simulator on the oracle's trials (B = {a['batch']}, {a['precision']}): "
@@ -894,10 +952,10 @@ def markdown_run_block(report: dict) -> str:
 
 def _full_run_note(f: dict) -> str:
     calls = f.get("device_calls")
-    return (f"{f['iterations_requested']} loop iterations" + (f" in {calls} device calls" if calls else "")
-            + f" for a longest trial of {f['max_ticks_per_trial']} ticks (mean {f['mean_ticks_per_trial']:.0f}); "
-            + (f"{f['replans_served']} replans served, " if "replans_served" in f else "")
-            + f"device {_g(f['device_s'])} s + host serving {_g(f['serve_s'])} s; {f['ok']} trials ok")
+    return (f"`runner.simulate` from tick 0 to the last trial in {_g(f['wall_s'])} s"
+            + (f" ({calls} device calls, host serving {_g(f['serve_s'])} s" if calls else " (")
+            + f", {f['replans_served']} replans served); longest trial {f['max_ticks_per_trial']} ticks, "
+            f"mean {f['mean_ticks_per_trial']:.0f}; {f['ok']} of the trials ok")
 
 
 def _load(values) -> str:

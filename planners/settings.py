@@ -109,7 +109,7 @@ class PlannerSettings:
     planner: str = "RRTstar"
     force_planner: bool = False
     cost_factor: float = 1.05
-    max_iterations: int = 5000
+    max_iterations: int = 1000  # deterministic budget; replans around a box never meet the cost threshold
     max_wall_s: float = 10.0
     range: float | None = None
     clearance: float = 0.0
