@@ -17,6 +17,7 @@
 #   SIZES64       float64 batch sizes (default 10000,100000,1000000)
 #   FULL_RUN_MAX  run batches up to this size to their end for a measured trials/s
 #                 (default 1000000: the "10^6 trials in <= 60 s" target)
+#   ALLOW_CPU=1   run even where JAX sees no accelerator (to try the script out)
 #
 # Writes into OUT_DIR: gpu_float32.json, gpu_float64.json, their logs, and benchmarks.md,
 # a copy of docs/benchmarks.md with this machine's GPU section filled in. Bring the
@@ -39,7 +40,7 @@ DOC="$OUT_DIR/benchmarks.md"
 if [ ! -f "$DOC" ] && [ -f docs/benchmarks.md ]; then cp docs/benchmarks.md "$DOC"; fi
 
 "$PYTHON" -c 'import jax; print("jax", jax.__version__, jax.devices())'
-if [ "$("$PYTHON" -c 'import jax; print(jax.default_backend())')" = cpu ]; then
+if [ "${ALLOW_CPU:-0}" != 1 ] && [ "$("$PYTHON" -c 'import jax; print(jax.default_backend())')" = cpu ]; then
     echo "gpu_bench.sh: JAX sees no accelerator; install JAX's CUDA build (or use bivo bench on the CPU)" >&2
     exit 1
 fi
