@@ -1075,6 +1075,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         report = json.loads(Path(args.from_json).read_text())
     else:
         report = run_benchmark(settings)
+        if getattr(args, "invocation", None):  # called as `bivo bench ...` (cli.main), maybe in-process
+            report["command"] = shlex.join(args.invocation)
         print(f"wrote {write_json(report, args.out)}", file=sys.stderr)
     print(format_report(report))
     if args.markdown:

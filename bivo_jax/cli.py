@@ -134,6 +134,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "run":
         return _run(args)
     if args.command == "bench":
+        args.invocation = ["bivo", *argv]
         return importlib.import_module("bivo_jax.bench").run_from_args(args)
     parser.print_help(sys.stderr)
     return 2
