@@ -392,6 +392,7 @@ class Context:
     findings: list[Finding] = dataclasses.field(default_factory=list)
     headline: dict[str, Any] = dataclasses.field(default_factory=dict)
     figures: list[Path] = dataclasses.field(default_factory=list)
+    discussion: Path | None = None
 
     def describe(self, values) -> dict[str, float]:
         return stats.describe(values, n_resamples=self.n_resamples, seed=self.seed)
@@ -680,6 +681,9 @@ def section_table_4_4_1(ctx: Context) -> None:
                               [("model", "model", models, model_name)]),
               "The other metrics per trial, mean ± sd [95 % CI]:")
     doc.table(_status_table(rows, ["model"], {"model": model_name}), "Final status counts:")
+    robust = _ok_only_views(rows, models)
+    doc.table(robust, "A trial that ends early (an unresolved deadlock) pulls the all-trials mean down, so the "
+                      "same metrics on the trials that ended `ok`, and medians over all trials:")
 
     pairs = [("vo", "independent"), ("vo", "hcsm"), ("vo", "sequential"), ("hcsm", "independent"),
              ("vo", "fsm"), ("hcsm", "fsm")]
@@ -702,6 +706,14 @@ def section_table_4_4_1(ctx: Context) -> None:
             ratios.append({"ratio": f"VO / {model_name(other)} completion time",
                            "thesis": fmt(thesis_ratio), "ours": fmt(means["vo"] / means[other])})
             ctx.headline[f"time_ratio_{thesis_other or other}"] = means["vo"] / means[other]
+    vo_ok = _ok_keys(rows, "vo")
+    for other, thesis_other in ((ind, "independent"), ("hcsm", "hcsm")):
+        if "vo" in means and other in means and vo_ok:
+            a, b = _mean_on(rows, "vo", vo_ok), _mean_on(rows, other, vo_ok)
+            thesis_ratio = ref["vo"]["completion_time_s"][0] / ref[thesis_other]["completion_time_s"][0]
+            ratios.append({"ratio": f"VO / {model_name(other)} completion time, on the {len(vo_ok)} trials VO ended ok",
+                           "thesis": fmt(thesis_ratio), "ours": fmt(a / b)})
+            ctx.headline[f"time_ratio_ok_{thesis_other}"] = a / b
     for other in (ind, "hcsm"):
         te_vo, te_o = _cell(summary, "task_error", model="vo"), _cell(summary, "task_error", model=other)
         if te_vo and te_o and te_o["mean"] > 0:
@@ -768,6 +780,36 @@ def section_table_4_4_1(ctx: Context) -> None:
         ctx.findings.append(Finding(
             claim="task error: VO < HCSM < Independent FSM",
             thesis="0.15 < 0.95 < 3.2", ours=text, agrees=order == expect))
+
+
+def _ok_keys(rows: pd.DataFrame, model: str) -> set:
+    r = rows[(rows["model"].astype(str) == model) & (rows["status"].astype(str) == "ok")]
+    return set(zip(r["seed"].astype(int), r["trial"].astype(int)))
+
+
+def _mean_on(rows: pd.DataFrame, model: str, keys: set, metric: str = "completion_time_s") -> float:
+    r = rows[rows["model"].astype(str) == model]
+    mask = [k in keys for k in zip(r["seed"].astype(int), r["trial"].astype(int))]
+    return float(r.loc[mask, metric].mean())
+
+
+def _ok_only_views(rows: pd.DataFrame, models: Sequence[str]) -> pd.DataFrame:
+    out = []
+    for model in models:
+        r = rows[rows["model"].astype(str) == model]
+        ok = r[r["status"].astype(str) == "ok"]
+        t_ok = ok["completion_time_s"]
+        out.append({
+            "model": model_name(model),
+            "ok trials": len(ok),
+            "completion time, ok trials (s)": fmt_mean_sd(t_ok.mean(), t_ok.std(), "completion_time_s") if len(ok) else "–",
+            "velocity adjustments, ok trials": fmt_mean_sd(ok["velocity_adjustments"].mean(),
+                                                           ok["velocity_adjustments"].std(), "velocity_adjustments")
+            if len(ok) else "–",
+            "median completion time (s)": fmt(r["completion_time_s"].median(), "completion_time_s"),
+            "median velocity adjustments": fmt(r["velocity_adjustments"].median(), "velocity_adjustments"),
+        })
+    return pd.DataFrame(out)
 
 
 def section_stress(ctx: Context) -> None:
@@ -1071,6 +1113,36 @@ def section_differences(ctx: Context) -> None:
     doc.table(table)
 
 
+def section_discussion(ctx: Context) -> None:
+    """The hand-written discussion (`--discussion FILE.md`), verbatim, under its own heading."""
+    if ctx.discussion is None:
+        return
+    ctx.doc.heading("Discussion")
+    add_markdown(ctx.doc, Path(ctx.discussion).read_text(encoding="utf-8"))
+
+
+def add_markdown(doc: Document, text: str) -> None:
+    """Add simple Markdown to `doc`: blank-line separated paragraphs, `- ` bullet
+    lists (continuation lines indented) and `###`/`####` headings."""
+    for chunk in re.split(r"\n\s*\n", text.strip()):
+        lines = [ln.rstrip() for ln in chunk.splitlines() if ln.strip()]
+        if not lines:
+            continue
+        head = re.match(r"^(#{2,6})\s+(.*)$", lines[0])
+        if head and len(lines) == 1:
+            doc.heading(head.group(2), level=max(3, len(head.group(1))))
+        elif lines[0].startswith("- "):
+            items: list[str] = []
+            for ln in lines:
+                if ln.startswith("- "):
+                    items.append(ln[2:].strip())
+                elif items:
+                    items[-1] += " " + ln.strip()
+            doc.bullets(items)
+        else:
+            doc.para(" ".join(ln.strip() for ln in lines))
+
+
 def section_closing(ctx: Context) -> None:
     doc = ctx.doc
     doc.heading("Closing note")
@@ -1141,7 +1213,8 @@ def section_methods(ctx: Context) -> None:
     if ctx.cells:
         cells = pd.DataFrame([{"cell": c["cell_id"], "scenario": c["spec"]["scenario"],
                                "model": c["spec"]["model"], "trials": c.get("rows"),
-                               "compute (s)": fmt(c.get("compute_wall_s"), "_s")} for c in ctx.cells])
+                               "compute (s)": fmt(c.get("compute_wall_s"), "_s"),
+                               "computed on": c.get("machine", "–")} for c in ctx.cells])
         doc.table(cells, "Cells (id = readable slug of the non-default parameters + hash of the spec):")
 
 
@@ -1154,6 +1227,7 @@ SECTIONS = (
     section_velocity_profiles,
     section_trace,
     section_differences,
+    section_discussion,
     section_closing,
     section_methods,
 )
@@ -1176,11 +1250,13 @@ def build_report(
     n_resamples: int = stats.DEFAULT_RESAMPLES,
     seed: int = 0,
     df: pd.DataFrame | None = None,
+    discussion: str | Path | None = None,
 ) -> dict[str, Path]:
     """Write report.md, report.html and the figures for the results under `results_dir`.
 
     `df` replaces the rows read from `results_dir` (its cell and sweep
-    manifests are still read there). Returns {"markdown", "html", "figures"}.
+    manifests are still read there). `discussion`: a Markdown file inserted
+    verbatim as the report's "Discussion" section. Returns {"markdown", "html", "figures"}.
     """
     from sweeps.runner import load_cells, load_results, load_sweeps
 
@@ -1188,7 +1264,8 @@ def build_report(
     out.mkdir(parents=True, exist_ok=True)
     rows = load_results(results_dir) if df is None else df
     ctx = Context(df=prepare(rows), out=out, doc=Document(title), results_dir=results_dir,
-                  cells=load_cells(results_dir), sweeps=load_sweeps(results_dir), n_resamples=n_resamples, seed=seed)
+                  cells=load_cells(results_dir), sweeps=load_sweeps(results_dir), n_resamples=n_resamples, seed=seed,
+                  discussion=Path(discussion) if discussion is not None else None)
     for old in out.glob("fig_*.png"):
         old.unlink()
     for section in SECTIONS:
@@ -1208,11 +1285,14 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--resamples", type=int, default=stats.DEFAULT_RESAMPLES, metavar="N",
                         help=f"bootstrap resamples (default {stats.DEFAULT_RESAMPLES})")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="bootstrap seed (default 0)")
+    parser.add_argument("--discussion", metavar="FILE.md", default=None,
+                        help="Markdown file inserted verbatim as the report's Discussion section")
     return parser
 
 
 def report_main(argv: Sequence[str] | None = None) -> int:
-    """`bivo report RESULTS_DIR [--out DIR] [--title T] [--resamples N] [--seed S]`; exit status 0, or 2."""
+    """`bivo report RESULTS_DIR [--out DIR] [--title T] [--resamples N] [--seed S] [--discussion FILE.md]`;
+    exit status 0, or 2."""
     args = _parser().parse_args(argv)
     results = Path(args.results)
     if not results.is_dir():
@@ -1221,7 +1301,11 @@ def report_main(argv: Sequence[str] | None = None) -> int:
     if args.resamples < 1:
         print(f"error: --resamples {args.resamples}: must be >= 1", file=sys.stderr)
         return 2
-    paths = build_report(results, args.out, title=args.title, n_resamples=args.resamples, seed=args.seed)
+    if args.discussion is not None and not Path(args.discussion).is_file():
+        print(f"error: --discussion {args.discussion}: no such file", file=sys.stderr)
+        return 2
+    paths = build_report(results, args.out, title=args.title, n_resamples=args.resamples, seed=args.seed,
+                         discussion=args.discussion)
     print(f"wrote {paths['markdown']}, {paths['html']} and {len(paths['figures'])} figures")
     return 0
 

@@ -12,12 +12,15 @@ trial batch appears once, in `_iteration` (STYLE §2):
 
 Predictions are rare (a few dozen per trial against ~10⁴ ticks) but each
 walks a horizon of thousands of ticks, so computing one for every trial on
-every tick (which `vmap` of a `cond` would do) is out of the question.
-Instead each iteration gathers at most `predict_slots` trials whose
-prediction is due, predicts for those, and scatters them back; a due trial
-that found no slot simply does not advance this iteration. Every trial has its
-own clock `t`, so waiting changes nothing in its result (SPEC §11): the same
-mechanism suspends a trial while the host plans a deadlock escape.
+every tick (which `vmap` of a `cond` would do) is out of the question. Leg
+ends and pause ends are rarer still, and bookkeeping touches most of the
+state. So each iteration first marks booked every trial whose bookkeeping is
+a no-op (`booking_due` is a cheap test), then gathers at most `slots(B)`
+trials whose bookkeeping or prediction is due, books and predicts those, and
+scatters them back; a due trial that found no slot simply does not advance
+this iteration. Every trial has its own clock `t`, so waiting changes nothing
+in its result (SPEC §11): the same mechanism suspends a trial while the host
+plans a deadlock escape.
 
 The collision run (SPEC §5) is found exactly at tick resolution, without
 evaluating every tick: blocks of `BLOCK` ticks are evaluated and the gaps
@@ -832,38 +835,99 @@ class SimConfig:
 
     mode: int = PICK_AND_PLACE
     model: int = VO  # VO, INDEPENDENT, HCSM or SEQUENTIAL
-    predict_slots: int = 0  # 0: automatic (ceil(B / 64), at least 1)
+    predict_slots: int = 0  # trials booked/predicted per iteration; 0: automatic (ceil(B / 64), at least 1)
     arm_model: ArmModel = PointArms()
     replan_done_arm: bool = True
+    ticks_per_iteration: int = 1  # ticks a trial may advance per loop iteration
 
     def slots(self, b: int) -> int:
         k = self.predict_slots or max(1, -(-b // 64))
         return min(k, b)
 
 
-def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
-    """One loop iteration for the whole batch: at most one tick per trial."""
-    mode, model = cfg.mode, cfg.arm_model
-    b = state.t.shape[0]
-    coordinate = cfg.model == VO
-    state = jax.vmap(bookkeeping, in_axes=(0, 0, None, None, None))(state, tasks, sp, mode, cfg.model)
-    if not coordinate:  # the baselines never predict
-        moved = jax.vmap(advance, in_axes=(0, 0, None, None, None))(state.replace(pending=jnp.zeros_like(state.pending)),
-                                                                  tasks, sp, model, False)
-        ready = (state.status == st.RUNNING) & state.booked
-        return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
-    running = state.status == st.RUNNING
-    due = running & state.pending
-    k = cfg.slots(b)
+def booking_due(st_: State, sp: SimParams, model: int = VO) -> jax.Array:
+    """Whether this tick's bookkeeping can change anything but `booked`.
+
+    False means `bookkeeping` would only mark the tick booked: no arm has
+    arrived, no pause ends or has ended (HCSM's lock or Sequential's turn
+    blocking a leg start that is already overdue changes nothing), the trial
+    is neither complete nor timed out.
+    """
+    t = st_.t
+    arm = jnp.arange(2)
+    arrived = (st_.phase == MOVE) & (st_.path_len - st_.s <= ARRIVAL_TOL)
+    over = (st_.phase == PAUSE) & (t >= st_.pause_end)
+    if model == HCSM:
+        blocked = (st_.carrying >= 0) & (st_.bowl_lock == 1 - arm)
+    elif model == SEQUENTIAL:
+        blocked = (st_.carrying < 0) & (st_.turn != arm) & (st_.phase[::-1] != DONE)
+    else:
+        blocked = jnp.zeros(2, bool)
+    starting = over & ((t == st_.pause_end) | ~blocked)
+    event = jnp.any(arrived | starting) | jnp.all(st_.phase == DONE) | (t >= sp.max_ticks)
+    return ~st_.booked & (st_.status == st.RUNNING) & event
+
+
+def _on_slots(fn, state: State, tasks: Task, due: jax.Array, k: int) -> State:
+    """Apply the per-trial `fn(state, task)` to at most k trials where `due`
+    (gathered into slots, scattered back); the others are unchanged."""
+    b = due.shape[0]
     (idx,) = jnp.nonzero(due, size=k, fill_value=b)
     safe = jnp.minimum(idx, b - 1)
-    sub = jax.tree.map(lambda x: x[safe], state)
-    sub_tasks = jax.tree.map(lambda x: x[safe], tasks)
-    sub = jax.vmap(predict, in_axes=(0, 0, None, None, None))(sub, sub_tasks, sp, model, cfg.replan_done_arm)
-    state = jax.tree.map(lambda full, part: full.at[idx].set(part.astype(full.dtype), mode="drop"), state, sub)
+    sub = jax.vmap(fn)(jax.tree.map(lambda x: x[safe], state), jax.tree.map(lambda x: x[safe], tasks))
+    return jax.tree.map(lambda full, part: full.at[idx].set(part.astype(full.dtype), mode="drop"), state, sub)
+
+
+def _book_quiet(cfg: SimConfig, sp: SimParams, state: State) -> tuple[State, jax.Array]:
+    """Mark booked every running trial whose bookkeeping is a no-op; return the
+    state and the trials whose bookkeeping is due."""
+    due = jax.vmap(booking_due, in_axes=(0, None, None))(state, sp, cfg.model)
+    quiet = (state.status == st.RUNNING) & ~state.booked & ~due
+    return state.replace(booked=state.booked | quiet), due
+
+
+def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
+    """Steps (3)–(8) for every trial that is booked and has no prediction due."""
+    coordinate = cfg.model == VO
+    if not coordinate:  # the baselines never predict: a leg start's request is void
+        state = state.replace(pending=jnp.zeros_like(state.pending))
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
-    moved = jax.vmap(advance, in_axes=(0, 0, None, None))(state, tasks, sp, model)
+    moved = jax.vmap(advance, in_axes=(0, 0, None, None, None))(state, tasks, sp, cfg.arm_model, coordinate)
     return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
+
+
+def _book_and_predict(cfg: SimConfig, sp: SimParams, st_: State, task: Task) -> State:
+    """Steps (1) and (2) of one trial: bookkeeping, then the prediction if one is due."""
+    st_ = bookkeeping(st_, task, sp, cfg.mode, cfg.model)
+    if cfg.model != VO:  # the baselines never predict
+        return st_
+    due = (st_.status == st.RUNNING) & st_.pending
+    new = predict(st_, task, sp, cfg.arm_model, cfg.replan_done_arm)
+    return jax.tree.map(lambda n, o: jnp.where(due, n, o).astype(o.dtype), new, st_)
+
+
+def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
+    """One loop iteration for the whole batch: up to `ticks_per_iteration` ticks per trial.
+
+    The first tick: the trials whose bookkeeping is due or whose prediction is
+    due are gathered into at most `slots(B)` slots, booked and predicted there;
+    every other running trial's bookkeeping is a no-op and is only marked done.
+    Then every trial that is booked and has no prediction due moves. Further
+    ticks (ticks_per_iteration > 1) run the motion only, for the trials whose
+    bookkeeping stays a no-op; the others wait for the next iteration, on their
+    own clocks.
+    """
+    b = state.t.shape[0]
+    state, due = _book_quiet(cfg, sp, state)
+    if cfg.model == VO:
+        due = due | ((state.status == st.RUNNING) & state.pending)
+    step12 = functools.partial(_book_and_predict, cfg, sp)
+    state = _on_slots(step12, state, tasks, due, cfg.slots(b))
+    state = _tick(cfg, sp, tasks, state)
+    for _ in range(cfg.ticks_per_iteration - 1):
+        state, _ = _book_quiet(cfg, sp, state)
+        state = _tick(cfg, sp, tasks, state)
+    return state
 
 
 def _bcast(mask, x):
@@ -889,6 +953,8 @@ def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk) -
 @functools.partial(jax.jit, static_argnames=("cfg", "chunk"))
 def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk: int):
     """Like run_chunk, but records every iteration (see `runner.trace`)."""
+
+    cfg = dataclasses.replace(cfg, ticks_per_iteration=1)
 
     def body(s, _):
         before = jax.vmap(bookkeeping, in_axes=(0, 0, None, None, None))(s, tasks, sp, cfg.mode, cfg.model)

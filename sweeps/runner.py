@@ -579,8 +579,20 @@ def compute_cell(
                                        "written_at": _utc_now()})
         if on_part is not None:
             on_part(hi - lo)
-    consolidate_cell(out, cell, trials, chunk, extra={"sweep": sweep} if sweep else None)
+    extra = {"sweep": sweep} if sweep else {}
+    consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": machine_label()})
     return "computed"
+
+
+def machine_label() -> str:
+    """Where a cell was computed: JAX's default device and the simulator's precision
+    there (`precision = "auto"`), and the host's CPU count (planner processes)."""
+    import jax
+
+    from bivo_jax.runner import resolve_precision
+
+    dev = jax.devices()[0]
+    return f"{dev.platform} ({dev.device_kind}), {resolve_precision('auto')}, {os.cpu_count()} CPU cores"
 
 
 # ---- sweeps ---------------------------------------------------------------------------------

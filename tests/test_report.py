@@ -232,3 +232,24 @@ def test_recording_oracle_trace_of_a_head_on_deadlock(tmp_path):
     report.section_trace(ctx)
     assert "fig_trace_3d.png" in ctx.doc.markdown()
     assert (tmp_path / "fig_trace_3d.png").read_bytes().startswith(PNG)
+
+
+def test_discussion_file_becomes_a_section_and_cells_say_where_they_ran(results, tmp_path):
+    notes = tmp_path / "discussion.md"
+    notes.write_text("### Why times differ\n\nFirst paragraph,\nwrapped.\n\n- one `code` point\n  continued\n- two\n",
+                     encoding="utf-8")
+    out = tmp_path / "report"
+    assert report.report_main([str(results), "--out", str(out), "--resamples", "50",
+                               "--discussion", str(notes)]) == 0
+    md = (out / "report.md").read_text(encoding="utf-8")
+    disc = md.index("## Discussion")
+    assert disc < md.index("## Closing note")
+    assert "### Why times differ\n\nFirst paragraph, wrapped.\n\n- one `code` point continued\n- two\n" in md[disc:]
+    html_text = (out / "report.html").read_text(encoding="utf-8")
+    assert "<li>one <code>code</code> point continued</li>" in html_text
+    # every cell's manifest names the machine it was computed on, and the cell table shows it
+    cells = runner.load_cells(results)
+    label = runner.machine_label()
+    assert cells and all(c["machine"] == label for c in cells)
+    assert f"| {label} |" in md
+    assert report.report_main([str(results), "--out", str(out), "--discussion", str(tmp_path / "absent.md")]) == 2

@@ -57,6 +57,40 @@ def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
     few_slots = run(trials64, ids, cfg=sim.SimConfig(predict_slots=1))
     for key, v in whole.items():
         np.testing.assert_array_equal(few_slots[key], v, err_msg=f"{key} with one prediction slot")
+    two_ticks = run(trials64, ids, cfg=sim.SimConfig(ticks_per_iteration=3))
+    for key, v in whole.items():
+        np.testing.assert_array_equal(two_ticks[key], v, err_msg=f"{key} with 3 ticks per iteration")
+
+
+@pytest.mark.parametrize("model", ["vo", "hcsm", "sequential"])
+def test_skipped_bookkeeping_is_a_no_op(trials64, model):
+    """Where `booking_due` is False, the full bookkeeping changes nothing but `booked`:
+    checked on every trial at 40 points of a run, through leg ends, pauses, locks and turns."""
+    import jax
+    import jax.numpy as jnp
+
+    from bivo_jax import runner
+
+    cfg = sim.SimConfig(model=sim.MODELS[model])
+    sp, tasks, cfg, state = runner._prepare(stack_tasks(trials64[:32], 8), P, DEFAULT_SCENE.obstacles, jnp.float32,
+                                            cfg, 16)
+    book = jax.jit(jax.vmap(lambda s, t: sim.bookkeeping(s, t, sp, cfg.mode, cfg.model)))
+    due_fn = jax.jit(jax.vmap(lambda s: sim.booking_due(s, sp, cfg.model)))
+    checked = events = 0
+    for _ in range(40):
+        state = sim.run_chunk(cfg, sp, tasks, state, 450)
+        state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(32))
+        due = np.asarray(due_fn(state))
+        quiet = ~due & (np.asarray(state.status) == st.RUNNING) & ~np.asarray(state.booked)
+        booked = book(state, tasks)
+        for name, before, after in zip(state.__dataclass_fields__, jax.tree.leaves(state), jax.tree.leaves(booked)):
+            if name == "booked":
+                continue
+            same = np.asarray(before == after).reshape(32, -1).all(axis=1)
+            assert same[quiet].all(), f"{model}: bookkeeping changed {name} where booking_due is False"
+        checked += int(quiet.sum())
+        events += int(due.sum())
+    assert checked > 500 and events > 0
 
 
 def test_second_call_does_not_recompile(trials64):
