@@ -125,41 +125,70 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
             upd["fail_status"].append(st.UNRESOLVED_DEADLOCK if unresolved else st.PLANNING_FAILED)
             upd["fail_tick"].append(int(host["t"][j]))
             upd["fail_unres"].append(int(unresolved))
-    n_req = jnp.asarray(idx)
-    state = state.replace(n_replans=state.n_replans.at[n_req].add(1), req_kind=state.req_kind.at[n_req].set(sim.REQ_NONE))
-    if upd["ok_idx"]:
-        oi, oa = jnp.asarray(upd["ok_idx"]), jnp.asarray(upd["ok_arm"])
-        f = lambda v: jnp.asarray(np.asarray(v), dtype)
-        s_len = f(upd["len"])
-        slot = n_leg + oa
-        tasks = dataclasses.replace(
-            tasks,
-            slot_pts=tasks.slot_pts.at[oi, oa].set(f(upd["pts"])),
-            slot_cum=tasks.slot_cum.at[oi, oa].set(f(upd["cum"])),
-            slot_n=tasks.slot_n.at[oi, oa].set(jnp.asarray(upd["n"], jnp.int32)),
-            slot_len=tasks.slot_len.at[oi, oa].set(s_len),
-        )
-        state = state.replace(
-            path=state.path.at[oi, oa].set(slot.astype(jnp.int32)),
-            path_len=state.path_len.at[oi, oa].set(s_len),
-            s=state.s.at[oi, oa].set(0),
-            anchor_s=state.anchor_s.at[oi, oa].set(0),
-            x=state.x.at[oi, oa].set(0),
-            mode=state.mode.at[oi, oa].set(sim.FREE),
-            mu=state.mu.at[oi, oa].set(0),
-            pos=state.pos.at[oi, oa].set(f(upd["start"])),
-            path_recalculations=state.path_recalculations.at[oi].add(1),
-            pending=state.pending.at[oi].set(True),
-            status=state.status.at[oi].set(st.RUNNING),
-        )
-    if upd["fail_idx"]:
-        fi = jnp.asarray(upd["fail_idx"])
-        state = state.replace(
-            status=state.status.at[fi].set(jnp.asarray(upd["fail_status"], jnp.int32)),
-            end_tick=state.end_tick.at[fi].set(jnp.asarray(upd["fail_tick"], jnp.int32)),
-            unresolved_deadlocks=state.unresolved_deadlocks.at[fi].set(jnp.asarray(upd["fail_unres"], jnp.int32)),
-        )
+    b = state.t.shape[0]
+    size = _bucket(len(idx))
+    ok, fail = np.asarray(upd["ok_idx"], np.int64), np.asarray(upd["fail_idx"], np.int64)
+
+    def padded(values, shape, dtype_, fill=0):
+        out = np.full((size,) + shape, fill, dtype_)
+        if len(values):
+            out[: len(values)] = np.asarray(values, dtype_).reshape((len(values),) + shape)
+        return out
+
+    np_dtype = np.dtype(dtype)
+    state, tasks = _apply_replans(
+        state, tasks,
+        padded(idx, (), np.int32, b),
+        padded(ok, (), np.int32, b), padded(upd["ok_arm"], (), np.int32),
+        padded(upd["pts"], (w, 3), np_dtype), padded(upd["cum"], (w,), np_dtype, np.inf),
+        padded(upd["n"], (), np.int32, 2), padded(upd["len"], (), np_dtype), padded(upd["start"], (3,), np_dtype),
+        padded(fail, (), np.int32, b), padded(upd["fail_status"], (), np.int32),
+        padded(upd["fail_tick"], (), np.int32), padded(upd["fail_unres"], (), np.int32),
+    )
     return state, tasks
+
+
+def _bucket(n: int) -> int:
+    """Padded length of the index arrays of `_apply_replans`: a power of two, at least 8,
+    so that it compiles once per bucket rather than once per count of suspended trials."""
+    return max(8, 1 << max(0, int(n) - 1).bit_length())
+
+
+@jax.jit
+def _apply_replans(state: sim.State, tasks: sim.Task, req_idx, ok_idx, ok_arm, pts, cum, n, length, start, fail_idx,
+                   fail_status, fail_tick, fail_unres) -> tuple[sim.State, sim.Task]:
+    """The device side of `_serve_replans`. Index arrays are padded with B (out of
+    range: those updates are dropped). Trials `req_idx` had a request answered; trials
+    `ok_idx` resume on the new path in their arm's replan slot; trials `fail_idx` end."""
+    n_leg = tasks.legs_pts.shape[1]
+    drop = dict(mode="drop")
+    state = state.replace(n_replans=state.n_replans.at[req_idx].add(1, **drop),
+                          req_kind=state.req_kind.at[req_idx].set(sim.REQ_NONE, **drop))
+    tasks = dataclasses.replace(
+        tasks,
+        slot_pts=tasks.slot_pts.at[ok_idx, ok_arm].set(pts, **drop),
+        slot_cum=tasks.slot_cum.at[ok_idx, ok_arm].set(cum, **drop),
+        slot_n=tasks.slot_n.at[ok_idx, ok_arm].set(n, **drop),
+        slot_len=tasks.slot_len.at[ok_idx, ok_arm].set(length, **drop),
+    )
+    state = state.replace(
+        path=state.path.at[ok_idx, ok_arm].set(n_leg + ok_arm, **drop),
+        path_len=state.path_len.at[ok_idx, ok_arm].set(length, **drop),
+        s=state.s.at[ok_idx, ok_arm].set(0, **drop),
+        anchor_s=state.anchor_s.at[ok_idx, ok_arm].set(0, **drop),
+        x=state.x.at[ok_idx, ok_arm].set(0, **drop),
+        mode=state.mode.at[ok_idx, ok_arm].set(sim.FREE, **drop),
+        mu=state.mu.at[ok_idx, ok_arm].set(0, **drop),
+        pos=state.pos.at[ok_idx, ok_arm].set(start, **drop),
+        path_recalculations=state.path_recalculations.at[ok_idx].add(1, **drop),
+        pending=state.pending.at[ok_idx].set(True, **drop),
+        status=state.status.at[ok_idx].set(st.RUNNING, **drop),
+    )
+    return state.replace(
+        status=state.status.at[fail_idx].set(fail_status, **drop),
+        end_tick=state.end_tick.at[fail_idx].set(fail_tick, **drop),
+        unresolved_deadlocks=state.unresolved_deadlocks.at[fail_idx].set(fail_unres, **drop),
+    ), tasks
 
 
 def simulate(

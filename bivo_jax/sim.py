@@ -272,13 +272,30 @@ def point_at(pts: jax.Array, cum: jax.Array, n: jax.Array, s: jax.Array) -> jax.
     return a + (b - a) * f
 
 
+def path_row(task: Task, row: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(pts, cum, n) of row `row` of the task's paths (a leg, or replan slot row - L),
+    legs and slots padded to one width (+inf arc lengths past the end, never reached)."""
+    n_leg, w = task.legs_pts.shape[:2]
+    wr = task.slot_pts.shape[1]
+    width = max(w, wr)
+
+    def pad(pts, cum):
+        extra = width - pts.shape[0]
+        if extra == 0:
+            return pts, cum
+        return (jnp.concatenate([pts, jnp.broadcast_to(pts[-1:], (extra, 3))]),
+                jnp.concatenate([cum, jnp.full((extra,), jnp.inf, cum.dtype)]))
+
+    leg, slot = jnp.minimum(row, n_leg - 1), jnp.clip(row - n_leg, 0, 1)
+    lp, lc = pad(task.legs_pts[leg], task.legs_cum[leg])
+    sp_, sc = pad(task.slot_pts[slot], task.slot_cum[slot])
+    on_slot = row >= n_leg
+    return jnp.where(on_slot, sp_, lp), jnp.where(on_slot, sc, lc), jnp.where(on_slot, task.slot_n[slot], task.legs_n[leg])
+
+
 def arm_point(task: Task, path: jax.Array, s: jax.Array) -> jax.Array:
     """Position at arc length s along row `path` of the task's legs."""
-    n_leg = task.legs_pts.shape[0]
-    leg, slot = jnp.minimum(path, n_leg - 1), jnp.clip(path - n_leg, 0, 1)
-    on_leg = point_at(task.legs_pts[leg], task.legs_cum[leg], task.legs_n[leg], s)
-    on_slot = point_at(task.slot_pts[slot], task.slot_cum[slot], task.slot_n[slot], s)
-    return jnp.where(path >= n_leg, on_slot, on_leg)
+    return point_at(*path_row(task, path), s)
 
 
 def _dist(a, b):
@@ -558,16 +575,9 @@ def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel,
         same = seg[1:] == seg[:-1]
         return p, jnp.where(same[:, None], step, p[1:] - p[:-1])
 
-    n_leg = task.legs_pts.shape[0]
-
     def future(a):
-        row = st_.path[a]
-        leg, slot = jnp.minimum(row, n_leg - 1), jnp.clip(row - n_leg, 0, 1)
-        length = st_.path_len[a]
-        pl, dl = along(task.legs_pts[leg], task.legs_cum[leg], task.legs_n[leg], length, st_.s[a], a)
-        ps, ds_ = along(task.slot_pts[slot], task.slot_cum[slot], task.slot_n[slot], length, st_.s[a], a)
-        on_slot = row >= n_leg
-        p, dp = jnp.where(on_slot, ps, pl), jnp.where(on_slot, ds_, dl)
+        pts, cum, n = path_row(task, st_.path[a])
+        p, dp = along(pts, cum, n, st_.path_len[a], st_.s[a], a)
         p = jnp.where(moving[a], p, st_.pos[a][None, :])
         dp = jnp.where(moving[a], dp, 0)
         return p, dp

@@ -24,6 +24,7 @@ trial-ticks/s per variant, one line each.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -50,7 +51,7 @@ def _patched(variant: str):
     return saved
 
 
-def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: int) -> dict:
+def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: int, slots: int = 0) -> dict:
     from bivo_jax import runner, sim
     from bivo_jax.params import Params
     from bivo_jax.scene import DEFAULT_SCENE
@@ -61,6 +62,7 @@ def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: in
         dtype = jnp.dtype(precision)
         sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, dtype, None,
                                                 arrs.legs_pts.shape[2] + 2)
+        cfg = dataclasses.replace(cfg, predict_slots=slots)
         idx = jnp.arange(batch) % arrs.n_trials
         tasks = jax.tree.map(lambda x: x[idx], tasks)
         state = jax.tree.map(lambda x: x[idx], state)
@@ -77,7 +79,7 @@ def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: in
         for name, fn in saved.items():
             setattr(sim, name, fn)
         jax.clear_caches()
-    return {"variant": variant, "batch": batch, "ms_per_iteration": wall / iters * 1e3, "trial_ticks_per_s": ticks / wall}
+    return {"variant": variant, "batch": batch, "slots": cfg.slots(batch), "ms_per_iteration": wall / iters * 1e3, "trial_ticks_per_s": ticks / wall}
 
 
 def main(argv=None) -> int:
@@ -87,6 +89,7 @@ def main(argv=None) -> int:
     parser.add_argument("--iters", type=int, default=400, help="timed iterations (default 400)")
     parser.add_argument("--warm", type=int, default=300, help="warm-up iterations (default 300)")
     parser.add_argument("--unique", type=int, default=2000, help="distinct trials built (default 2000)")
+    parser.add_argument("--slots", type=int, default=0, help="SimConfig.predict_slots (default 0: automatic, B/64)")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ", ".join(VARIANTS))
     args = parser.parse_args(argv)
     from bivo_jax import bench
@@ -94,9 +97,9 @@ def main(argv=None) -> int:
     with jax.enable_x64(args.precision == "float64"):
         _, arrs, _ = bench.build_trials(min(args.batch, args.unique))
         print(f"device {jax.devices()[0].device_kind}, B = {args.batch}, {args.precision}, {args.iters} iterations "
-              f"after {args.warm}")
+              f"after {args.warm}, slots {args.slots or 'auto'}")
         for variant in args.variants.split(","):
-            r = measure(variant.strip(), arrs, args.batch, args.precision, args.iters, args.warm)
+            r = measure(variant.strip(), arrs, args.batch, args.precision, args.iters, args.warm, args.slots)
             print(f"{r['variant']:15s} {r['ms_per_iteration']:8.2f} ms/iteration  {r['trial_ticks_per_s']:.3g} trial-ticks/s",
                   flush=True)
     return 0
