@@ -1158,7 +1158,11 @@ def section_closing(ctx: Context) -> None:
                         f"FSM (thesis {t_vo / ref['independent']['completion_time_s'][0]:.3f}×)")
         if "time_ratio_hcsm" in h:
             bits.append(f"{h['time_ratio_hcsm']:.3f}× that of HCSM "
-                        f"(thesis {t_vo / ref['hcsm']['completion_time_s'][0]:.3f}×)")
+                        f"(thesis {t_vo / ref['hcsm']['completion_time_s'][0]:.3f}×), over all trials")
+        ok_bits = [f"{h[f'time_ratio_ok_{m}']:.3f}× that of the {model_name(m)}" for m in ("independent", "hcsm")
+                   if f"time_ratio_ok_{m}" in h]
+        if ok_bits:
+            bits.append("on the trials VO ended ok, " + " and ".join(ok_bits))
         coll = ", ".join(f"{model_name(m)} {h['collisions'][m]:.3f}" for m in names)
         te = ", ".join(f"{model_name(m)} {h['task_error'][m]:.3f}" for m in names)
         doc.para("Headline comparison: " + ("; ".join(bits) + ". " if bits else "")

@@ -253,3 +253,22 @@ def test_discussion_file_becomes_a_section_and_cells_say_where_they_ran(results,
     assert cells and all(c["machine"] == label for c in cells)
     assert f"| {label} |" in md
     assert report.report_main([str(results), "--out", str(out), "--discussion", str(tmp_path / "absent.md")]) == 2
+
+
+def test_ok_only_time_ratio_pairs_the_trials_vo_completed():
+    rows = pd.DataFrame({
+        "model": ["vo"] * 4 + ["independent"] * 4,
+        "seed": [0] * 8,
+        "trial": [0, 1, 2, 3] * 2,
+        "status": ["ok", "unresolved_deadlock", "ok", "ok", "ok", "ok", "ok", "ok"],
+        "completion_time_s": [8.0, 2.0, 10.0, 12.0, 7.0, 9.0, 8.0, 9.0],
+        "velocity_adjustments": [1, 0, 3, 2, 0, 0, 0, 0],
+    })
+    keys = report._ok_keys(rows, "vo")
+    assert keys == {(0, 0), (0, 2), (0, 3)}
+    # VO's mean on its ok trials is 10; the Independent FSM's on the same trials (7, 8, 9) is 8
+    assert report._mean_on(rows, "vo", keys) == pytest.approx(10.0)
+    assert report._mean_on(rows, "independent", keys) == pytest.approx(8.0)
+    views = report._ok_only_views(rows, ["vo", "independent"]).set_index("model")
+    assert views.loc["VO framework", "ok trials"] == 3
+    assert views.loc["VO framework", "median completion time (s)"] == report.fmt(9.0, "completion_time_s")
