@@ -79,7 +79,6 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
              pos=state.pos[idx], goal=state.goal[idx], t=state.t[idx], n_replans=state.n_replans[idx])
     )
     w = tasks.slot_pts.shape[-2]
-    n_leg = tasks.legs_pts.shape[1]
     dtype = tasks.legs_pts.dtype
     upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "n", "fail_idx", "fail_status", "fail_tick",
                           "fail_unres")}
@@ -127,7 +126,6 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
             upd["fail_unres"].append(int(unresolved))
     b = state.t.shape[0]
     size = _bucket(len(idx))
-    ok, fail = np.asarray(upd["ok_idx"], np.int64), np.asarray(upd["fail_idx"], np.int64)
 
     def padded(values, shape, dtype_, fill=0):
         out = np.full((size,) + shape, fill, dtype_)
@@ -139,10 +137,10 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
     state, tasks = _apply_replans(
         state, tasks,
         padded(idx, (), np.int32, b),
-        padded(ok, (), np.int32, b), padded(upd["ok_arm"], (), np.int32),
+        padded(upd["ok_idx"], (), np.int32, b), padded(upd["ok_arm"], (), np.int32),
         padded(upd["pts"], (w, 3), np_dtype), padded(upd["cum"], (w,), np_dtype, np.inf),
         padded(upd["n"], (), np.int32, 2), padded(upd["len"], (), np_dtype), padded(upd["start"], (3,), np_dtype),
-        padded(fail, (), np.int32, b), padded(upd["fail_status"], (), np.int32),
+        padded(upd["fail_idx"], (), np.int32, b), padded(upd["fail_status"], (), np.int32),
         padded(upd["fail_tick"], (), np.int32), padded(upd["fail_unres"], (), np.int32),
     )
     return state, tasks

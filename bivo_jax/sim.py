@@ -40,8 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
-from typing import Optional, Protocol
+from typing import Protocol
 
 import jax
 import jax.numpy as jnp
