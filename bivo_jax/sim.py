@@ -60,6 +60,8 @@ ARRIVAL_TOL = 1e-6
 GROWTH_TOL = 1e-9
 BLOCK = 32  # ticks evaluated per step of the collision-run search
 LIPSCHITZ_MARGIN = 1.001  # head-room on 2·S0 for rounding in the skip bound
+DENSE = 32  # ticks of a fast-forward window evaluated one by one where the arms' motion is not linear
+SKIP_MARGIN = 1e-6  # m: head-room for rounding in the fast-forward bounds (`quiet_ticks`)
 
 MOVE, PAUSE, DONE = 0, 1, 2
 FREE, ADJUSTED = 0, 1
@@ -244,6 +246,12 @@ class ArmModel(Protocol):
     def env_collision(self, pos: jax.Array, sp: SimParams) -> jax.Array:
         """(2, 3) tool tips -> (2,) bool: arm touches a static obstacle."""
 
+    def env_clearance(self, pos: jax.Array, sp: SimParams) -> jax.Array:
+        """(2, 3) tool tips -> (2,) lower bound of each arm's distance to the static
+        obstacles, m (0 inside one). The fast-forward (`quiet_ticks`) relies on
+        `separation` and `env_clearance` changing by at most the tips' travel; a
+        model that cannot promise it runs with `SimConfig(max_skip=1)`."""
+
 
 @dataclasses.dataclass(frozen=True)
 class PointArms:
@@ -256,6 +264,13 @@ class PointArms:
         inside_box = jnp.all(jnp.abs(pos[:, None, :] - sp.boxes[None, :, 0]) < sp.boxes[None, :, 1], axis=-1)
         inside_sph = jnp.linalg.norm(pos[:, None, :] - sp.spheres[None, :, :3], axis=-1) < sp.spheres[None, :, 3]
         return jnp.any(inside_box, axis=1) | jnp.any(inside_sph, axis=1)
+
+    def env_clearance(self, pos, sp):
+        excess = jnp.abs(pos[:, None, :] - sp.boxes[None, :, 0]) - sp.boxes[None, :, 1]
+        to_box = jnp.linalg.norm(jnp.maximum(excess, 0), axis=-1)  # 0 inside
+        to_sph = jnp.maximum(jnp.linalg.norm(pos[:, None, :] - sp.spheres[None, :, :3], axis=-1) - sp.spheres[None, :, 3], 0)
+        inf = jnp.asarray(jnp.inf, pos.dtype)
+        return jnp.minimum(jnp.min(to_box, axis=1, initial=inf), jnp.min(to_sph, axis=1, initial=inf))
 
 
 # ---- geometry ---------------------------------------------------------------------
@@ -292,9 +307,45 @@ def path_row(task: Task, row: jax.Array) -> tuple[jax.Array, jax.Array, jax.Arra
     return jnp.where(on_slot, sp_, lp), jnp.where(on_slot, sc, lc), jnp.where(on_slot, task.slot_n[slot], task.legs_n[leg])
 
 
+def path_segment(task: Task, path: jax.Array, s: jax.Array):
+    """The segment of row `path` that `point_at` uses at arc length s: its end points
+    a, b, their arc lengths c0, c1, and the range [lo, hi) of arc lengths that
+    use this segment too (-inf / +inf at the path's first / last segment).
+
+    Reads only the row's arc lengths and the segment's two points: under vmap a
+    whole row of points per trial and arm would be a large gather."""
+    n_leg = task.legs_pts.shape[0]
+    leg, slot = jnp.minimum(path, n_leg - 1), jnp.clip(path - n_leg, 0, 1)
+    on_slot = path >= n_leg
+
+    def locate(cum, n):
+        i = jnp.clip(jnp.sum(cum[1:] <= s), 0, n - 2)
+        return i, cum[i], cum[i + 1], i == 0, i == n - 2
+
+    li, lc0, lc1, lfirst, llast = locate(task.legs_cum[leg], task.legs_n[leg])
+    si, sc0, sc1, sfirst, slast = locate(task.slot_cum[slot], task.slot_n[slot])
+    pick = lambda x, y: jnp.where(on_slot, x, y)
+    c0, c1 = pick(sc0, lc0), pick(sc1, lc1)
+    a = pick(task.slot_pts[slot, si], task.legs_pts[leg, li])
+    b = pick(task.slot_pts[slot, si + 1], task.legs_pts[leg, li + 1])
+    inf = jnp.asarray(jnp.inf, c0.dtype)
+    lo = jnp.where(pick(sfirst, lfirst), -inf, c0)
+    hi = jnp.where(pick(slast, llast), inf, c1)
+    return a, b, c0, c1, lo, hi
+
+
+def on_segment(seg, s: jax.Array) -> jax.Array:
+    """Position at arc length s on a `path_segment` (the formula of `point_at`)."""
+    a, b, c0, c1 = seg[:4]
+    length = c1 - c0
+    f = jnp.where(length > 0, (s - c0) / jnp.where(length > 0, length, 1), 0)
+    return a + (b - a) * f
+
+
 def arm_point(task: Task, path: jax.Array, s: jax.Array) -> jax.Array:
-    """Position at arc length s along row `path` of the task's legs."""
-    return point_at(*path_row(task, path), s)
+    """Position at arc length s along row `path` of the task's paths (= `point_at`
+    of `path_row`, without materialising the row)."""
+    return on_segment(path_segment(task, path, s), s)
 
 
 def _dist(a, b):
@@ -731,15 +782,146 @@ def _stop(st_: State, a, where) -> State:
     )
 
 
-def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordinate: bool = True) -> State:
-    """SPEC §6 steps (3)–(8), then the clock moves on.
+def _arc_after(st_: State, a: int, x: jax.Array, sp: SimParams, coordinate: bool) -> jax.Array:
+    """Arc length of arm a once its velocity function has reached tick x (not clipped
+    by e-stops: the caller knows the arm moves)."""
+    if coordinate:
+        d = arm_distance(st_, a, x, sp)
+    else:  # the baselines always move at S0
+        d = x.astype(st_.s.dtype) * sp.s0
+    return jnp.minimum(st_.anchor_s[a] + d, st_.path_len[a])
+
+
+def quiet_ticks(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordinate: bool, k_max: int,
+                model: int = VO):
+    """How many ticks k (1 … k_max) this booked trial may advance at once, and the
+    smallest separation at the ends of ticks t … t+k-2 (inf when k = 1).
+
+    k > 1 only where ticks t+1 … t+k-1 are provably quiet: no bookkeeping event
+    (leg end, pause end, timeout), no velocity reset, no e-stop, hold or
+    deadlock count, no collision onset (arm-arm or arm-environment). Then the
+    k ticks are one tick with the velocity functions evaluated k ticks on
+    (positions are recomputed from the anchor, never accumulated), and tick
+    t+k-1 itself is handled in full by `advance`, so the result is that of k
+    single ticks.
+
+    The bounds: each tool tip moves at most its arc length along its path, so
+    the separation and the clearance to obstacles change by at most the arcs
+    travelled. k is first chosen from per-tick travel bounds, then checked
+    with the exact arc lengths of tick t+k-1 (the formulas a single tick
+    uses); any doubt gives k = 1. The separation minimum: where both arms
+    move at S0 on one segment each (or stand), their separation is convex in
+    the tick, so the minimum over the window is at one of the two ticks
+    around the vertex of its parabola, evaluated exactly as single ticks
+    would; otherwise (a slowed arm decelerating) every tick of a window of at
+    most DENSE ticks is evaluated, and the window ends before the first tick
+    that comes within the thresholds. The only
+    state that differs from k single ticks is `prev_sep`, which then holds the
+    separation at tick t instead of t+k-1: it is only ever compared with r_s,
+    and both are beyond it.
+    """
+    dtype = st_.s.dtype
+    inf = jnp.asarray(jnp.inf, dtype)
+    if k_max <= 1:
+        return jnp.int32(1), inf
+    margin = jnp.asarray(SKIP_MARGIN, dtype)
+    moving = st_.phase == MOVE
+    if coordinate:  # quadratic steps reach up to 2 S0; the others at most S0
+        free = st_.mode == FREE
+        # a slowed arm whose velocity function has come to rest at its collision point
+        standing = jnp.stack([_arc_after(st_, a, st_.x[a] + k_max, sp, True) == st_.s[a] for a in range(2)]) & ~free
+        speed = jnp.where(moving & ~standing, jnp.where(free, sp.s0, 2 * sp.s0), 0)
+        free = free | standing
+    else:
+        free = jnp.ones(2, bool)
+        speed = jnp.where(moving, sp.s0, 0)
+    linear = jnp.all(~moving | free)  # both at S0 on straight segments, or standing
+
+    def room(gap, v):  # largest j with j·v < gap, inf when v = 0 (as a float)
+        return jnp.where(v > 0, jnp.floor(gap / jnp.where(v > 0, v, 1)), inf)
+
+    sep = arm_model.separation(st_.pos)
+    floor_sep = sp.collision_distance  # no tick of the window may reach it (nor r_s, under VO)
+    if coordinate:
+        floor_sep = jnp.maximum(floor_sep, sp.safety_radius)
+    clear = arm_model.env_clearance(st_.pos, sp)
+    segs = [path_segment(task, st_.path[a], st_.s[a]) for a in range(2)]
+    bounds = [jnp.where(linear, room(sep - floor_sep - 2 * margin, speed[0] + speed[1]), inf)]
+    for a in range(2):
+        bounds.append(room(clear[a] - 2 * margin, speed[a]))
+        to_end = st_.path_len[a] - ARRIVAL_TOL - 2 * margin - st_.s[a]
+        stops_short = (st_.anchor_s[a] + st_.mu[a] < st_.path_len[a] - ARRIVAL_TOL - 2 * margin) & ~free[a]
+        bounds.append(jnp.where(stops_short, inf, room(to_end, speed[a])))
+        bounds.append(room(segs[a][5] - 2 * margin - st_.s[a], speed[a]))  # stays on its segment
+    slow = st_.slow
+    fast = jnp.clip(1 - slow, 0, 1)
+    resets = (slow >= 0) & jnp.isfinite(st_.c_fast)
+    if coordinate:
+        bounds.append(jnp.where(resets, room(st_.c_fast - ARRIVAL_TOL - 2 * margin - st_.s[fast], speed[fast]), inf))
+    k = 1 + jnp.min(jnp.stack(bounds))  # ticks t+1 … t+k-1 within every bound
+    k = jnp.clip(jnp.nan_to_num(k, nan=1.0, posinf=k_max), 1, k_max).astype(jnp.int32)
+    # a pause ends at pause_end; an overdue one (its leg start held back) only stays
+    # quiet while it is held back, and this tick's bookkeeping may just have released it
+    pausing = st_.phase == PAUSE
+    wait = jnp.where(st_.pause_end > st_.t, st_.pause_end - st_.t, jnp.where(_start_blocked(st_, model), k_max, 1))
+    k = jnp.minimum(k, jnp.min(jnp.where(pausing, wait, k_max)))
+    k = jnp.clip(jnp.minimum(k, sp.max_ticks - st_.t), 1, k_max)
+
+    def arc(j):  # the arms' arc lengths at the end of tick t+j-1, as single ticks compute them
+        return jnp.stack([jnp.where(moving[a], _arc_after(st_, a, st_.x[a] + j, sp, coordinate), st_.s[a])
+                          for a in range(2)])
+
+    def pos_at(j):
+        s_ = arc(j)
+        return jnp.stack([jnp.where(moving[a], on_segment(segs[a], s_[a]), st_.pos[a]) for a in range(2)])
+
+    # Linear window: the separation is convex in the tick; its minimum is next to the vertex.
+    vel = jnp.stack([jnp.where(speed[a] > 0, (segs[a][1] - segs[a][0]) * (sp.s0 / jnp.maximum(segs[a][3] - segs[a][2],
+                                                                                          1e-30)), 0)
+                     for a in range(2)])
+    rel, w = st_.pos[0] - st_.pos[1], vel[0] - vel[1]
+    ww = jnp.dot(w, w)
+    vertex = jnp.nan_to_num(jnp.where(ww > 0, -jnp.dot(rel, w) / jnp.where(ww > 0, ww, 1), 1), posinf=k_max, neginf=1)
+    j_lo = jnp.clip(jnp.floor(jnp.clip(vertex, 1, k_max)).astype(jnp.int32), 1, jnp.maximum(k - 1, 1))
+    j_hi = jnp.clip(j_lo + 1, 1, jnp.maximum(k - 1, 1))
+    linear_min = jnp.minimum(arm_model.separation(pos_at(j_lo)), arm_model.separation(pos_at(j_hi)))
+    # Any other window: every tick of the first DENSE evaluated; k stops before the first within floor_sep.
+    js = jnp.arange(1, DENSE, dtype=jnp.int32)
+    dense = jax.vmap(lambda j: arm_model.separation(pos_at(j)))(js)
+    first_low = jnp.min(jnp.where(dense <= floor_sep + margin, js, DENSE))
+    k = jnp.where(linear, k, jnp.minimum(k, first_low))
+    dense_min = jnp.min(jnp.where(js < k, dense, inf))
+    window_min = jnp.where(linear, linear_min, dense_min)
+
+    # the checks, at tick t+k-1 (the windows' arc lengths are monotone in the tick)
+    s_j = arc(k - 1)
+    travel = s_j - st_.s
+    lo, hi = jnp.stack([g[4] for g in segs]), jnp.stack([g[5] for g in segs])
+    ok = jnp.all(~moving | ((st_.path_len - s_j > ARRIVAL_TOL) & (s_j >= lo) & (s_j < hi)))
+    ok &= ~linear | (sep - travel[0] - travel[1] > floor_sep + margin)
+    ok &= window_min > floor_sep + margin
+    ok &= jnp.all((travel <= 0) | (clear > travel + margin))
+    ok &= jnp.all(jnp.isfinite(st_.pos)) & jnp.all(jnp.isfinite(st_.path_len)) & jnp.all(jnp.isfinite(s_j))
+    if coordinate:
+        ok &= ~resets | ~moving[fast] | (s_j[fast] < st_.c_fast - ARRIVAL_TOL)
+        ok &= ~jnp.any(st_.estop) & (st_.prox_arm < 0)
+    k = jnp.where(ok, k, 1)
+    return k, jnp.where(k > 1, window_min, inf)
+
+
+def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordinate: bool = True,
+            max_skip: int = 1, model: int = VO) -> State:
+    """SPEC §6 steps (3)–(8), then the clock moves on: by one tick, or by the
+    `quiet_ticks` (at most max_skip) that provably change nothing but the arms'
+    positions.
 
     coordinate=False (the baselines of SPEC §7): no e-stop, hold, reset or
     deadlock; the arms only move and are measured.
     """
     t = st_.t
+    k, window_min = quiet_ticks(st_, task, sp, arm_model, coordinate, max_skip, model)
     if not coordinate:
-        return _advance_free(st_, task, sp, arm_model)
+        return _advance_free(st_, task, sp, arm_model, k, window_min)
     moving = st_.phase == MOVE
     # (3) emergency stop on the positions at the start of the tick
     sep = arm_model.separation(st_.pos)
@@ -758,8 +940,7 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     can = moving & ~st_.estop
     new_s = []
     for a in range(2):
-        d = arm_distance(st_, a, st_.x[a] + 1, sp)
-        new_s.append(jnp.where(can[a], jnp.minimum(st_.anchor_s[a] + d, st_.path_len[a]), st_.s[a]))
+        new_s.append(jnp.where(can[a], _arc_after(st_, a, st_.x[a] + k, sp, True), st_.s[a]))
     new_s = jnp.stack(new_s)
     new_pos = jax.vmap(arm_point, in_axes=(None, 0, 0))(task, st_.path, new_s)
     other = st_.pos[::-1]
@@ -769,14 +950,14 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     go = can & ~held
     advanced = go & (new_s > st_.s)
     st_ = st_.replace(
-        x=st_.x + go,
+        x=st_.x + go * k,
         s=jnp.where(go, new_s, st_.s),
         pos=jnp.where(go[:, None], new_pos, st_.pos),
         held=held,
         estop_episode=st_.estop_episode & ~advanced,
     )
     # (6) metrics
-    st_ = _metrics(st_, sp, arm_model)
+    st_ = _metrics(st_, sp, arm_model, k, window_min)
     # (7) velocity reset: the fast arm advanced to or past its collision point
     slow = st_.slow
     fast = jnp.clip(1 - slow, 0, 1)
@@ -807,27 +988,29 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
         req_center=jnp.where(deadlock, st_.pos[stopped], st_.req_center),
     )
-    return st_.replace(t=t + 1, booked=jnp.asarray(False))
+    return st_.replace(t=t + k, booked=jnp.asarray(False))
 
 
-def _advance_free(st_: State, task: Task, sp: SimParams, arm_model: ArmModel) -> State:
+def _advance_free(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, k: jax.Array,
+                  window_min: jax.Array) -> State:
     moving = st_.phase == MOVE
-    new_s = jnp.where(moving, jnp.minimum(st_.anchor_s + (st_.x + 1).astype(st_.s.dtype) * sp.s0, st_.path_len), st_.s)
+    new_s = jnp.where(moving, jnp.minimum(st_.anchor_s + (st_.x + k).astype(st_.s.dtype) * sp.s0, st_.path_len), st_.s)
     new_pos = jax.vmap(arm_point, in_axes=(None, 0, 0))(task, st_.path, new_s)
-    st_ = st_.replace(x=st_.x + moving, s=new_s, pos=jnp.where(moving[:, None], new_pos, st_.pos))
-    st_ = _metrics(st_, sp, arm_model)
-    return st_.replace(t=st_.t + 1, booked=jnp.asarray(False))
+    st_ = st_.replace(x=st_.x + moving * k, s=new_s, pos=jnp.where(moving[:, None], new_pos, st_.pos))
+    st_ = _metrics(st_, sp, arm_model, k, window_min)
+    return st_.replace(t=st_.t + k, booked=jnp.asarray(False))
 
 
-def _metrics(st_: State, sp: SimParams, arm_model: ArmModel) -> State:
-    """SPEC §6 step (6): collision onsets, separation minimum, NaN guard."""
+def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, window_min: jax.Array) -> State:
+    """SPEC §6 step (6) at the end of tick t+k-1: collision onsets, separation minimum
+    (window_min: that of the ticks a fast-forward skipped), NaN guard."""
     sep = arm_model.separation(st_.pos)
     finite = jnp.all(jnp.isfinite(st_.pos))
-    st_ = _finish(st_, st.NUMERICAL_ERROR, st_.t + 1, ~finite)
+    st_ = _finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite)
     colliding = sep < sp.collision_distance
     env = arm_model.env_collision(st_.pos, sp)
     return st_.replace(
-        min_separation=jnp.minimum(st_.min_separation, sep),
+        min_separation=jnp.minimum(jnp.minimum(st_.min_separation, sep), window_min),
         collisions_arm_arm=st_.collisions_arm_arm + (colliding & ~st_.in_collision),
         in_collision=colliding,
         collisions_arm_env=st_.collisions_arm_env + jnp.sum(env & ~st_.in_env),
@@ -844,14 +1027,27 @@ class SimConfig:
 
     mode: int = PICK_AND_PLACE
     model: int = VO  # VO, INDEPENDENT, HCSM or SEQUENTIAL
-    predict_slots: int = 0  # trials booked/predicted per iteration; 0: automatic (ceil(B / 64), at least 1)
+    predict_slots: int = 0  # trials booked/predicted per iteration; 0: automatic (ceil(B / slot_divisor), at least 1)
+    slot_divisor: int = 64  # the automatic slot count's share of the batch
     arm_model: ArmModel = PointArms()
     replan_done_arm: bool = True
-    ticks_per_iteration: int = 1  # ticks a trial may advance per loop iteration
+    ticks_per_iteration: int = 1  # motion steps a trial may take per loop iteration
+    max_skip: int = 512  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick
 
     def slots(self, b: int) -> int:
-        k = self.predict_slots or max(1, -(-b // 64))
+        k = self.predict_slots or max(1, -(-b // self.slot_divisor))
         return min(k, b)
+
+
+def _start_blocked(st_: State, model: int) -> jax.Array:
+    """(2,) whether each arm's next leg start is held back by HCSM's bowl lock or
+    Sequential's turn (only bookkeeping events change either)."""
+    arm = jnp.arange(2)
+    if model == HCSM:
+        return (st_.carrying >= 0) & (st_.bowl_lock == 1 - arm)
+    if model == SEQUENTIAL:
+        return (st_.carrying < 0) & (st_.turn != arm) & (st_.phase[::-1] != DONE)
+    return jnp.zeros(2, bool)
 
 
 def booking_due(st_: State, sp: SimParams, model: int = VO) -> jax.Array:
@@ -863,16 +1059,9 @@ def booking_due(st_: State, sp: SimParams, model: int = VO) -> jax.Array:
     is neither complete nor timed out.
     """
     t = st_.t
-    arm = jnp.arange(2)
     arrived = (st_.phase == MOVE) & (st_.path_len - st_.s <= ARRIVAL_TOL)
     over = (st_.phase == PAUSE) & (t >= st_.pause_end)
-    if model == HCSM:
-        blocked = (st_.carrying >= 0) & (st_.bowl_lock == 1 - arm)
-    elif model == SEQUENTIAL:
-        blocked = (st_.carrying < 0) & (st_.turn != arm) & (st_.phase[::-1] != DONE)
-    else:
-        blocked = jnp.zeros(2, bool)
-    starting = over & ((t == st_.pause_end) | ~blocked)
+    starting = over & ((t == st_.pause_end) | ~_start_blocked(st_, model))
     event = jnp.any(arrived | starting) | jnp.all(st_.phase == DONE) | (t >= sp.max_ticks)
     return ~st_.booked & (st_.status == st.RUNNING) & event
 
@@ -901,7 +1090,8 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     if not coordinate:  # the baselines never predict: a leg start's request is void
         state = state.replace(pending=jnp.zeros_like(state.pending))
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
-    moved = jax.vmap(advance, in_axes=(0, 0, None, None, None))(state, tasks, sp, cfg.arm_model, coordinate)
+    moved = jax.vmap(advance, in_axes=(0, 0, None, None, None, None, None))(state, tasks, sp, cfg.arm_model,
+                                                                            coordinate, cfg.max_skip, cfg.model)
     return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
 
 
@@ -963,7 +1153,7 @@ def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk) -
 def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk: int):
     """Like run_chunk, but records every iteration (see `runner.trace`)."""
 
-    cfg = dataclasses.replace(cfg, ticks_per_iteration=1)
+    cfg = dataclasses.replace(cfg, ticks_per_iteration=1, max_skip=1)
 
     def body(s, _):
         before = jax.vmap(bookkeeping, in_axes=(0, 0, None, None, None))(s, tasks, sp, cfg.mode, cfg.model)

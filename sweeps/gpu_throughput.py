@@ -62,7 +62,9 @@ def retreat_straight(req):
     return np.stack([req.start, req.start + 0.08 * away, req.start + 0.08 * away + up, req.goal + up, req.goal])
 
 
-def measure(b: int, precision: str, iters: int, warm: int, full: bool) -> dict:
+def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=None, slot_divisor=None) -> dict:
+    import dataclasses
+
     import jax
 
     from bivo_jax import runner, sim
@@ -75,7 +77,13 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool) -> dict:
     prec = runner.resolve_precision(precision)
     out = {"trials": b, "precision": prec, "device": jax.devices()[0].device_kind, "build_s": round(build_s, 2)}
     with runner._x64(prec):
-        sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), None)
+        cfg = sim.SimConfig(mode=arrs.mode)
+        if max_skip is not None:
+            cfg = dataclasses.replace(cfg, max_skip=max_skip)
+        if slot_divisor is not None:
+            cfg = dataclasses.replace(cfg, slot_divisor=slot_divisor)
+        out["max_skip"], out["slot_divisor"] = cfg.max_skip, cfg.slot_divisor
+        sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), cfg)
         out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
         t0 = time.perf_counter()
         state = sim.run_chunk(cfg, sp, tasks, state, 1)
@@ -91,10 +99,11 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool) -> dict:
         ticks = int(np.asarray(state.t, np.int64).sum()) - before
         out["trial_ticks_per_s"] = ticks / el
         out["iterations_per_s"] = iters / el
-        out["stall_fraction"] = 1 - ticks / (iters * b)
+        out["ticks_per_iteration"] = ticks / (iters * b)
     if full:
         t0 = time.perf_counter()
-        fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=retreat_straight, precision=prec, chunk=8192)
+        fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=retreat_straight, precision=prec, chunk=8192,
+                              cfg=cfg)
         out["full_run_s"] = round(time.perf_counter() - t0, 2)
         out["mean_ticks_per_trial"] = float(fin["end_tick"].mean())
         out["statuses"] = {int(k): int(v) for k, v in zip(*np.unique(fin["status"], return_counts=True))}
@@ -112,9 +121,15 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=2000)
     ap.add_argument("--warm", type=int, default=1500)
     ap.add_argument("--no-full", action="store_true", help="skip the run-to-the-end timing")
+    ap.add_argument("--max-skip", default="", help="SimConfig.max_skip values to try, comma-separated (default: the default)")
+    ap.add_argument("--slot-divisor", default="", help="SimConfig.slot_divisor values to try, comma-separated")
     args = ap.parse_args(argv)
+    skips = [int(v) for v in args.max_skip.split(",") if v] or [None]
+    divisors = [int(v) for v in args.slot_divisor.split(",") if v] or [None]
     for b in (int(v) for v in args.sizes.split(",")):
-        print(json.dumps(measure(b, args.precision, args.iters, args.warm, not args.no_full)), flush=True)
+        for k in skips:
+            for d in divisors:
+                print(json.dumps(measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d)), flush=True)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+MAX_SKIP = 1
 VARIANTS = ("full", "no-bookkeeping", "no-prediction", "no-motion", "no-slots")
 
 
@@ -62,7 +63,7 @@ def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: in
         dtype = jnp.dtype(precision)
         sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, dtype, None,
                                                 arrs.legs_pts.shape[2] + 2)
-        cfg = dataclasses.replace(cfg, predict_slots=slots)
+        cfg = dataclasses.replace(cfg, predict_slots=slots, max_skip=MAX_SKIP)
         idx = jnp.arange(batch) % arrs.n_trials
         tasks = jax.tree.map(lambda x: x[idx], tasks)
         state = jax.tree.map(lambda x: x[idx], state)

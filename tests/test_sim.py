@@ -71,7 +71,7 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
 
     from bivo_jax import runner
 
-    cfg = sim.SimConfig(model=sim.MODELS[model])
+    cfg = sim.SimConfig(model=sim.MODELS[model], max_skip=1)  # tick by tick: the 40 looks are spread over the run
     sp, tasks, cfg, state = runner._prepare(stack_tasks(trials64[:32], 8), P, DEFAULT_SCENE.obstacles, jnp.float32,
                                             cfg, 16)
     book = jax.jit(jax.vmap(lambda s, t: sim.bookkeeping(s, t, sp, cfg.mode, cfg.model)))
@@ -91,6 +91,31 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
         checked += int(quiet.sum())
         events += int(due.sum())
     assert checked > 500 and events > 0
+
+
+@pytest.mark.parametrize("model,precision", [("vo", "float64"), ("vo", "float32"), ("independent", "float64"),
+                                             ("hcsm", "float64"), ("sequential", "float64")])
+def test_fast_forward_changes_no_row(trials64, model, precision):
+    """Quiet ticks advanced at once (`sim.quiet_ticks`) give the rows of tick-by-tick
+    stepping exactly, the separation minimum included; and the loop does skip."""
+    import jax.numpy as jnp
+
+    from bivo_jax import runner
+
+    ids = np.arange(24)
+    cfg = lambda k: sim.SimConfig(model=sim.MODELS[model], max_skip=k)
+    stepped = run(trials64[:24], ids, cfg=cfg(1), precision=precision)
+    skipped = run(trials64[:24], ids, cfg=cfg(512), precision=precision)
+    for key, v in stepped.items():
+        np.testing.assert_array_equal(skipped[key], v, err_msg=f"{model}, {precision}: {key}")
+    assert np.all(stepped["status"] != st.RUNNING)
+    clocks = {}
+    with runner._x64(precision):
+        for k in (1, 512):
+            sp, tasks, c, state = runner._prepare(stack_tasks(trials64[:24], 8), P, DEFAULT_SCENE.obstacles,
+                                                  jnp.dtype(precision), cfg(k), 16)
+            clocks[k] = np.asarray(sim.run_chunk(c, sp, tasks, state, 1500).t).sum()
+    assert clocks[512] > 1.2 * clocks[1]
 
 
 def test_second_call_does_not_recompile(trials64):
