@@ -121,6 +121,7 @@ class BenchSettings:
     e2e_trials: int = 10_000
     e2e_batch: int = 4096
     e2e_workers: Optional[int] = None
+    max_skip: int = 0  # sim.SimConfig.max_skip (0: automatic for the backend)
 
     def __post_init__(self):
         sizes = tuple(sorted({int(b) for b in self.sizes}))
@@ -128,7 +129,8 @@ class BenchSettings:
             raise ValueError(f"sizes = {self.sizes!r}: must be batch sizes in [1, {MAX_SIZE}]")
         object.__setattr__(self, "sizes", sizes)
         for name, lo in [("iterations", 1), ("warmup", 0), ("chunk", 1), ("full_run_max", 0), ("unique_trials", 1),
-                         ("oracle_trials", 0), ("plan_requests", 1), ("e2e_trials", 1), ("e2e_batch", 1)]:
+                         ("oracle_trials", 0), ("plan_requests", 1), ("e2e_trials", 1), ("e2e_batch", 1),
+                         ("max_skip", 0)]:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} = {v!r}: must be an integer >= {lo}")
@@ -305,7 +307,7 @@ def _finished(state) -> "Any":
     return (s != st.RUNNING) & (s != st.SUSPENDED)
 
 
-def _prepare_like_simulate(runner, arrs, params, obstacles, dtype):
+def _prepare_like_simulate(runner, arrs, params, obstacles, dtype, cfg=None):
     """`runner._prepare` with the replan-slot capacity `runner.simulate` uses, so that the
     executable compiled here is the one `simulate` then finds in JAX's cache."""
     import inspect
@@ -313,8 +315,8 @@ def _prepare_like_simulate(runner, arrs, params, obstacles, dtype):
     sim_default = inspect.signature(runner.simulate).parameters.get("max_waypoints")
     n_params = len(inspect.signature(runner._prepare).parameters)
     if sim_default is not None and n_params >= 6:
-        return runner._prepare(arrs, params, obstacles, dtype, None, sim_default.default)
-    return runner._prepare(arrs, params, obstacles, dtype, None)
+        return runner._prepare(arrs, params, obstacles, dtype, cfg, sim_default.default)
+    return runner._prepare(arrs, params, obstacles, dtype, cfg)
 
 
 class _CountingReplanner:
@@ -392,7 +394,9 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
     with jax.enable_x64(precision == "float64"):
         base = arrs.take(np.arange(batch)) if batch <= n_unique else arrs
         t0 = time.perf_counter()
-        sp, tasks, cfg, state = _prepare_like_simulate(runner, base, params, obstacles, dtype)
+        cfg = sim.SimConfig(mode=base.mode, max_skip=settings.max_skip)
+        sp, tasks, cfg, state = _prepare_like_simulate(runner, base, params, obstacles, dtype, cfg)
+        row["max_skip"] = cfg.skip()
         if batch > n_unique:
             idx = jnp.arange(batch) % n_unique
             tasks = jax.tree.map(lambda x: x[idx], tasks)
@@ -448,8 +452,8 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         row["trial_ticks_per_s"] = steady["ticks"] / dev_s if dev_s > 0 and steady["ticks"] else None
         row["trial_ticks_per_s_with_host"] = steady["ticks"] / all_s if all_s > 0 and steady["ticks"] else None
         row["iterations_per_s"] = steady["iterations"] / dev_s if dev_s > 0 else None
-        # Fraction of (running trial x iteration) slots that advanced a clock:
-        # the rest waited for a prediction slot (or were suspended mid-chunk).
+        # Ticks per (running trial x iteration): below 1 where trials waited for a
+        # prediction slot (or were suspended mid-chunk), above 1 with quiet ticks fast-forwarded.
         row["tick_efficiency"] = steady["ticks"] / steady["slots"] if steady["slots"] else None
         del state, tasks
         gc.collect()
@@ -461,7 +465,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             with _timed_serving(runner) as serving:
                 t0 = time.perf_counter()
                 final = runner.simulate(full_arrs, params, obstacles=obstacles, replanner=counting,
-                                        trial_ids=np.arange(batch), precision=precision)
+                                        trial_ids=np.arange(batch), precision=precision, cfg=cfg)
                 wall = time.perf_counter() - t0
             end = np.asarray(final["end_tick"]).astype(np.int64)
             status = np.asarray(final["status"])
@@ -874,7 +878,7 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
             _g(r["full_run"]["wall_s"]) if r.get("full_run") else "–",
         ])
     out.append(("Simulator", _table(
-        ["B", "precision", "compile s", "trial-ticks/s", "tick eff.", "trials/s", "× oracle", "state B/trial",
+        ["B", "precision", "compile s", "trial-ticks/s", "ticks/iter", "trials/s", "× oracle", "state B/trial",
          "task B/trial", "host peak RSS", "device peak", "full run s"], sim_rows, markdown)))
     o = report.get("oracle")
     if o:
@@ -937,6 +941,10 @@ def markdown_run_block(report: dict) -> str:
         f"{report['settings']['seed']}), {report['trials']['legs']} legs x {report['trials']['waypoints']} waypoints; "
         f"steady state {report['settings']['iterations']} iterations after {report['settings']['warmup']}",
     ]
+    skips = sorted({r["max_skip"] for r in report.get("simulator") or [] if r.get("max_skip") is not None})
+    if skips:
+        lines.append(f"- quiet ticks fast-forwarded up to {', '.join(map(str, skips))} at once (`SimConfig.max_skip`; "
+                     "1: tick by tick)")
     for title, table in report_tables(report, markdown=True):
         lines += ["", f"**{title}**", "", table]
         if title == "Simulator":
@@ -1049,6 +1057,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="distinct trials built; larger batches repeat them (default 10000)")
     parser.add_argument("--plan-requests", type=int, metavar="N", help="start/goal pairs per planning case (default 20)")
     parser.add_argument("--seed", type=int, metavar="S", help="seed of the trials (default 0)")
+    parser.add_argument("--max-skip", type=int, metavar="K",
+                        help="SimConfig.max_skip: quiet ticks fast-forwarded at once (default 0: 1 on CPU, "
+                             "512 on GPU; 1: tick by tick)")
     parser.add_argument("--from-json", metavar="FILE.json",
                         help="measure nothing: print (and with --markdown, write) an earlier report")
 
@@ -1058,6 +1069,7 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
         "sizes": args.sizes, "oracle_trials": args.oracle_trials, "e2e_trials": args.e2e_trials,
         "iterations": args.iterations, "warmup": args.warmup, "full_run_max": args.full_run_max,
         "unique_trials": args.unique_trials, "plan_requests": args.plan_requests, "seed": args.seed,
+        "max_skip": getattr(args, "max_skip", None),
     }
     changes = {k: v for k, v in changes.items() if v is not None}
     changes.update(precision=args.precision, planning=not args.skip_planning, e2e=not args.skip_e2e)

@@ -60,6 +60,7 @@ ARRIVAL_TOL = 1e-6
 GROWTH_TOL = 1e-9
 BLOCK = 32  # ticks evaluated per step of the collision-run search
 LIPSCHITZ_MARGIN = 1.001  # head-room on 2·S0 for rounding in the skip bound
+GPU_MAX_SKIP = 512  # SimConfig.max_skip's automatic value on accelerators
 DENSE = 32  # ticks of a fast-forward window evaluated one by one where the arms' motion is not linear
 SKIP_MARGIN = 1e-6  # m: head-room for rounding in the fast-forward bounds (`quiet_ticks`)
 
@@ -1032,7 +1033,13 @@ class SimConfig:
     arm_model: ArmModel = PointArms()
     replan_done_arm: bool = True
     ticks_per_iteration: int = 1  # motion steps a trial may take per loop iteration
-    max_skip: int = 512  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick
+    max_skip: int = 0  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick;
+    # 0: automatic, GPU_MAX_SKIP on accelerators and 1 on the CPU (where the extra work per step costs more
+    # than the steps it saves: docs/benchmarks.md). Rows do not depend on it (tests/test_sim.py).
+
+    def skip(self) -> int:
+        """max_skip resolved for the backend being traced for."""
+        return self.max_skip or (1 if jax.default_backend() == "cpu" else GPU_MAX_SKIP)
 
     def slots(self, b: int) -> int:
         k = self.predict_slots or max(1, -(-b // self.slot_divisor))
@@ -1091,7 +1098,7 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
         state = state.replace(pending=jnp.zeros_like(state.pending))
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
     moved = jax.vmap(advance, in_axes=(0, 0, None, None, None, None, None))(state, tasks, sp, cfg.arm_model,
-                                                                            coordinate, cfg.max_skip, cfg.model)
+                                                                            coordinate, cfg.skip(), cfg.model)
     return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
 
 

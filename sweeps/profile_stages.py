@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-MAX_SKIP = 1
 VARIANTS = ("full", "no-bookkeeping", "no-prediction", "no-motion", "no-slots")
 
 
@@ -52,7 +51,8 @@ def _patched(variant: str):
     return saved
 
 
-def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: int, slots: int = 0) -> dict:
+def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: int, slots: int = 0,
+            max_skip: int = 0) -> dict:
     from bivo_jax import runner, sim
     from bivo_jax.params import Params
     from bivo_jax.scene import DEFAULT_SCENE
@@ -63,7 +63,7 @@ def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: in
         dtype = jnp.dtype(precision)
         sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, dtype, None,
                                                 arrs.legs_pts.shape[2] + 2)
-        cfg = dataclasses.replace(cfg, predict_slots=slots, max_skip=MAX_SKIP)
+        cfg = dataclasses.replace(cfg, predict_slots=slots, max_skip=max_skip)
         idx = jnp.arange(batch) % arrs.n_trials
         tasks = jax.tree.map(lambda x: x[idx], tasks)
         state = jax.tree.map(lambda x: x[idx], state)
@@ -91,6 +91,7 @@ def main(argv=None) -> int:
     parser.add_argument("--warm", type=int, default=300, help="warm-up iterations (default 300)")
     parser.add_argument("--unique", type=int, default=2000, help="distinct trials built (default 2000)")
     parser.add_argument("--slots", type=int, default=0, help="SimConfig.predict_slots (default 0: automatic, B/64)")
+    parser.add_argument("--max-skip", type=int, default=0, help="SimConfig.max_skip (default 0: automatic)")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ", ".join(VARIANTS))
     args = parser.parse_args(argv)
     from bivo_jax import bench
@@ -98,9 +99,10 @@ def main(argv=None) -> int:
     with jax.enable_x64(args.precision == "float64"):
         _, arrs, _ = bench.build_trials(min(args.batch, args.unique))
         print(f"device {jax.devices()[0].device_kind}, B = {args.batch}, {args.precision}, {args.iters} iterations "
-              f"after {args.warm}, slots {args.slots or 'auto'}")
+              f"after {args.warm}, slots {args.slots or 'auto'}, max_skip {args.max_skip or 'auto'}")
         for variant in args.variants.split(","):
-            r = measure(variant.strip(), arrs, args.batch, args.precision, args.iters, args.warm, args.slots)
+            r = measure(variant.strip(), arrs, args.batch, args.precision, args.iters, args.warm, args.slots,
+                        args.max_skip)
             print(f"{r['variant']:15s} {r['ms_per_iteration']:8.2f} ms/iteration  {r['trial_ticks_per_s']:.3g} trial-ticks/s",
                   flush=True)
     return 0

@@ -4,15 +4,16 @@ For each of the 6 combinations of velocity function and reset point, 200
 randomized pick-and-place trials (half with 2 objects, the thesis' text, half
 with 6, the reference code's count) run through both, with real OMPL deadlock
 replans. At the CPU's default precision (float64) at least 99% must agree
-exactly (status, every counter, completion tick). In float32 (the GPU
-default) at least 90% must. Every trial that differs must be explained: its
-trajectories first diverge within a few thousand ticks after a comparison
-that the oracle logged as within float32 rounding of its threshold.
+exactly (status, every counter, completion tick). In float32 (the GPU default),
+run as on a GPU with quiet ticks fast-forwarded, at least 90% must. Every trial
+that differs must be explained: its trajectories first diverge within a few
+thousand ticks after a comparison that the oracle logged as within float32
+rounding of its threshold.
 
 Why float32 differs more: a slowed arm comes to rest at its collision point,
-the first tick within δc, so the re-predictions that follow compare
-separations within a tick's travel of δc, many times per trial; float32
-resolves 5 cm to ~4 nm.
+the first tick within δc, so the re-predictions that follow compare separations
+within a tick's travel of δc, many times per trial; float32 resolves 5 cm to ~4
+nm.
 """
 
 import multiprocessing as mp
@@ -26,6 +27,7 @@ from bivo_jax.oracle import simulate_trial
 from bivo_jax.params import Params
 from bivo_jax.runner import simulate, trace
 from bivo_jax.scene import DEFAULT_SCENE
+from bivo_jax.sim import GPU_MAX_SKIP, SimConfig
 from bivo_jax.tasks import stack_tasks
 
 FIELDS = ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops",
@@ -84,8 +86,10 @@ def results(cache_dir):
             out[key] = {"oracle": {}, "near": {}}
             for precision in ("float64", "float32"):
                 rep = HostReplanner(DEFAULT_SCENE, p, 11, planner(), PlanCache(cache_dir))
+                # float32 with the accelerators' default, the fast-forward of quiet ticks; float64 tick by tick
+                cfg = SimConfig(max_skip=GPU_MAX_SKIP if precision == "float32" else 1)
                 fin = simulate(stack_tasks(tasks[n], 32), p, obstacles=DEFAULT_SCENE.obstacles, replanner=rep,
-                               precision=precision)
+                               precision=precision, cfg=cfg)
                 out[key][precision] = np.stack([fin[f] for f in FIELDS], axis=1)
         for i, (row, near) in zip(idx, part):
             out[key]["oracle"][i] = row
