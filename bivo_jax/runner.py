@@ -78,8 +78,8 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
         dict(kind=state.req_kind[idx], arm=state.req_arm[idx], center=state.req_center[idx], size=state.req_size[idx],
              pos=state.pos[idx], goal=state.goal[idx], t=state.t[idx], n_replans=state.n_replans[idx])
     )
-    w = tasks.slot_pts.shape[-2]
-    dtype = tasks.legs_pts.dtype
+    w = tasks.paths_pts.shape[-2]
+    dtype = tasks.paths_pts.dtype
     upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "n", "fail_idx", "fail_status", "fail_tick",
                           "fail_unres")}
     reqs = []
@@ -158,16 +158,16 @@ def _apply_replans(state: sim.State, tasks: sim.Task, req_idx, ok_idx, ok_arm, p
     """The device side of `_serve_replans`. Index arrays are padded with B (out of
     range: those updates are dropped). Trials `req_idx` had a request answered; trials
     `ok_idx` resume on the new path in their arm's replan slot; trials `fail_idx` end."""
-    n_leg = tasks.legs_pts.shape[1]
+    n_leg = tasks.legs_ok.shape[1]
     drop = dict(mode="drop")
     state = state.replace(n_replans=state.n_replans.at[req_idx].add(1, **drop),
                           req_kind=state.req_kind.at[req_idx].set(sim.REQ_NONE, **drop))
     tasks = dataclasses.replace(
         tasks,
-        slot_pts=tasks.slot_pts.at[ok_idx, ok_arm].set(pts, **drop),
-        slot_cum=tasks.slot_cum.at[ok_idx, ok_arm].set(cum, **drop),
-        slot_n=tasks.slot_n.at[ok_idx, ok_arm].set(n, **drop),
-        slot_len=tasks.slot_len.at[ok_idx, ok_arm].set(length, **drop),
+        paths_pts=tasks.paths_pts.at[ok_idx, n_leg + ok_arm].set(pts, **drop),
+        paths_cum=tasks.paths_cum.at[ok_idx, n_leg + ok_arm].set(cum, **drop),
+        paths_n=tasks.paths_n.at[ok_idx, n_leg + ok_arm].set(n, **drop),
+        paths_len=tasks.paths_len.at[ok_idx, n_leg + ok_arm].set(length, **drop),
     )
     state = state.replace(
         path=state.path.at[ok_idx, ok_arm].set(n_leg + ok_arm, **drop),

@@ -132,16 +132,12 @@ class SimParams:
 class Task:
     """One trial's task on the device (see `bivo_jax.tasks.TaskArrays`)."""
 
-    legs_pts: jax.Array  # (L, W, 3) planned legs, W = the batch's longest leg
-    legs_cum: jax.Array  # (L, W), +inf padded
-    legs_n: jax.Array  # (L,) waypoints in use
-    legs_len: jax.Array  # (L,)
+    paths_pts: jax.Array  # (L + 2, W, 3) the planned legs, then each arm's replan slot (row L + arm)
+    paths_cum: jax.Array  # (L + 2, W) arc lengths, +inf padded
+    paths_n: jax.Array  # (L + 2,) waypoints in use
+    paths_len: jax.Array  # (L + 2,)
     legs_ok: jax.Array  # (L,)
     leg_kind: jax.Array  # (L,)
-    slot_pts: jax.Array  # (2, Wr, 3) each arm's replan slot (path row L + arm), Wr = max_waypoints
-    slot_cum: jax.Array  # (2, Wr)
-    slot_n: jax.Array  # (2,)
-    slot_len: jax.Array  # (2,)
     start: jax.Array  # (2, 3)
     objects: jax.Array  # (N, 3)
     side: jax.Array  # (N,) arm that owns each object under HCSM's side split
@@ -259,17 +255,17 @@ class PointArms:
     """SPEC's point arms: the tool tip is the arm."""
 
     def separation(self, pos):
-        return jnp.linalg.norm(pos[0] - pos[1])
+        return _norm(pos[0] - pos[1])
 
     def env_collision(self, pos, sp):
         inside_box = jnp.all(jnp.abs(pos[:, None, :] - sp.boxes[None, :, 0]) < sp.boxes[None, :, 1], axis=-1)
-        inside_sph = jnp.linalg.norm(pos[:, None, :] - sp.spheres[None, :, :3], axis=-1) < sp.spheres[None, :, 3]
+        inside_sph = _norm(pos[:, None, :] - sp.spheres[None, :, :3]) < sp.spheres[None, :, 3]
         return jnp.any(inside_box, axis=1) | jnp.any(inside_sph, axis=1)
 
     def env_clearance(self, pos, sp):
         excess = jnp.abs(pos[:, None, :] - sp.boxes[None, :, 0]) - sp.boxes[None, :, 1]
-        to_box = jnp.linalg.norm(jnp.maximum(excess, 0), axis=-1)  # 0 inside
-        to_sph = jnp.maximum(jnp.linalg.norm(pos[:, None, :] - sp.spheres[None, :, :3], axis=-1) - sp.spheres[None, :, 3], 0)
+        to_box = jnp.maximum(jnp.max(excess, axis=-1), 0)  # the largest axis excess: <= the distance, 0 inside
+        to_sph = jnp.maximum(_norm(pos[:, None, :] - sp.spheres[None, :, :3]) - sp.spheres[None, :, 3], 0)
         inf = jnp.asarray(jnp.inf, pos.dtype)
         return jnp.minimum(jnp.min(to_box, axis=1, initial=inf), jnp.min(to_sph, axis=1, initial=inf))
 
@@ -288,24 +284,8 @@ def point_at(pts: jax.Array, cum: jax.Array, n: jax.Array, s: jax.Array) -> jax.
 
 
 def path_row(task: Task, row: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """(pts, cum, n) of row `row` of the task's paths (a leg, or replan slot row - L),
-    legs and slots padded to one width (+inf arc lengths past the end, never reached)."""
-    n_leg, w = task.legs_pts.shape[:2]
-    wr = task.slot_pts.shape[1]
-    width = max(w, wr)
-
-    def pad(pts, cum):
-        extra = width - pts.shape[0]
-        if extra == 0:
-            return pts, cum
-        return (jnp.concatenate([pts, jnp.broadcast_to(pts[-1:], (extra, 3))]),
-                jnp.concatenate([cum, jnp.full((extra,), jnp.inf, cum.dtype)]))
-
-    leg, slot = jnp.minimum(row, n_leg - 1), jnp.clip(row - n_leg, 0, 1)
-    lp, lc = pad(task.legs_pts[leg], task.legs_cum[leg])
-    sp_, sc = pad(task.slot_pts[slot], task.slot_cum[slot])
-    on_slot = row >= n_leg
-    return jnp.where(on_slot, sp_, lp), jnp.where(on_slot, sc, lc), jnp.where(on_slot, task.slot_n[slot], task.legs_n[leg])
+    """(pts, cum, n) of row `row` of the task's paths (a leg, or replan slot row - L)."""
+    return task.paths_pts[row], task.paths_cum[row], task.paths_n[row]
 
 
 def path_segment(task: Task, path: jax.Array, s: jax.Array):
@@ -315,23 +295,13 @@ def path_segment(task: Task, path: jax.Array, s: jax.Array):
 
     Reads only the row's arc lengths and the segment's two points: under vmap a
     whole row of points per trial and arm would be a large gather."""
-    n_leg = task.legs_pts.shape[0]
-    leg, slot = jnp.minimum(path, n_leg - 1), jnp.clip(path - n_leg, 0, 1)
-    on_slot = path >= n_leg
-
-    def locate(cum, n):
-        i = jnp.clip(jnp.sum(cum[1:] <= s), 0, n - 2)
-        return i, cum[i], cum[i + 1], i == 0, i == n - 2
-
-    li, lc0, lc1, lfirst, llast = locate(task.legs_cum[leg], task.legs_n[leg])
-    si, sc0, sc1, sfirst, slast = locate(task.slot_cum[slot], task.slot_n[slot])
-    pick = lambda x, y: jnp.where(on_slot, x, y)
-    c0, c1 = pick(sc0, lc0), pick(sc1, lc1)
-    a = pick(task.slot_pts[slot, si], task.legs_pts[leg, li])
-    b = pick(task.slot_pts[slot, si + 1], task.legs_pts[leg, li + 1])
+    cum, n = task.paths_cum[path], task.paths_n[path]
+    i = jnp.clip(jnp.sum(cum[1:] <= s), 0, n - 2)
+    c0, c1 = cum[i], cum[i + 1]
+    a, b = task.paths_pts[path, i], task.paths_pts[path, i + 1]
     inf = jnp.asarray(jnp.inf, c0.dtype)
-    lo = jnp.where(pick(sfirst, lfirst), -inf, c0)
-    hi = jnp.where(pick(slast, llast), inf, c1)
+    lo = jnp.where(i == 0, -inf, c0)
+    hi = jnp.where(i == n - 2, inf, c1)
     return a, b, c0, c1, lo, hi
 
 
@@ -349,8 +319,15 @@ def arm_point(task: Task, path: jax.Array, s: jax.Array) -> jax.Array:
     return on_segment(path_segment(task, path, s), s)
 
 
+def _norm(v):
+    """Euclidean norm over the last axis of length 3, written out (XLA on the CPU
+    reduces a minor axis of 3 far slower than it adds three squares)."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return jnp.sqrt(x * x + y * y + z * z)
+
+
 def _dist(a, b):
-    return jnp.linalg.norm(a - b, axis=-1)
+    return _norm(a - b)
 
 
 # ---- velocity functions (SPEC §6) ---------------------------------------------------
@@ -389,9 +366,9 @@ def arm_distance(st_: State, a: int, x: jax.Array, sp: SimParams) -> jax.Array:
 
 
 def init_state(task: Task, sp: SimParams, mode: int) -> State:
-    dtype = task.legs_pts.dtype
+    dtype = task.paths_pts.dtype
     n = task.objects.shape[0]
-    n_leg = task.legs_pts.shape[0]
+    n_leg = task.legs_ok.shape[0]
     z2f = jnp.zeros(2, dtype)
     z2i = jnp.zeros(2, jnp.int32)
     f2 = jnp.zeros(2, bool)
@@ -569,12 +546,12 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int, mode
         phase=_set(st_.phase, a, jnp.where(done, DONE, MOVE), done | start),
         leg=_set(st_.leg, a, leg, start),
         path=_set(st_.path, a, safe_leg, start),
-        path_len=_set(st_.path_len, a, task.legs_len[safe_leg], start),
-        goal=_set(st_.goal, a, task.legs_pts[safe_leg, task.legs_n[safe_leg] - 1], start),
+        path_len=_set(st_.path_len, a, task.paths_len[safe_leg], start),
+        goal=_set(st_.goal, a, task.paths_pts[safe_leg, task.paths_n[safe_leg] - 1], start),
         kind=_set(st_.kind, a, task.leg_kind[safe_leg], start),
         s=_set(st_.s, a, 0, start),
         done_replanned=_set(st_.done_replanned, a, False, start),
-        pos=_set(st_.pos, a, task.legs_pts[safe_leg, 0], start),
+        pos=_set(st_.pos, a, task.paths_pts[safe_leg, 0], start),
         pending=st_.pending | done | start,
     )
     return _anchor(st_, a, start)
@@ -645,11 +622,12 @@ def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel,
     return d, growth
 
 
-def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel):
+def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, active=True):
     """First contiguous run [k_first, k_last] of ticks 0..H within δc (SPEC §5).
 
     Returns (found, k_first, k_last). Exact at tick resolution: see the module
-    docstring for the block-and-skip search.
+    docstring for the block-and-skip search. active=False: no search (under
+    vmap, a lane whose prediction is not due then adds no trips to the loop).
     """
     moving = st_.phase == MOVE
     rem = _remaining_ticks(st_, sp)
@@ -697,7 +675,7 @@ def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel):
         new_found = found | ((phase == EXIT) & has_out)
         return new_k, new_phase, new_first, new_last, new_found
 
-    init = (jnp.int32(0), jnp.int32(STRETCH), jnp.int32(0), jnp.int32(0), jnp.asarray(False))
+    init = (jnp.int32(0), jnp.where(active, STRETCH, FINISHED), jnp.int32(0), jnp.int32(0), jnp.asarray(False))
     _, _, k_first, k_last, found = jax.lax.while_loop(lambda c: c[1] != FINISHED, body, init)
     return found & jnp.any(moving), k_first, k_last
 
@@ -715,14 +693,16 @@ def _slow_down(st_: State, slow, mu, c_fast, where) -> State:
     )
 
 
-def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_done_arm: bool = True) -> State:
-    """SPEC §5–§6: one prediction; its outcome replaces what came before."""
+def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_done_arm: bool = True,
+            active=True) -> State:
+    """SPEC §5–§6: one prediction; its outcome replaces what came before (active=False:
+    the result is to be discarded, and its search is skipped)."""
     st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32), pending=jnp.asarray(False),
                       predictions=st_.predictions + 1)
     for a in range(2):
         st_ = _anchor(st_, a, st_.mode[a] != FREE)  # an arm already at v0 keeps its anchor
     moving = st_.phase == MOVE
-    found, k_first, k_last = collision_run(st_, task, sp, arm_model)
+    found, k_first, k_last = collision_run(st_, task, sp, arm_model, active)
     both = moving[0] & moving[1]
     k_c = jnp.where(both & sp.reset_last, k_last, k_first)
     slow = _choose_slow_arm(st_)
@@ -1099,7 +1079,7 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
     moved = jax.vmap(advance, in_axes=(0, 0, None, None, None, None, None))(state, tasks, sp, cfg.arm_model,
                                                                             coordinate, cfg.skip(), cfg.model)
-    return jax.tree.map(lambda n, o: jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
+    return jax.tree.map(lambda n, o: o if n is o else jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
 
 
 def _book_and_predict(cfg: SimConfig, sp: SimParams, st_: State, task: Task) -> State:
@@ -1108,7 +1088,7 @@ def _book_and_predict(cfg: SimConfig, sp: SimParams, st_: State, task: Task) -> 
     if cfg.model != VO:  # the baselines never predict
         return st_
     due = (st_.status == st.RUNNING) & st_.pending
-    new = predict(st_, task, sp, cfg.arm_model, cfg.replan_done_arm)
+    new = predict(st_, task, sp, cfg.arm_model, cfg.replan_done_arm, active=due)
     return jax.tree.map(lambda n, o: jnp.where(due, n, o).astype(o.dtype), new, st_)
 
 
@@ -1176,24 +1156,29 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
 
 
 def to_device_tasks(arrs: TaskArrays, dtype=jnp.float32, slot_waypoints: int = 32) -> Task:
-    """Device form of a batch, with each arm's (empty) replan slot of `slot_waypoints` points."""
-    b = arrs.legs_pts.shape[0]
-    slot_pts = np.repeat(arrs.start[:, :, None, :], slot_waypoints, axis=2)  # (B, 2, Wr, 3)
-    slot_cum = np.full((b, 2, slot_waypoints), np.inf)
-    slot_cum[:, :, :2] = 0.0
+    """Device form of a batch: its legs, then each arm's (empty) replan slot, in one table
+    as wide as the longest leg or `slot_waypoints`, whichever is more."""
+    b, n_leg, w_leg = arrs.legs_pts.shape[:3]
+    w = max(w_leg, slot_waypoints)
+    host = np.dtype(dtype)  # built in the device precision: a million trials' table is gigabytes
+    pts = np.empty((b, n_leg + 2, w, 3), host)
+    pts[:, :n_leg, :w_leg] = arrs.legs_pts
+    pts[:, :n_leg, w_leg:] = arrs.legs_pts[:, :, -1:]  # padding repeats the last point (never reached)
+    pts[:, n_leg:] = arrs.start[:, :, None, :]
+    cum = np.full((b, n_leg + 2, w), np.inf, host)
+    cum[:, :n_leg, :w_leg] = arrs.legs_cum
+    cum[:, n_leg:, :2] = 0.0
+    n = np.concatenate([np.sum(np.isfinite(arrs.legs_cum), axis=-1), np.full((b, 2), 2)], axis=1)
+    length = np.concatenate([arrs.legs_len, np.zeros((b, 2))], axis=1)
     f = lambda a: jnp.asarray(a, dtype)
     i = lambda a: jnp.asarray(a, jnp.int32)
     return Task(
-        legs_pts=f(arrs.legs_pts),
-        legs_cum=f(arrs.legs_cum),
-        legs_n=i(np.sum(np.isfinite(arrs.legs_cum), axis=-1)),
-        legs_len=f(arrs.legs_len),
+        paths_pts=f(pts),
+        paths_cum=f(cum),
+        paths_n=i(n),
+        paths_len=f(length),
         legs_ok=jnp.asarray(arrs.legs_ok),
         leg_kind=i(arrs.leg_kind),
-        slot_pts=f(slot_pts),
-        slot_cum=f(slot_cum),
-        slot_n=i(np.full((b, 2), 2)),
-        slot_len=f(np.zeros((b, 2))),
         start=f(arrs.start),
         objects=f(arrs.objects),
         side=i(arrs.side),
