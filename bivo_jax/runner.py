@@ -178,6 +178,8 @@ def _apply_replans(state: sim.State, tasks: sim.Task, req_idx, ok_idx, ok_arm, p
         mode=state.mode.at[ok_idx, ok_arm].set(sim.FREE, **drop),
         mu=state.mu.at[ok_idx, ok_arm].set(0, **drop),
         pos=state.pos.at[ok_idx, ok_arm].set(start, **drop),
+        seg_lo=state.seg_lo.at[ok_idx, ok_arm].set(jnp.inf, **drop),  # a new path: its segments are looked up
+        seg_hi=state.seg_hi.at[ok_idx, ok_arm].set(-jnp.inf, **drop),
         path_recalculations=state.path_recalculations.at[ok_idx].add(1, **drop),
         pending=state.pending.at[ok_idx].set(True, **drop),
         status=state.status.at[ok_idx].set(st.RUNNING, **drop),

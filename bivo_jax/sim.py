@@ -158,6 +158,10 @@ class State:
     slow: arm slowed by the active adjustment (-1 none); c_fast: the fast
     arm's collision point as arc length (inf: no path reset).
     booked: this tick's bookkeeping has run; pending: a prediction is due.
+    seg_* (per arm): the `path_segment` the motion last used, valid for arc lengths
+    in [seg_lo, seg_hi) of the current path (empty after a path change); a tick
+    whose step leaves it waits (seg_due) for the next gathered step to look up
+    the segment at seg_want, so the motion itself never gathers from the path table.
     """
 
     phase: jax.Array
@@ -213,6 +217,14 @@ class State:
     collisions_detected: jax.Array
     marks_hit: jax.Array
     min_separation: jax.Array
+    seg_a: jax.Array
+    seg_b: jax.Array
+    seg_c0: jax.Array
+    seg_c1: jax.Array
+    seg_lo: jax.Array
+    seg_hi: jax.Array
+    seg_want: jax.Array
+    seg_due: jax.Array
 
     def replace(self, **kw) -> "State":
         return dataclasses.replace(self, **kw)
@@ -326,6 +338,26 @@ def _norm(v):
     return jnp.sqrt(x * x + y * y + z * z)
 
 
+def _cached_points(st_: State, new_s: jax.Array, need: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Both arms' positions at arc lengths new_s from their cached segments, and
+    whether an arm that needs its position (`need`) is off its segment (a miss:
+    the tick waits for the lookup). A non-finite arc length is never a miss: its
+    NaN position ends the trial as a numerical error."""
+    seg = (st_.seg_a, st_.seg_b, st_.seg_c0, st_.seg_c1)
+    pos = jax.vmap(on_segment)(seg, new_s)
+    hit = (st_.seg_lo <= new_s) & (new_s < st_.seg_hi)
+    return pos, jnp.any(need & jnp.isfinite(new_s) & ~hit)
+
+
+def refresh_segments(st_: State, task: Task) -> State:
+    """The gathered step's lookup for a tick that missed: each arm's segment at seg_want."""
+    segs = [path_segment(task, st_.path[a], st_.seg_want[a]) for a in range(2)]
+    new = st_.replace(**{f"seg_{n}": jnp.stack([g[i] for g in segs]) for i, n in enumerate(("a", "b", "c0", "c1", "lo",
+                                                                                               "hi"))},
+                      seg_due=jnp.asarray(False))
+    return jax.tree.map(lambda n, o: jnp.where(st_.seg_due, n, o).astype(o.dtype), new, st_)
+
+
 def _dist(a, b):
     return _norm(a - b)
 
@@ -421,6 +453,14 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         **{c: i0 for c in COUNTERS},
         marks_hit=i0,
         min_separation=_dist(task.start[0], task.start[1]),
+        seg_a=jnp.zeros((2, 3), dtype),
+        seg_b=jnp.zeros((2, 3), dtype),
+        seg_c0=z2f,
+        seg_c1=z2f,
+        seg_lo=jnp.full(2, jnp.inf, dtype),
+        seg_hi=jnp.full(2, -jnp.inf, dtype),
+        seg_want=z2f,
+        seg_due=jnp.asarray(False),
     )
 
 
@@ -553,6 +593,8 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int, mode
         done_replanned=_set(st_.done_replanned, a, False, start),
         pos=_set(st_.pos, a, task.paths_pts[safe_leg, 0], start),
         pending=st_.pending | done | start,
+        seg_lo=_set(st_.seg_lo, a, jnp.inf, start),
+        seg_hi=_set(st_.seg_hi, a, -jnp.inf, start),
     )
     return _anchor(st_, a, start)
 
@@ -923,7 +965,8 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     for a in range(2):
         new_s.append(jnp.where(can[a], _arc_after(st_, a, st_.x[a] + k, sp, True), st_.s[a]))
     new_s = jnp.stack(new_s)
-    new_pos = jax.vmap(arm_point, in_axes=(None, 0, 0))(task, st_.path, new_s)
+    new_pos, miss = _cached_points(st_, new_s, can)
+    new_pos = jnp.where(can[:, None], new_pos, st_.pos)
     other = st_.pos[::-1]
     d_next, d_now = _dist(new_pos, other), _dist(st_.pos, other)
     held = can & st_.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
@@ -969,17 +1012,18 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
         req_center=jnp.where(deadlock, st_.pos[stopped], st_.req_center),
     )
-    return st_.replace(t=t + k, booked=jnp.asarray(False))
+    return st_.replace(t=t + k, booked=jnp.asarray(False), seg_due=miss, seg_want=new_s)
 
 
 def _advance_free(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, k: jax.Array,
                   window_min: jax.Array) -> State:
     moving = st_.phase == MOVE
     new_s = jnp.where(moving, jnp.minimum(st_.anchor_s + (st_.x + k).astype(st_.s.dtype) * sp.s0, st_.path_len), st_.s)
-    new_pos = jax.vmap(arm_point, in_axes=(None, 0, 0))(task, st_.path, new_s)
+    new_pos, miss = _cached_points(st_, new_s, moving)
+    want = new_s
     st_ = st_.replace(x=st_.x + moving * k, s=new_s, pos=jnp.where(moving[:, None], new_pos, st_.pos))
     st_ = _metrics(st_, sp, arm_model, k, window_min)
-    return st_.replace(t=st_.t + k, booked=jnp.asarray(False))
+    return st_.replace(t=st_.t + k, booked=jnp.asarray(False), seg_due=miss, seg_want=want)
 
 
 def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, window_min: jax.Array) -> State:
@@ -1079,12 +1123,16 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
     moved = jax.vmap(advance, in_axes=(0, 0, None, None, None, None, None))(state, tasks, sp, cfg.arm_model,
                                                                             coordinate, cfg.skip(), cfg.model)
-    return jax.tree.map(lambda n, o: o if n is o else jnp.where(_bcast(ready, n), n, o).astype(o.dtype), moved, state)
+    # a tick whose step left an arm's cached segment is not taken: it waits for the lookup
+    done = ready & ~moved.seg_due
+    out = jax.tree.map(lambda n, o: o if n is o else jnp.where(_bcast(done, n), n, o).astype(o.dtype), moved, state)
+    wait = ready & moved.seg_due
+    return out.replace(seg_due=wait, seg_want=jnp.where(wait[:, None], moved.seg_want, state.seg_want))
 
 
 def _book_and_predict(cfg: SimConfig, sp: SimParams, st_: State, task: Task) -> State:
     """Steps (1) and (2) of one trial: bookkeeping, then the prediction if one is due."""
-    st_ = bookkeeping(st_, task, sp, cfg.mode, cfg.model)
+    st_ = refresh_segments(bookkeeping(st_, task, sp, cfg.mode, cfg.model), task)
     if cfg.model != VO:  # the baselines never predict
         return st_
     due = (st_.status == st.RUNNING) & st_.pending
@@ -1105,6 +1153,7 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     """
     b = state.t.shape[0]
     state, due = _book_quiet(cfg, sp, state)
+    due = due | ((state.status == st.RUNNING) & state.seg_due)
     if cfg.model == VO:
         due = due | ((state.status == st.RUNNING) & state.pending)
     step12 = functools.partial(_book_and_predict, cfg, sp)

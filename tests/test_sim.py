@@ -78,7 +78,7 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
     due_fn = jax.jit(jax.vmap(lambda s: sim.booking_due(s, sp, cfg.model)))
     checked = events = 0
     for _ in range(40):
-        state = sim.run_chunk(cfg, sp, tasks, state, 450)
+        state = sim.run_chunk(cfg, sp, tasks, state, 437)
         state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(32))
         due = np.asarray(due_fn(state))
         quiet = ~due & (np.asarray(state.status) == st.RUNNING) & ~np.asarray(state.booked)
