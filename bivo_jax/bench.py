@@ -121,7 +121,7 @@ class BenchSettings:
     e2e_trials: int = 10_000
     e2e_batch: int = 4096
     e2e_workers: Optional[int] = None
-    max_skip: int = 0  # sim.SimConfig.max_skip (0: automatic for the backend)
+    max_skip: int = 1  # sim.SimConfig.max_skip (1: tick by tick, the default)
 
     def __post_init__(self):
         sizes = tuple(sorted({int(b) for b in self.sizes}))
@@ -1058,8 +1058,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plan-requests", type=int, metavar="N", help="start/goal pairs per planning case (default 20)")
     parser.add_argument("--seed", type=int, metavar="S", help="seed of the trials (default 0)")
     parser.add_argument("--max-skip", type=int, metavar="K",
-                        help="SimConfig.max_skip: quiet ticks fast-forwarded at once (default 0: 1 on CPU, "
-                             "512 on GPU; 1: tick by tick)")
+                        help="SimConfig.max_skip: quiet ticks fast-forwarded at once (default 1: tick by tick)")
     parser.add_argument("--from-json", metavar="FILE.json",
                         help="measure nothing: print (and with --markdown, write) an earlier report")
 

@@ -31,6 +31,15 @@ arms move at most S0 per tick), so no tick within δc is ever skipped
 Arm positions are recomputed from an anchor (s = anchor_s + d(x)) rather
 than accumulated, so float32 arc lengths do not drift over thousands of ticks.
 
+The motion stage never gathers from the path table: each arm keeps the
+segment it is on (`State.seg_*`); a step that would leave it is not taken,
+and the trial waits, like a trial waiting for a prediction slot, for the
+gathered step to look up the segment at the arc length it wanted
+(`refresh_segments`). With `SimConfig.max_skip` > 1, quiet stretches of
+ticks are advanced at once (`quiet_ticks`), with the result of single ticks;
+on the CPU its bounds cost more than the ticks they save, so the default is
+tick by tick.
+
 The arm model seam: `ArmModel` turns two tool tips into a separation and a
 tool tip into an environment-collision flag. `PointArms` is SPEC's point
 model; the MJX volumetric model plugs in here.
@@ -60,7 +69,7 @@ ARRIVAL_TOL = 1e-6
 GROWTH_TOL = 1e-9
 BLOCK = 32  # ticks evaluated per step of the collision-run search
 LIPSCHITZ_MARGIN = 1.001  # head-room on 2·S0 for rounding in the skip bound
-GPU_MAX_SKIP = 512  # SimConfig.max_skip's automatic value on accelerators
+FAST_FORWARD = 512  # a SimConfig.max_skip that fast-forwards (what the tests use)
 DENSE = 32  # ticks of a fast-forward window evaluated one by one where the arms' motion is not linear
 SKIP_MARGIN = 1e-6  # m: head-room for rounding in the fast-forward bounds (`quiet_ticks`)
 
@@ -1057,13 +1066,12 @@ class SimConfig:
     arm_model: ArmModel = PointArms()
     replan_done_arm: bool = True
     ticks_per_iteration: int = 1  # motion steps a trial may take per loop iteration
-    max_skip: int = 0  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick;
-    # 0: automatic, GPU_MAX_SKIP on accelerators and 1 on the CPU (where the extra work per step costs more
-    # than the steps it saves: docs/benchmarks.md). Rows do not depend on it (tests/test_sim.py).
+    max_skip: int = 1  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick.
+    # Rows do not depend on it (tests/test_sim.py). On the CPU the bounds cost more than the ticks they
+    # save (docs/benchmarks.md); on accelerators it is not measured yet. 0 means 1.
 
     def skip(self) -> int:
-        """max_skip resolved for the backend being traced for."""
-        return self.max_skip or (1 if jax.default_backend() == "cpu" else GPU_MAX_SKIP)
+        return max(1, self.max_skip)
 
     def slots(self, b: int) -> int:
         k = self.predict_slots or max(1, -(-b // self.slot_divisor))

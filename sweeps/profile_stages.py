@@ -52,7 +52,7 @@ def _patched(variant: str):
 
 
 def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: int, slots: int = 0,
-            max_skip: int = 0) -> dict:
+            max_skip: int = 1) -> dict:
     from bivo_jax import runner, sim
     from bivo_jax.params import Params
     from bivo_jax.scene import DEFAULT_SCENE
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     parser.add_argument("--warm", type=int, default=300, help="warm-up iterations (default 300)")
     parser.add_argument("--unique", type=int, default=2000, help="distinct trials built (default 2000)")
     parser.add_argument("--slots", type=int, default=0, help="SimConfig.predict_slots (default 0: automatic, B/64)")
-    parser.add_argument("--max-skip", type=int, default=0, help="SimConfig.max_skip (default 0: automatic)")
+    parser.add_argument("--max-skip", type=int, default=1, help="SimConfig.max_skip (default 1: tick by tick)")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ", ".join(VARIANTS))
     args = parser.parse_args(argv)
     from bivo_jax import bench
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     with jax.enable_x64(args.precision == "float64"):
         _, arrs, _ = bench.build_trials(min(args.batch, args.unique))
         print(f"device {jax.devices()[0].device_kind}, B = {args.batch}, {args.precision}, {args.iters} iterations "
-              f"after {args.warm}, slots {args.slots or 'auto'}, max_skip {args.max_skip or 'auto'}")
+              f"after {args.warm}, slots {args.slots or 'auto'}, max_skip {args.max_skip}")
         for variant in args.variants.split(","):
             r = measure(variant.strip(), arrs, args.batch, args.precision, args.iters, args.warm, args.slots,
                         args.max_skip)

@@ -5,7 +5,7 @@ randomized pick-and-place trials (half with 2 objects, the thesis' text, half
 with 6, the reference code's count) run through both, with real OMPL deadlock
 replans. At the CPU's default precision (float64) at least 99% must agree
 exactly (status, every counter, completion tick). In float32 (the GPU default),
-run as on a GPU with quiet ticks fast-forwarded, at least 90% must. Every trial
+run with quiet ticks fast-forwarded (`SimConfig.max_skip`), at least 90% must. Every trial
 that differs must be explained: its trajectories first diverge within a few
 thousand ticks after a comparison that the oracle logged as within float32
 rounding of its threshold.
@@ -27,7 +27,7 @@ from bivo_jax.oracle import simulate_trial
 from bivo_jax.params import Params
 from bivo_jax.runner import simulate, trace
 from bivo_jax.scene import DEFAULT_SCENE
-from bivo_jax.sim import GPU_MAX_SKIP, SimConfig
+from bivo_jax.sim import FAST_FORWARD, SimConfig
 from bivo_jax.tasks import stack_tasks
 
 FIELDS = ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops",
@@ -86,8 +86,8 @@ def results(cache_dir):
             out[key] = {"oracle": {}, "near": {}}
             for precision in ("float64", "float32"):
                 rep = HostReplanner(DEFAULT_SCENE, p, 11, planner(), PlanCache(cache_dir))
-                # float32 with the accelerators' default, the fast-forward of quiet ticks; float64 tick by tick
-                cfg = SimConfig(max_skip=GPU_MAX_SKIP if precision == "float32" else 1)
+                # float32 with quiet ticks fast-forwarded; float64 tick by tick (the default)
+                cfg = SimConfig(max_skip=FAST_FORWARD if precision == "float32" else 1)
                 fin = simulate(stack_tasks(tasks[n], 32), p, obstacles=DEFAULT_SCENE.obstacles, replanner=rep,
                                precision=precision, cfg=cfg)
                 out[key][precision] = np.stack([fin[f] for f in FIELDS], axis=1)

@@ -1,0 +1,130 @@
+"""Where the simulator's time goes, op by op: the JAX profiler's trace of the jitted
+core, each XLA op's time attributed to the `bivo_jax` function and source line it
+was traced from.
+
+    python -m sweeps.profile_ops --batch 10000 [--precision float64] [--iters 50] [--top 25]
+
+Runs `sim.run_chunk` on the default pick-and-place trials (`bench.build_trials`,
+repeated up to the batch size) for `--warm` iterations, then `--iters` more under
+`jax.profiler.trace`. The compiled module's HLO text names, for every op, the
+stack frame it came from (its FileLocations / StackFrames tables); the trace
+gives every op's duration. Output: ms per loop iteration by function (the
+innermost `bivo_jax` frame) and by source line, largest first. Ops from fusions
+that XLA merged across functions are attributed to the fusion's root.
+
+Complements `sweeps.profile_stages` (stages knocked out in turn): that one tells
+which stage to work on, this one which lines within it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import glob
+import gzip
+import json
+import os
+import re
+import tempfile
+
+import jax
+import jax.numpy as jnp
+
+
+def _table(hlo: str, title: str) -> list[str]:
+    m = re.search(r"^%s\n(.*?)\n\n" % title, hlo, re.S | re.M)
+    return m.group(1).splitlines() if m else []
+
+
+def source_map(hlo: str) -> dict[str, list[tuple[str, str, int]]]:
+    """op name -> its stack, innermost frame first, as (file, function, line)."""
+    funcs = {int(l.split()[0]): l.split(None, 1)[1].strip('"') for l in _table(hlo, "FunctionNames")}
+    files = {int(l.split()[0]): l.split(None, 1)[1].strip('"') for l in _table(hlo, "FileNames")}
+    locs, frames = {}, {}
+    for line in _table(hlo, "FileLocations"):
+        d = dict(re.findall(r"(\w+)=(\d+)", line))
+        locs[int(line.split()[0])] = (files[int(d["file_name_id"])], funcs[int(d["function_name_id"])], int(d["line"]))
+    for line in _table(hlo, "StackFrames"):
+        d = dict(re.findall(r"(\w+)=(\d+)", line))
+        frames[int(line.split()[0])] = (int(d["file_location_id"]), int(d["parent_frame_id"]))
+
+    def stack(fid):
+        out = []
+        while fid in frames and len(out) < 64:
+            loc, parent = frames[fid]
+            out.append(locs[loc])
+            if parent == fid:
+                break
+            fid = parent
+        return out
+
+    return {m.group(1): stack(int(m.group(2))) for m in re.finditer(r"%([\w.\-]+) = .*?stack_frame_id=(\d+)", hlo)}
+
+
+def attribute(hlo: str, trace_events: list[dict], iters: int) -> tuple[float, collections.Counter, collections.Counter]:
+    """(ms per iteration attributed, by function, by function:line) from a trace's events."""
+    where = source_map(hlo)
+    by_fn, by_line = collections.Counter(), collections.Counter()
+    total = 0.0
+    for e in trace_events:
+        if e.get("ph") != "X" or e.get("name") not in where:
+            continue
+        ours = [f for f in where[e["name"]] if os.sep + "bivo_jax" + os.sep in f[0]]
+        key = (ours[0][1], f"{os.path.basename(ours[0][0])}:{ours[0][2]}") if ours else ("(outside bivo_jax)", "")
+        ms = e["dur"] / 1e3 / iters
+        by_fn[key[0]] += ms
+        by_line[key] += ms
+        total += ms
+    return total, by_fn, by_line
+
+
+def profile(batch: int, precision: str, iters: int, warm: int, max_skip: int = 1, unique: int = 2000):
+    from bivo_jax import bench, runner, sim
+    from bivo_jax.params import Params
+    from bivo_jax.scene import DEFAULT_SCENE
+
+    with jax.enable_x64(precision == "float64"):
+        _, arrs, _ = bench.build_trials(min(batch, unique))
+        sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, jnp.dtype(precision), None,
+                                                arrs.legs_pts.shape[2] + 2)
+        cfg = dataclasses.replace(cfg, max_skip=max_skip)
+        idx = jnp.arange(batch) % arrs.n_trials
+        tasks = jax.tree.map(lambda x: x[idx], tasks)
+        state = jax.tree.map(lambda x: x[idx], state)
+        compiled = sim.run_chunk.lower(cfg, sp, tasks, state, iters).compile()
+        state = jax.block_until_ready(compiled(sp, tasks, state, warm))
+        with tempfile.TemporaryDirectory() as tmp:
+            with jax.profiler.trace(tmp):
+                jax.block_until_ready(compiled(sp, tasks, state, iters))
+            found = sorted(glob.glob(os.path.join(tmp, "**", "*.trace.json.gz"), recursive=True))
+            if not found:
+                raise RuntimeError("the JAX profiler wrote no trace (is the profiler plugin available?)")
+            with gzip.open(found[-1]) as fh:
+                events = json.load(fh)["traceEvents"]
+        return attribute(compiled.as_text(), events, iters)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sweeps.profile_ops", description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=10000)
+    parser.add_argument("--precision", choices=("float32", "float64"), default="float64")
+    parser.add_argument("--iters", type=int, default=50, help="profiled iterations (default 50)")
+    parser.add_argument("--warm", type=int, default=300, help="iterations before the profile (default 300)")
+    parser.add_argument("--max-skip", type=int, default=1, help="SimConfig.max_skip (default 1: tick by tick)")
+    parser.add_argument("--top", type=int, default=25, help="lines shown (default 25)")
+    args = parser.parse_args(argv)
+    total, by_fn, by_line = profile(args.batch, args.precision, args.iters, args.warm, args.max_skip)
+    print(f"device {jax.devices()[0].device_kind}, B = {args.batch}, {args.precision}: "
+          f"{total:.3f} ms per iteration in attributed ops")
+    print("by function:")
+    for fn, ms in by_fn.most_common(args.top):
+        print(f"  {ms:8.3f} ms  {fn}")
+    print("by line:")
+    for (fn, line), ms in by_line.most_common(args.top):
+        print(f"  {ms:8.3f} ms  {line:16s} {fn}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
