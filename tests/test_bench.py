@@ -124,3 +124,25 @@ def test_machine_labels():
     assert bench.machine_label("cpu", "cpu", 2) == "CPU (2 cores)"
     assert bench.machine_label("NVIDIA H100 80GB HBM3", "gpu", 16) == "GPU (H100)"
     assert bench.machine_label("NVIDIA H200", "gpu", 16) == "GPU (H200)"
+
+
+def test_profile_ops_attributes_op_time_to_source_lines():
+    """`sweeps.profile_ops` maps each XLA op of a compiled module to the bivo_jax line it came from."""
+    import re
+
+    import jax
+    import jax.numpy as jnp
+
+    from bivo_jax import sim
+    from sweeps import profile_ops
+
+    pos = jnp.array([[0.0, 0.0, 0.0], [0.03, 0.04, 0.0]])
+    hlo = jax.jit(lambda p: sim._norm(p[0] - p[1]) * 2.0).lower(pos).compile().as_text()
+    where = profile_ops.source_map(hlo)
+    ours = {name for name, stack in where.items() if any(f[1] == "_norm" for f in stack)}
+    assert ours, "no op traced back to sim._norm"
+    events = [{"ph": "X", "name": n, "dur": 1000.0} for n in ours] + [{"ph": "X", "name": "not-an-op", "dur": 5e6}]
+    total, by_fn, by_line = profile_ops.attribute(hlo, events, iters=2)
+    assert total == pytest.approx(0.5 * len(ours))  # 1 ms each over 2 iterations, the unknown event ignored
+    assert by_fn["_norm"] == pytest.approx(0.5 * len(ours))
+    assert all(re.fullmatch(r"sim\.py:\d+", line) for fn, line in by_line if fn == "_norm")
