@@ -101,6 +101,10 @@ class HostReplanner:
     `plan_many` answers the requests of all trials suspended at one chunk
     boundary at once, across `workers` processes (answers do not depend on
     the worker count: each request carries its own seed).
+
+    wall_s sums the planners' own times; elapsed_s is the wall time callers
+    waited for answers (with several workers, less than wall_s; the pool's
+    start-up included).
     """
 
     scene: Scene
@@ -110,6 +114,7 @@ class HostReplanner:
     cache: object = None
     workers: int = 1
     wall_s: float = 0.0
+    elapsed_s: float = 0.0
     calls: int = 0
     per_trial_s: dict = dataclasses.field(default_factory=dict)
     _pool: object = dataclasses.field(default=None, repr=False)
@@ -144,23 +149,35 @@ class HostReplanner:
         path[-1] = req.goal  # not at the quantised points
         return path
 
-    def __call__(self, req: ReplanRequest) -> Optional[np.ndarray]:
+    def _plan(self, req: ReplanRequest) -> Optional[np.ndarray]:
         from planners.legs import plan_escape_job
 
         return self._finish(req, plan_escape_job(self._job(req)))
 
+    def __call__(self, req: ReplanRequest) -> Optional[np.ndarray]:
+        t0 = time.perf_counter()
+        try:
+            return self._plan(req)
+        finally:
+            self.elapsed_s += time.perf_counter() - t0
+
     def plan_many(self, reqs: Sequence[ReplanRequest]) -> list[Optional[np.ndarray]]:
         from planners.legs import plan_escape_job
 
-        if self.workers <= 1 or len(reqs) < 2:
-            return [self(r) for r in reqs]
-        if self._pool is None:
-            import concurrent.futures
-            import multiprocessing
+        t0 = time.perf_counter()
+        try:
+            if self.workers <= 1 or len(reqs) < 2:
+                return [self._plan(r) for r in reqs]
+            if self._pool is None:
+                import concurrent.futures
+                import multiprocessing
 
-            self._pool = concurrent.futures.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
-        results = list(self._pool.map(plan_escape_job, [self._job(r) for r in reqs]))
-        return [self._finish(r, res) for r, res in zip(reqs, results)]
+                self._pool = concurrent.futures.ProcessPoolExecutor(self.workers,
+                                                                    mp_context=multiprocessing.get_context("spawn"))
+            results = list(self._pool.map(plan_escape_job, [self._job(r) for r in reqs]))
+            return [self._finish(r, res) for r, res in zip(reqs, results)]
+        finally:
+            self.elapsed_s += time.perf_counter() - t0
 
     def close(self):
         if self._pool is not None:

@@ -600,9 +600,11 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     """One pick-and-place cell, the pieces of `bivo run` timed one by one.
 
     planning = legs planned up front (`build_pick_and_place`, cold temporary
-    cache); replanning = deadlock escapes planned while simulating
-    (`HostReplanner.wall_s`); simulation = `simulate` wall minus replanning
-    (compiles included); reporting = DataFrame, summary, status counts and files.
+    cache); replanning = the time the simulation waited for deadlock escapes
+    (`HostReplanner.elapsed_s`; its planners' summed times are `replan_plan_s`),
+    planned as `bivo run` plans them, across `e2e_workers` processes (None: one per
+    core); simulation = `simulate` wall minus replanning (compiles included);
+    reporting = DataFrame, summary, status counts and files.
     """
     import numpy as np
     import pandas as pd
@@ -616,7 +618,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     from .tasks import stack_tasks
 
     params, scene, planner = Params(), DEFAULT_SCENE, PlannerSettings()
-    t = {"planning_s": 0.0, "simulate_s": 0.0, "replanning_s": 0.0, "reporting_s": 0.0}
+    t = {"planning_s": 0.0, "simulate_s": 0.0, "replanning_s": 0.0, "replan_plan_s": 0.0, "reporting_s": 0.0}
     replans = 0
     frames = []
     start = time.perf_counter()
@@ -628,7 +630,8 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
             tasks = build_pick_and_place(scene, params, seed=settings.seed, trials=ids, planner=planner,
                                          workers=settings.e2e_workers, cache=cache, progress=False)
             t["planning_s"] += time.perf_counter() - t0
-            replanner = HostReplanner(scene, params, settings.seed, planner, cache)
+            replanner = HostReplanner(scene, params, settings.seed, planner, cache,
+                                      workers=settings.e2e_workers or os.cpu_count() or 1)
             t0 = time.perf_counter()
             try:
                 final = simulate(stack_tasks(tasks, planner.max_waypoints), params, obstacles=scene.obstacles,
@@ -637,7 +640,8 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
                 if hasattr(replanner, "close"):
                     replanner.close()
             t["simulate_s"] += time.perf_counter() - t0
-            t["replanning_s"] += replanner.wall_s
+            t["replanning_s"] += replanner.elapsed_s
+            t["replan_plan_s"] += replanner.wall_s
             replans += replanner.calls
             t0 = time.perf_counter()
             final["planning_time_s"] = np.array([task.planning_time_s for task in tasks])
@@ -665,6 +669,8 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
         "planning_s": t["planning_s"],
         "replanning_s": t["replanning_s"],
         "replans": replans,
+        "replan_plan_s": t["replan_plan_s"],
+        "replan_workers": settings.e2e_workers or os.cpu_count() or 1,
         "simulation_s": simulation,
         "reporting_s": t["reporting_s"],
         "planning_fraction": planning_all / total if total > 0 else None,
