@@ -396,7 +396,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         t0 = time.perf_counter()
         cfg = sim.SimConfig(mode=base.mode, max_skip=settings.max_skip)
         sp, tasks, cfg, state = _prepare_like_simulate(runner, base, params, obstacles, dtype, cfg)
-        row["max_skip"] = cfg.skip()
+        row["max_skip"] = cfg.max_skip
         if batch > n_unique:
             idx = jnp.arange(batch) % n_unique
             tasks = jax.tree.map(lambda x: x[idx], tasks)

@@ -294,14 +294,15 @@ class PointArms:
 # ---- geometry ---------------------------------------------------------------------
 
 
+def _segment_index(cum: jax.Array, n: jax.Array, s: jax.Array) -> jax.Array:
+    """Index of the segment used at arc length s of a padded polyline (cum +inf padded, n in use)."""
+    return jnp.clip(jnp.sum(cum[1:] <= s), 0, n - 2)
+
+
 def point_at(pts: jax.Array, cum: jax.Array, n: jax.Array, s: jax.Array) -> jax.Array:
     """Position at arc length s on a padded polyline: pts (W, 3), cum (W,) (+inf padded), n in use."""
-    i = jnp.clip(jnp.sum(cum[1:] <= s), 0, n - 2)
-    c0, c1 = cum[i], cum[i + 1]
-    seg = c1 - c0
-    f = jnp.where(seg > 0, (s - c0) / jnp.where(seg > 0, seg, 1), 0)
-    a, b = pts[i], pts[i + 1]
-    return a + (b - a) * f
+    i = _segment_index(cum, n, s)
+    return on_segment((pts[i], pts[i + 1], cum[i], cum[i + 1]), s)
 
 
 def path_row(task: Task, row: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -317,7 +318,7 @@ def path_segment(task: Task, path: jax.Array, s: jax.Array):
     Reads only the row's arc lengths and the segment's two points: under vmap a
     whole row of points per trial and arm would be a large gather."""
     cum, n = task.paths_cum[path], task.paths_n[path]
-    i = jnp.clip(jnp.sum(cum[1:] <= s), 0, n - 2)
+    i = _segment_index(cum, n, s)
     c0, c1 = cum[i], cum[i + 1]
     a, b = task.paths_pts[path, i], task.paths_pts[path, i + 1]
     inf = jnp.asarray(jnp.inf, c0.dtype)
@@ -1029,10 +1030,9 @@ def _advance_free(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, k:
     moving = st_.phase == MOVE
     new_s = jnp.where(moving, jnp.minimum(st_.anchor_s + (st_.x + k).astype(st_.s.dtype) * sp.s0, st_.path_len), st_.s)
     new_pos, miss = _cached_points(st_, new_s, moving)
-    want = new_s
     st_ = st_.replace(x=st_.x + moving * k, s=new_s, pos=jnp.where(moving[:, None], new_pos, st_.pos))
     st_ = _metrics(st_, sp, arm_model, k, window_min)
-    return st_.replace(t=st_.t + k, booked=jnp.asarray(False), seg_due=miss, seg_want=want)
+    return st_.replace(t=st_.t + k, booked=jnp.asarray(False), seg_due=miss, seg_want=new_s)
 
 
 def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, window_min: jax.Array) -> State:
@@ -1068,10 +1068,7 @@ class SimConfig:
     ticks_per_iteration: int = 1  # motion steps a trial may take per loop iteration
     max_skip: int = 1  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick.
     # Rows do not depend on it (tests/test_sim.py). On the CPU the bounds cost more than the ticks they
-    # save (docs/benchmarks.md); on accelerators it is not measured yet. 0 means 1.
-
-    def skip(self) -> int:
-        return max(1, self.max_skip)
+    # save (docs/benchmarks.md); on accelerators it is not measured yet.
 
     def slots(self, b: int) -> int:
         k = self.predict_slots or max(1, -(-b // self.slot_divisor))
@@ -1130,7 +1127,7 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
         state = state.replace(pending=jnp.zeros_like(state.pending))
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
     moved = jax.vmap(advance, in_axes=(0, 0, None, None, None, None, None))(state, tasks, sp, cfg.arm_model,
-                                                                            coordinate, cfg.skip(), cfg.model)
+                                                                            coordinate, cfg.max_skip, cfg.model)
     # a tick whose step left an arm's cached segment is not taken: it waits for the lookup
     done = ready & ~moved.seg_due
     out = jax.tree.map(lambda n, o: o if n is o else jnp.where(_bcast(done, n), n, o).astype(o.dtype), moved, state)
