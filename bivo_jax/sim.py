@@ -942,41 +942,64 @@ def quiet_ticks(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coor
     return k, jnp.where(k > 1, window_min, inf)
 
 
+def _step_targets(st_: State, sp: SimParams, k: jax.Array, coordinate: bool, ready: jax.Array):
+    """Where each moving arm's velocity function puts it after k more ticks (arc
+    length, position from its cached segment), and whether the tick is taken
+    (`live`: ready, and no moving arm leaves its cached segment) or waits for the
+    lookup (`wait`). Steps (3)–(4) change none of the function's inputs, so an
+    arm's target is known before them; an arm they stop simply does not move."""
+    moving = st_.phase == MOVE
+    new_s = jnp.stack([jnp.where(moving[a], _arc_after(st_, a, st_.x[a] + k, sp, coordinate), st_.s[a])
+                       for a in range(2)])
+    new_pos, miss = _cached_points(st_, new_s, moving)
+    return new_s, new_pos, ready & ~miss, ready & miss
+
+
+def _taken(st_: State, new: State, live: jax.Array, wait: jax.Array, new_s: jax.Array, k: jax.Array) -> State:
+    """The end of a tick: the clock moves on by k where it was taken; a waiting
+    trial asks for the segments at its targets."""
+    return new.replace(t=st_.t + live * k, booked=st_.booked & ~live, seg_due=wait,
+                       seg_want=jnp.where(wait, new_s, st_.seg_want))
+
+
 def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordinate: bool = True,
-            max_skip: int = 1, model: int = VO) -> State:
+            max_skip: int = 1, model: int = VO, ready=True) -> State:
     """SPEC §6 steps (3)–(8), then the clock moves on: by one tick, or by the
     `quiet_ticks` (at most max_skip) that provably change nothing but the arms'
     positions.
 
+    Only where `ready` and no moving arm leaves its cached segment (`_step_targets`)
+    is the tick taken; elsewhere every update is masked out where it is made (a
+    select of the whole state afterwards would cost a third of the tick) and a
+    trial whose arm left its segment is marked `seg_due`.
+
     coordinate=False (the baselines of SPEC §7): no e-stop, hold, reset or
     deadlock; the arms only move and are measured.
     """
-    t = st_.t
     k, window_min = quiet_ticks(st_, task, sp, arm_model, coordinate, max_skip, model)
+    target_s, target_pos, live, wait = _step_targets(st_, sp, k, coordinate, ready)
     if not coordinate:
-        return _advance_free(st_, task, sp, arm_model, k, window_min)
+        return _advance_free(st_, sp, arm_model, k, window_min, target_s, target_pos, live, wait)
+    st0 = st_
     moving = st_.phase == MOVE
     # (3) emergency stop on the positions at the start of the tick
     sep = arm_model.separation(st_.pos)
     adj = st_.slow >= 0
-    st_ = _stop(st_, st_.slow, adj & (sep <= sp.safety_radius))
-    release = ~adj & (st_.prox_arm >= 0) & (sep > sp.detection_range)
+    st_ = _stop(st_, st_.slow, adj & (sep <= sp.safety_radius) & live)
+    release = ~adj & (st_.prox_arm >= 0) & (sep > sp.detection_range) & live
     st_ = st_.replace(
         estop=jnp.where(release, st_.estop & (jnp.arange(2) != st_.prox_arm), st_.estop),
         prox_arm=jnp.where(release, -1, st_.prox_arm),
     )
     cand = _choose_slow_arm(st_)
     prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & moving[cand]
+    prox &= live
     st_ = _stop(st_, cand, prox)
-    st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=sep)
+    st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=jnp.where(live, sep, st_.prev_sep))
     # (4) step lengths from the velocity functions, then the fast-arm hold
-    can = moving & ~st_.estop
-    new_s = []
-    for a in range(2):
-        new_s.append(jnp.where(can[a], _arc_after(st_, a, st_.x[a] + k, sp, True), st_.s[a]))
-    new_s = jnp.stack(new_s)
-    new_pos, miss = _cached_points(st_, new_s, can)
-    new_pos = jnp.where(can[:, None], new_pos, st_.pos)
+    can = moving & ~st_.estop & live
+    new_s = jnp.where(can, target_s, st_.s)
+    new_pos = jnp.where(can[:, None], target_pos, st_.pos)
     other = st_.pos[::-1]
     d_next, d_now = _dist(new_pos, other), _dist(st_.pos, other)
     held = can & st_.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
@@ -987,11 +1010,11 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         x=st_.x + go * k,
         s=jnp.where(go, new_s, st_.s),
         pos=jnp.where(go[:, None], new_pos, st_.pos),
-        held=held,
+        held=jnp.where(live, held, st_.held),
         estop_episode=st_.estop_episode & ~advanced,
     )
     # (6) metrics
-    st_ = _metrics(st_, sp, arm_model, k, window_min)
+    st_ = _metrics(st_, sp, arm_model, k, window_min, live)
     # (7) velocity reset: the fast arm advanced to or past its collision point
     slow = st_.slow
     fast = jnp.clip(1 - slow, 0, 1)
@@ -1008,8 +1031,8 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     )
     # (8) deadlock timer: one arm stopped by the safety rule, the other held by it
     blocked = (st_.estop[0] & st_.held[1]) | (st_.estop[1] & st_.held[0])
-    dl = jnp.where(blocked, st_.deadlock_ticks + 1, 0)
-    deadlock = (dl >= sp.deadlock_ticks) & (st_.status == st.RUNNING)
+    dl = jnp.where(live, jnp.where(blocked, st_.deadlock_ticks + 1, 0), st_.deadlock_ticks)
+    deadlock = (dl >= sp.deadlock_ticks) & (st_.status == st.RUNNING) & live
     stopped = jnp.where(st_.estop[0], 0, 1).astype(jnp.int32)
     st_ = st_.replace(
         deadlock_ticks=jnp.where(deadlock, 0, dl),
@@ -1022,33 +1045,35 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
         req_center=jnp.where(deadlock, st_.pos[stopped], st_.req_center),
     )
-    return st_.replace(t=t + k, booked=jnp.asarray(False), seg_due=miss, seg_want=new_s)
+    return _taken(st0, st_, live, wait, target_s, k)
 
 
-def _advance_free(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, k: jax.Array,
-                  window_min: jax.Array) -> State:
-    moving = st_.phase == MOVE
-    new_s = jnp.where(moving, jnp.minimum(st_.anchor_s + (st_.x + k).astype(st_.s.dtype) * sp.s0, st_.path_len), st_.s)
-    new_pos, miss = _cached_points(st_, new_s, moving)
-    st_ = st_.replace(x=st_.x + moving * k, s=new_s, pos=jnp.where(moving[:, None], new_pos, st_.pos))
-    st_ = _metrics(st_, sp, arm_model, k, window_min)
-    return st_.replace(t=st_.t + k, booked=jnp.asarray(False), seg_due=miss, seg_want=new_s)
+def _advance_free(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, window_min: jax.Array,
+                  target_s: jax.Array, target_pos: jax.Array, live: jax.Array, wait: jax.Array) -> State:
+    go = (st_.phase == MOVE) & live
+    new = st_.replace(x=st_.x + go * k, s=jnp.where(go, target_s, st_.s),
+                      pos=jnp.where(go[:, None], target_pos, st_.pos))
+    new = _metrics(new, sp, arm_model, k, window_min, live)
+    return _taken(st_, new, live, wait, target_s, k)
 
 
-def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, window_min: jax.Array) -> State:
+def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, window_min: jax.Array,
+             live=True) -> State:
     """SPEC §6 step (6) at the end of tick t+k-1: collision onsets, separation minimum
-    (window_min: that of the ticks a fast-forward skipped), NaN guard."""
+    (window_min: that of the ticks a fast-forward skipped), NaN guard; only where
+    the tick is taken (`live`)."""
     sep = arm_model.separation(st_.pos)
     finite = jnp.all(jnp.isfinite(st_.pos))
-    st_ = _finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite)
+    st_ = _finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite & live)
     colliding = sep < sp.collision_distance
     env = arm_model.env_collision(st_.pos, sp)
     return st_.replace(
-        min_separation=jnp.minimum(jnp.minimum(st_.min_separation, sep), window_min),
-        collisions_arm_arm=st_.collisions_arm_arm + (colliding & ~st_.in_collision),
-        in_collision=colliding,
-        collisions_arm_env=st_.collisions_arm_env + jnp.sum(env & ~st_.in_env),
-        in_env=env,
+        min_separation=jnp.where(live, jnp.minimum(jnp.minimum(st_.min_separation, sep), window_min),
+                                 st_.min_separation),
+        collisions_arm_arm=st_.collisions_arm_arm + (colliding & ~st_.in_collision & live),
+        in_collision=jnp.where(live, colliding, st_.in_collision),
+        collisions_arm_env=st_.collisions_arm_env + jnp.sum(env & ~st_.in_env & live),
+        in_env=jnp.where(live, env, st_.in_env),
     )
 
 
@@ -1126,13 +1151,11 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     if not coordinate:  # the baselines never predict: a leg start's request is void
         state = state.replace(pending=jnp.zeros_like(state.pending))
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
-    moved = jax.vmap(advance, in_axes=(0, 0, None, None, None, None, None))(state, tasks, sp, cfg.arm_model,
-                                                                            coordinate, cfg.max_skip, cfg.model)
-    # a tick whose step left an arm's cached segment is not taken: it waits for the lookup
-    done = ready & ~moved.seg_due
-    out = jax.tree.map(lambda n, o: o if n is o else jnp.where(_bcast(done, n), n, o).astype(o.dtype), moved, state)
-    wait = ready & moved.seg_due
-    return out.replace(seg_due=wait, seg_want=jnp.where(wait[:, None], moved.seg_want, state.seg_want))
+    # a tick whose step leaves an arm's cached segment is not taken: it waits for the lookup
+    moved = jax.vmap(advance, in_axes=(0, 0, None, None, None, None, None, 0))(state, tasks, sp, cfg.arm_model,
+                                                                               coordinate, cfg.max_skip, cfg.model,
+                                                                               ready)
+    return jax.tree.map(lambda n, o: n.astype(o.dtype), moved, state)
 
 
 def _book_and_predict(cfg: SimConfig, sp: SimParams, st_: State, task: Task) -> State:
@@ -1168,10 +1191,6 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
         state, _ = _book_quiet(cfg, sp, state)
         state = _tick(cfg, sp, tasks, state)
     return state
-
-
-def _bcast(mask, x):
-    return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
