@@ -74,10 +74,9 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
     idx = np.nonzero(status == st.SUSPENDED)[0]
     if len(idx) == 0:
         return state, tasks
-    host = jax.device_get(
-        dict(kind=state.req_kind[idx], arm=state.req_arm[idx], center=state.req_center[idx], size=state.req_size[idx],
-             pos=state.pos[idx], goal=state.goal[idx], t=state.t[idx], n_replans=state.n_replans[idx])
-    )
+    rows = np.full(_bucket(len(idx)), idx[0], np.int32)
+    rows[: len(idx)] = idx
+    host = {k: v[: len(idx)] for k, v in jax.device_get(_requests(state, rows)).items()}
     w = tasks.paths_pts.shape[-2]
     dtype = tasks.paths_pts.dtype
     upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "n", "fail_idx", "fail_status", "fail_tick",
@@ -144,6 +143,14 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
         padded(upd["fail_tick"], (), np.int32), padded(upd["fail_unres"], (), np.int32),
     )
     return state, tasks
+
+
+@jax.jit
+def _requests(state: sim.State, rows) -> dict:
+    """The request fields of batch rows `rows` (padded to a `_bucket` length: one compile per bucket)."""
+    return dict(kind=state.req_kind[rows], arm=state.req_arm[rows], center=state.req_center[rows],
+                size=state.req_size[rows], pos=state.pos[rows], goal=state.goal[rows], t=state.t[rows],
+                n_replans=state.n_replans[rows])
 
 
 def _bucket(n: int) -> int:
@@ -230,8 +237,10 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     results: dict[str, np.ndarray] = {}
     where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
     finished = 0
+    n_live = arrs.n_trials
     while True:
-        state = sim.run_chunk(cfg, sp, tasks, state, chunk)
+        # a call ends early once a share of the running trials waits for a replan
+        state = sim.run_chunk(cfg, sp, tasks, state, chunk, np.int32(max(1, -(-n_live // SUSPEND_SHARE))))
         state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids[np.maximum(where, 0)])
         status = np.asarray(state.status)
         live = (status == st.RUNNING) | (status == st.SUSPENDED)
@@ -264,6 +273,10 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
 # result never depends on its batch (SPEC §11), so this only saves time.
 COMPACT_FACTOR = 8
 COMPACT_MIN = 256
+# A device call stops once 1/SUSPEND_SHARE of the trials that were live at its start
+# are suspended: they idle until the host serves them, and every iteration costs the
+# same whether they advance or not.
+SUSPEND_SHARE = 16
 
 
 def _collect(results: dict, state: sim.State, where: np.ndarray, rows: np.ndarray, n: int) -> None:

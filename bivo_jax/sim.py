@@ -1088,6 +1088,9 @@ class SimConfig:
     model: int = VO  # VO, INDEPENDENT, HCSM or SEQUENTIAL
     predict_slots: int = 0  # trials booked/predicted per iteration; 0: automatic (ceil(B / slot_divisor), at least 1)
     slot_divisor: int = 64  # the automatic slot count's share of the batch
+    # multiples of slots(B) an iteration may use when more trials are due (`_gathered`): each
+    # iteration takes the smallest that serves every due trial, else the largest (capped at B)
+    slot_tiers: tuple = (1,)
     arm_model: ArmModel = PointArms()
     replan_done_arm: bool = True
     ticks_per_iteration: int = 1  # motion steps a trial may take per loop iteration
@@ -1098,6 +1101,11 @@ class SimConfig:
     def slots(self, b: int) -> int:
         k = self.predict_slots or max(1, -(-b // self.slot_divisor))
         return min(k, b)
+
+    def tiers(self, b: int) -> tuple:
+        """The slot counts an iteration chooses from, ascending."""
+        k = self.slots(b)
+        return tuple(sorted({min(b, k * int(m)) for m in self.slot_tiers} | {k}))
 
 
 def _start_blocked(st_: State, model: int) -> jax.Array:
@@ -1168,6 +1176,20 @@ def _book_and_predict(cfg: SimConfig, sp: SimParams, st_: State, task: Task) -> 
     return jax.tree.map(lambda n, o: jnp.where(due, n, o).astype(o.dtype), new, st_)
 
 
+def _gathered(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, due: jax.Array) -> State:
+    """Steps (1)–(2) for the due trials, on the fewest slots of `cfg.tiers(B)` that hold
+    them all (else the most): a due trial that finds no slot waits, and every slot costs
+    a prediction whether it is used or not."""
+    step12 = functools.partial(_book_and_predict, cfg, sp)
+    tiers = cfg.tiers(due.shape[0])
+    branches = [functools.partial(_on_slots, step12, k=k) for k in tiers]
+    if len(branches) == 1:
+        return branches[0](state, tasks, due)
+    n_due = jnp.sum(due, dtype=jnp.int32)
+    which = jnp.sum(n_due > jnp.asarray(tiers[:-1], jnp.int32))
+    return jax.lax.switch(which, branches, state, tasks, due)
+
+
 def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     """One loop iteration for the whole batch: up to `ticks_per_iteration` ticks per trial.
 
@@ -1184,8 +1206,7 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     due = due | ((state.status == st.RUNNING) & state.seg_due)
     if cfg.model == VO:
         due = due | ((state.status == st.RUNNING) & state.pending)
-    step12 = functools.partial(_book_and_predict, cfg, sp)
-    state = _on_slots(step12, state, tasks, due, cfg.slots(b))
+    state = _gathered(cfg, sp, tasks, state, due)
     state = _tick(cfg, sp, tasks, state)
     for _ in range(cfg.ticks_per_iteration - 1):
         state, _ = _book_quiet(cfg, sp, state)
@@ -1194,12 +1215,18 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
-def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk) -> State:
-    """Up to `chunk` iterations (traced: any length, one compile); stops once no trial runs."""
+def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None) -> State:
+    """Up to `chunk` iterations (traced: any length, one compile); stops once no trial runs,
+    or once `max_suspended` trials (traced; default: no limit) wait for the host.
+
+    A suspended trial's clock stands still, so where a call stops changes no row.
+    """
+    limit = jnp.iinfo(jnp.int32).max if max_suspended is None else max_suspended
 
     def cond(c):
         i, s = c
-        return (i < chunk) & jnp.any(s.status == st.RUNNING)
+        waiting = jnp.sum(s.status == st.SUSPENDED, dtype=jnp.int32)
+        return (i < chunk) & jnp.any(s.status == st.RUNNING) & (waiting < limit)
 
     def body(c):
         i, s = c

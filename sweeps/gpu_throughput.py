@@ -35,6 +35,8 @@ def vector_trials(b: int, n_obj: int, seed: int = 0):
         ok = np.all((d >= sc.object_spacing) | (np.arange(n_obj)[None] >= count[:, None]), axis=1) & (count < n_obj)
         objs[ok, count[ok]] = p[ok]
         count += ok
+        if np.all(count == n_obj):
+            break
     assert np.all(count == n_obj), "object sampling ran out of candidates"
     homes, bowl = np.asarray(sc.homes), np.asarray(sc.bowl)
     hb = np.broadcast_to(homes[None], (b, 2, 3))
@@ -62,7 +64,8 @@ def retreat_straight(req):
     return np.stack([req.start, req.start + 0.08 * away, req.start + 0.08 * away + up, req.goal + up, req.goal])
 
 
-def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=None, slot_divisor=None) -> dict:
+def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=None, slot_divisor=None,
+            slot_tiers=None, steady: bool = True) -> dict:
     import dataclasses
 
     import jax
@@ -82,9 +85,26 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
             cfg = dataclasses.replace(cfg, max_skip=max_skip)
         if slot_divisor is not None:
             cfg = dataclasses.replace(cfg, slot_divisor=slot_divisor)
-        out["max_skip"], out["slot_divisor"] = cfg.max_skip, cfg.slot_divisor
+        if slot_tiers is not None:
+            cfg = dataclasses.replace(cfg, slot_tiers=slot_tiers)
+        out["max_skip"], out["slot_divisor"], out["slot_tiers"] = cfg.max_skip, cfg.slot_divisor, list(cfg.slot_tiers)
         sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), cfg)
         out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
+    if steady:
+        out.update(_steady(cfg, sp, tasks, state, prec, iters, warm, b))
+    if full:
+        out.update(_full(arrs, p, sc, prec, cfg))
+    return out
+
+
+def _steady(cfg, sp, tasks, state, prec, iters, warm, b) -> dict:
+    """Compile time and trial-ticks/s over `iters` iterations after `warm` (no replans served)."""
+    import jax
+
+    from bivo_jax import runner, sim
+
+    out = {}
+    with runner._x64(prec):
         t0 = time.perf_counter()
         state = sim.run_chunk(cfg, sp, tasks, state, 1)
         jax.block_until_ready(state)
@@ -100,17 +120,41 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
         out["trial_ticks_per_s"] = ticks / el
         out["iterations_per_s"] = iters / el
         out["ticks_per_iteration"] = ticks / (iters * b)
-    if full:
-        t0 = time.perf_counter()
-        fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=retreat_straight, precision=prec, chunk=8192,
-                              cfg=cfg)
-        out["full_run_s"] = round(time.perf_counter() - t0, 2)
-        out["mean_ticks_per_trial"] = float(fin["end_tick"].mean())
-        out["statuses"] = {int(k): int(v) for k, v in zip(*np.unique(fin["status"], return_counts=True))}
-        try:
-            out["peak_bytes"] = jax.devices()[0].memory_stats().get("peak_bytes_in_use")
-        except Exception:  # CPU backends keep no stats
-            pass
+    return out
+
+
+def _full(arrs, p, sc, prec, cfg) -> dict:
+    """Every trial to its end with `runner.simulate` (the stand-in replanner): wall time,
+    host serving of suspended trials, device calls, loop iterations, statuses."""
+    import jax
+
+    from bivo_jax import bench, runner, sim
+
+    calls = {"n": 0}
+    original = sim.run_chunk
+
+    def counted(*args):
+        calls["n"] += 1
+        return original(*args)
+
+    sim.run_chunk = counted
+    try:
+        with bench._timed_serving(runner) as serving:
+            t0 = time.perf_counter()
+            fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=retreat_straight, precision=prec, cfg=cfg)
+            wall = time.perf_counter() - t0
+    finally:
+        sim.run_chunk = original
+    end = np.asarray(fin["end_tick"], np.int64)
+    out = {"full_run_s": round(wall, 2), "serve_s": round(serving["s"], 2), "device_calls": calls["n"],
+           "full_trial_ticks_per_s": float(end.sum()) / wall, "mean_ticks_per_trial": float(end.mean()),
+           "max_ticks_per_trial": int(end.max()), "predictions_per_trial": float(np.mean(fin["predictions"])),
+           "replans_per_trial": float(np.mean(fin["path_recalculations"])),
+           "statuses": {int(k): int(v) for k, v in zip(*np.unique(fin["status"], return_counts=True))}}
+    try:
+        out["peak_bytes"] = jax.devices()[0].memory_stats().get("peak_bytes_in_use")
+    except Exception:  # CPU backends keep no stats
+        pass
     return out
 
 
@@ -123,13 +167,20 @@ def main(argv=None):
     ap.add_argument("--no-full", action="store_true", help="skip the run-to-the-end timing")
     ap.add_argument("--max-skip", default="", help="SimConfig.max_skip values to try, comma-separated (default: the default)")
     ap.add_argument("--slot-divisor", default="", help="SimConfig.slot_divisor values to try, comma-separated")
+    ap.add_argument("--slot-tiers", default="",
+                    help="SimConfig.slot_tiers to try, ';'-separated lists of multiples, e.g. '1;1,4,16'")
+    ap.add_argument("--no-steady", action="store_true", help="skip the compile and steady-state timing")
     args = ap.parse_args(argv)
     skips = [int(v) for v in args.max_skip.split(",") if v] or [None]
     divisors = [int(v) for v in args.slot_divisor.split(",") if v] or [None]
+    tiers = [tuple(int(m) for m in t.split(",")) for t in args.slot_tiers.split(";") if t] or [None]
     for b in (int(v) for v in args.sizes.split(",")):
         for k in skips:
             for d in divisors:
-                print(json.dumps(measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d)), flush=True)
+                for t in tiers:
+                    row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t,
+                                  not args.no_steady)
+                    print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":

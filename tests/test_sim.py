@@ -57,6 +57,9 @@ def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
     few_slots = run(trials64, ids, cfg=sim.SimConfig(predict_slots=1))
     for key, v in whole.items():
         np.testing.assert_array_equal(few_slots[key], v, err_msg=f"{key} with one prediction slot")
+    tiers = run(trials64, ids, cfg=sim.SimConfig(predict_slots=1, slot_tiers=(1, 3, 50)))
+    for key, v in whole.items():
+        np.testing.assert_array_equal(tiers[key], v, err_msg=f"{key} with slot tiers 1, 3, 50")
     two_ticks = run(trials64, ids, cfg=sim.SimConfig(ticks_per_iteration=3))
     for key, v in whole.items():
         np.testing.assert_array_equal(two_ticks[key], v, err_msg=f"{key} with 3 ticks per iteration")
@@ -168,3 +171,46 @@ def test_straggler_compaction_changes_no_row(trials64, monkeypatch):
     assert len(calls) >= 3 and calls[1] < 64  # it did shrink the batch, more than once
     for key, v in whole.items():
         np.testing.assert_array_equal(compacted[key], v, err_msg=key)
+
+
+def test_slot_tiers_serve_every_due_trial_at_once(trials64):
+    """At tick 0 every trial's prediction is due: one slot serves one trial per iteration,
+    tiers up to the batch serve them all in the first iteration."""
+    from bivo_jax import runner
+
+    arrs = stack_tasks(trials64[:16], 8)
+    served = {}
+    for tiers in ((1,), (1, 4, 16)):
+        sp, tasks, cfg, state = runner._prepare(arrs, P, DEFAULT_SCENE.obstacles, np.float32,
+                                                sim.SimConfig(predict_slots=1, slot_tiers=tiers))
+        assert cfg.tiers(16) == tuple(sorted(set(min(16, m) for m in tiers)))
+        state = sim.run_chunk(cfg, sp, tasks, state, 1)
+        served[tiers] = int(np.sum(np.asarray(state.predictions)))
+    assert served[(1,)] == 1
+    assert served[(1, 4, 16)] == 16
+
+
+def test_early_stop_for_suspended_trials_changes_no_row(trials64, monkeypatch):
+    """A device call that stops at the first suspended trial (runner.SUSPEND_SHARE) leaves
+    every row as a call that runs its whole chunk."""
+    from bivo_jax import runner
+
+    ids = np.arange(64)
+    calls = []
+    real = sim.run_chunk
+
+    def counting(*a):
+        calls.append(a[-1])
+        return real(*a)
+
+    monkeypatch.setattr(sim, "run_chunk", counting)
+    monkeypatch.setattr(runner, "SUSPEND_SHARE", 10**6)  # stop as soon as one trial waits
+    eager = run(trials64, ids, chunk=5000)
+    n_eager = len(calls)
+    monkeypatch.setattr(runner, "SUSPEND_SHARE", 1)  # stop only when every live trial waits
+    calls.clear()
+    late = run(trials64, ids, chunk=5000)
+    assert eager["path_recalculations"].sum() > 0
+    assert n_eager > len(calls)  # the eager calls did stop early
+    for key, v in late.items():
+        np.testing.assert_array_equal(eager[key], v, err_msg=key)
