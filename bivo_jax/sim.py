@@ -1214,13 +1214,7 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     return state
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
-def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None) -> State:
-    """Up to `chunk` iterations (traced: any length, one compile); stops once no trial runs,
-    or once `max_suspended` trials (traced; default: no limit) wait for the host.
-
-    A suspended trial's clock stands still, so where a call stops changes no row.
-    """
+def _loop(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended):
     limit = jnp.iinfo(jnp.int32).max if max_suspended is None else max_suspended
 
     def cond(c):
@@ -1232,8 +1226,23 @@ def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, m
         i, s = c
         return i + 1, _iteration(cfg, sp, tasks, s)
 
-    _, state = jax.lax.while_loop(cond, body, (jnp.int32(0), state))
-    return state
+    return jax.lax.while_loop(cond, body, (jnp.int32(0), state))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
+def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None) -> State:
+    """Up to `chunk` iterations (traced: any length, one compile); stops once no trial runs,
+    or once `max_suspended` trials (traced; default: no limit) wait for the host.
+
+    A suspended trial's clock stands still, so where a call stops changes no row.
+    """
+    return _loop(cfg, sp, tasks, state, chunk, max_suspended)[1]
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
+def run_chunk_counted(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None):
+    """`run_chunk` that also returns the number of iterations it ran (for benchmarks)."""
+    return _loop(cfg, sp, tasks, state, chunk, max_suspended)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "chunk"))

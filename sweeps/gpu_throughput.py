@@ -7,7 +7,13 @@ default scene's planner returns) with vectorised NumPy, so that 10^6 trials
 are ready in seconds, then measures: compile time, steady-state trial-ticks/s
 over a fixed number of iterations past the tick-0 prediction burst, and the
 wall time of simulating every trial to its end (with a deterministic
-stand-in replanner for deadlock escapes). Prints one JSON line per size.
+stand-in replanner for deadlock escapes), split into device calls and the
+host's serving of suspended trials, with the loop iterations it took
+(`--log-calls`: every device call, with its ticks per running trial and
+iteration). Prints one JSON line per size and configuration.
+
+    python -m sweeps.gpu_throughput --sizes 1000 --precision float32 --no-steady --log-calls
+    python -m sweeps.gpu_throughput --sizes 100000 --no-steady --slot-tiers "1;1,4,16"
 """
 
 from __future__ import annotations
@@ -65,7 +71,7 @@ def retreat_straight(req):
 
 
 def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=None, slot_divisor=None,
-            slot_tiers=None, steady: bool = True) -> dict:
+            slot_tiers=None, steady: bool = True, log_calls: bool = False) -> dict:
     import dataclasses
 
     import jax
@@ -93,7 +99,7 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
     if steady:
         out.update(_steady(cfg, sp, tasks, state, prec, iters, warm, b))
     if full:
-        out.update(_full(arrs, p, sc, prec, cfg))
+        out.update(_full(arrs, p, sc, prec, cfg, log_calls))
     return out
 
 
@@ -123,19 +129,26 @@ def _steady(cfg, sp, tasks, state, prec, iters, warm, b) -> dict:
     return out
 
 
-def _full(arrs, p, sc, prec, cfg) -> dict:
+def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
     """Every trial to its end with `runner.simulate` (the stand-in replanner): wall time,
     host serving of suspended trials, device calls, loop iterations, statuses."""
     import jax
 
     from bivo_jax import bench, runner, sim
+    from bivo_jax import status as st
 
-    calls = {"n": 0}
+    calls = []  # per device call: running trials at its start, batch rows, iterations, trial-ticks, seconds
     original = sim.run_chunk
 
-    def counted(*args):
-        calls["n"] += 1
-        return original(*args)
+    def counted(cfg_, sp, tasks, state, *rest):
+        running = int(np.sum(np.asarray(state.status) == st.RUNNING))
+        before = int(np.asarray(state.t, np.int64).sum())
+        t0 = time.perf_counter()
+        iters, state = sim.run_chunk_counted(cfg_, sp, tasks, state, *rest)
+        iters = int(iters)  # waits for the call
+        calls.append((running, int(state.t.shape[0]), iters, int(np.asarray(state.t, np.int64).sum()) - before,
+                      time.perf_counter() - t0))
+        return state
 
     sim.run_chunk = counted
     try:
@@ -146,7 +159,9 @@ def _full(arrs, p, sc, prec, cfg) -> dict:
     finally:
         sim.run_chunk = original
     end = np.asarray(fin["end_tick"], np.int64)
-    out = {"full_run_s": round(wall, 2), "serve_s": round(serving["s"], 2), "device_calls": calls["n"],
+    log = np.asarray(calls, float).reshape(-1, 5)
+    out = {"full_run_s": round(wall, 2), "serve_s": round(serving["s"], 2), "device_calls": len(calls),
+           "device_s": round(float(log[:, 4].sum()), 2), "iterations": int(log[:, 2].sum()),
            "full_trial_ticks_per_s": float(end.sum()) / wall, "mean_ticks_per_trial": float(end.mean()),
            "max_ticks_per_trial": int(end.max()), "predictions_per_trial": float(np.mean(fin["predictions"])),
            "replans_per_trial": float(np.mean(fin["path_recalculations"])),
@@ -155,6 +170,9 @@ def _full(arrs, p, sc, prec, cfg) -> dict:
         out["peak_bytes"] = jax.devices()[0].memory_stats().get("peak_bytes_in_use")
     except Exception:  # CPU backends keep no stats
         pass
+    if log_calls:
+        out["calls"] = [{"running": int(r), "rows": int(b), "iterations": int(i), "trial_ticks": int(k), "s": round(t, 3),
+                         "ticks_per_running_iteration": round(k / max(1.0, i * r), 3)} for r, b, i, k, t in log]
     return out
 
 
@@ -170,6 +188,8 @@ def main(argv=None):
     ap.add_argument("--slot-tiers", default="",
                     help="SimConfig.slot_tiers to try, ';'-separated lists of multiples, e.g. '1;1,4,16'")
     ap.add_argument("--no-steady", action="store_true", help="skip the compile and steady-state timing")
+    ap.add_argument("--log-calls", action="store_true",
+                    help="list every device call of the full run (running trials, iterations, ticks per iteration)")
     args = ap.parse_args(argv)
     skips = [int(v) for v in args.max_skip.split(",") if v] or [None]
     divisors = [int(v) for v in args.slot_divisor.split(",") if v] or [None]
@@ -179,7 +199,7 @@ def main(argv=None):
             for d in divisors:
                 for t in tiers:
                     row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t,
-                                  not args.no_steady)
+                                  not args.no_steady, args.log_calls)
                     print(json.dumps(row), flush=True)
 
 
