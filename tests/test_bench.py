@@ -146,3 +146,28 @@ def test_profile_ops_attributes_op_time_to_source_lines():
     assert total == pytest.approx(0.5 * len(ours))  # 1 ms each over 2 iterations, the unknown event ignored
     assert by_fn["_norm"] == pytest.approx(0.5 * len(ours))
     assert all(re.fullmatch(r"sim\.py:\d+", line) for fn, line in by_line if fn == "_norm")
+
+
+def test_gpu_throughput_full_run_accounts_for_every_tick():
+    """`sweeps.gpu_throughput`'s full run: the device calls it logs add up to every trial's
+    ticks, each call runs at least as many iterations as any trial advanced, and the
+    counted loop (`sim.run_chunk_counted`) leaves the rows of `runner.simulate` unchanged."""
+    import numpy as np
+
+    from bivo_jax import runner, sim
+    from bivo_jax.params import Params
+    from sweeps import gpu_throughput
+
+    out = gpu_throughput.measure(12, "float32", 0, 0, True, steady=False, log_calls=True)
+    calls = out["calls"]
+    assert out["device_calls"] == len(calls) >= 2  # the first call stops for replans
+    assert out["iterations"] == sum(c["iterations"] for c in calls)
+    assert sum(c["trial_ticks"] for c in calls) == round(out["mean_ticks_per_trial"] * 12)
+    assert all(c["trial_ticks"] <= c["iterations"] * c["running"] for c in calls)
+    assert out["iterations"] >= out["max_ticks_per_trial"]
+    arrs, sc = gpu_throughput.vector_trials(12, Params().n_objects)
+    plain = runner.simulate(arrs, Params(), obstacles=sc.obstacles, replanner=gpu_throughput.retreat_straight,
+                            precision="float32")
+    assert out["statuses"] == {int(k): int(v) for k, v in zip(*np.unique(plain["status"], return_counts=True))}
+    assert np.isclose(out["mean_ticks_per_trial"], plain["end_tick"].mean())
+    assert sim.run_chunk is not None and sim.run_chunk.__name__ == "run_chunk"  # the patch was undone
