@@ -645,10 +645,11 @@ def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel,
     def along(pts, cum, n, length, s0_arc, a):
         raw = s0_arc + k.astype(dtype) * sp.s0
         s = jnp.minimum(raw, length)
-        p = jax.vmap(point_at, in_axes=(None, None, None, 0))(pts, cum, n, s)
-        seg = jnp.clip(jax.vmap(lambda v: jnp.sum(cum[1:] <= v))(s), 0, n - 2)
-        e = pts[seg + 1] - pts[seg]
-        seg_len = cum[seg + 1] - cum[seg]
+        seg = jax.vmap(_segment_index, in_axes=(None, None, 0))(cum, n, s)  # point_at's segment, once
+        a0, a1, c0, c1 = pts[seg], pts[seg + 1], cum[seg], cum[seg + 1]
+        p = on_segment((a0, a1, c0[:, None], c1[:, None]), s[:, None])
+        e = a1 - a0
+        seg_len = c1 - c0
         # exact per-tick step: S0 while short of the end; the remainder, then 0, at the end
         ds = jnp.where(raw[1:] <= length, sp.s0, s[1:] - s[:-1])
         step = e[:-1] * (ds / jnp.where(seg_len[:-1] > 0, seg_len[:-1], 1))[:, None]
