@@ -23,10 +23,14 @@ in its result (SPEC §11): the same mechanism suspends a trial while the host
 plans a deadlock escape.
 
 The collision run (SPEC §5) is found exactly at tick resolution, without
-evaluating every tick: blocks of `BLOCK` ticks are evaluated and the gaps
-between them are skipped with the Lipschitz bound |Δd| ≤ 2·S0 per tick (both
-arms move at most S0 per tick), so no tick within δc is ever skipped
-(`tests/test_sim.py` checks it against the dense per-tick check).
+evaluating every tick: blocks of `BLOCK` ticks are evaluated, each read
+through all the phases it settles (opening stretch, entry, exit), and the
+gaps between them are skipped by the larger of two safe bounds: the Lipschitz
+bound |Δd| ≤ 2·S0 per tick (both arms move at most S0 per tick), and, for
+point arms, the exact entry or exit of the current pair of straight segments
+solved as a quadratic, less `EXACT_MARGIN`. So no tick is skipped whose side
+of δc is in doubt (`tests/test_scenes.py` checks it against the dense
+per-tick check), and a prediction takes about two blocks.
 
 Arm positions are recomputed from an anchor (s = anchor_s + d(x)) rather
 than accumulated, so float32 arc lengths do not drift over thousands of ticks.
@@ -69,6 +73,7 @@ ARRIVAL_TOL = 1e-6
 GROWTH_TOL = 1e-9
 BLOCK = 32  # ticks evaluated per step of the collision-run search
 LIPSCHITZ_MARGIN = 1.001  # head-room on 2·S0 for rounding in the skip bound
+EXACT_MARGIN = 5e-5  # m: head-room for rounding where the search solves a segment pair's stay within δc
 FAST_FORWARD = 512  # a SimConfig.max_skip that fast-forwards (what the tests use)
 DENSE = 32  # ticks of a fast-forward window evaluated one by one where the arms' motion is not linear
 SKIP_MARGIN = 1e-6  # m: head-room for rounding in the fast-forward bounds (`quiet_ticks`)
@@ -654,17 +659,20 @@ def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel,
         ds = jnp.where(raw[1:] <= length, sp.s0, s[1:] - s[:-1])
         step = e[:-1] * (ds / jnp.where(seg_len[:-1] > 0, seg_len[:-1], 1))[:, None]
         same = seg[1:] == seg[:-1]
-        return p, jnp.where(same[:, None], step, p[1:] - p[:-1])
+        # past the last tick: the velocity on its segment, and the ticks that surely stay on it
+        vel = e[-1] * (sp.s0 / jnp.where(seg_len[-1] > 0, seg_len[-1], 1))
+        left = jnp.floor((c1[-1] - s[-1]) / sp.s0) - 1
+        return p, jnp.where(same[:, None], step, p[1:] - p[:-1]), vel, left
 
     def future(a):
         pts, cum, n = path_row(task, st_.path[a])
-        p, dp = along(pts, cum, n, st_.path_len[a], st_.s[a], a)
+        p, dp, vel, left = along(pts, cum, n, st_.path_len[a], st_.s[a], a)
         p = jnp.where(moving[a], p, st_.pos[a][None, :])
         dp = jnp.where(moving[a], dp, 0)
-        return p, dp
+        return p, dp, jnp.where(moving[a], vel, 0), jnp.where(moving[a], left, jnp.inf)
 
-    p0, dp0 = future(0)
-    p1, dp1 = future(1)
+    p0, dp0, v0, left0 = future(0)
+    p1, dp1, v1, left1 = future(1)
     d = jax.vmap(arm_model.separation)(jnp.stack([p0, p1], axis=1))
     if isinstance(arm_model, PointArms):
         r = p0[:-1] - p1[:-1]
@@ -672,7 +680,33 @@ def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel,
         growth = jnp.sum(dr * (2 * r + dr), axis=-1) / jnp.maximum(d[1:] + d[:-1], 1e-30)
     else:
         growth = d[1:] - d[:-1]
-    return d, growth
+    return d, growth, (p0[-1] - p1[-1], v0 - v1, jnp.minimum(left0, left1))
+
+
+def _linear_ticks(tail, radius: jax.Array, within: bool) -> jax.Array:
+    """Ticks j >= 0 past the last evaluated tick through which the separation surely stays
+    within `radius` (within=True) or outside it, where both tool tips move linearly:
+    r0 + j v, for the `left` ticks they surely stay on their segments. 0 where the last
+    tick is not strictly on that side. ‖r0 + j v‖ is convex, so its sub-level set is an
+    interval and every tick up to the returned one is on the same side."""
+    r0, v, left = tail
+    a = jnp.sum(v * v)
+    b = 2 * jnp.sum(r0 * v)
+    c = jnp.sum(r0 * r0) - radius * radius
+    disc = b * b - 4 * a * c
+    root = jnp.sqrt(jnp.maximum(disc, 0))
+    left = jnp.minimum(left, 2.0**30)
+    # the roots of a j² + b j + c in their cancellation-free forms
+    if within:  # c < 0: one root each side of 0; the larger one
+        q = b + root
+        up = jnp.where(b >= 0, -2 * c / jnp.where(q > 0, q, 1), (root - b) / jnp.where(a > 0, 2 * a, 1))
+        j = jnp.minimum(jnp.where((b >= 0) & (q <= 0), jnp.inf, up), left)  # q <= 0: no relative motion
+        ok = c < 0
+    else:  # c > 0: a root ahead only when closing in (b < 0) and the line gets within radius
+        enters = (b < 0) & (disc >= 0)
+        j = jnp.where(enters, jnp.minimum(2 * c / jnp.where(enters, root - b, 1), left), left)
+        ok = c > 0
+    return jnp.where(ok, jnp.maximum(jnp.floor(j), 0), 0).astype(jnp.int32)
 
 
 def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, active=True):
@@ -691,42 +725,47 @@ def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, ac
     STRETCH, ENTRY, EXIT, FINISHED = (jnp.int32(v) for v in range(4))
 
     def body(c):
+        # one block of ticks, read through as far as it goes: a phase that ends inside the
+        # block hands its tick to the next phase, which reads on from there
         k, phase, k_first, k_last, found = c
         ks = k + offs
-        d, growth = _future_distance(st_, task, sp, arm_model, jnp.minimum(ks, h))
+        d, growth, tail = _future_distance(st_, task, sp, arm_model, jnp.minimum(ks, h))
         valid = ks <= h
         inside = (d <= dc) & valid
         # STRETCH: departing arms already within δc are not a conflict
         grow = growth > GROWTH_TOL
-        cont = (ks[:-1] < h) & inside[:-1] & grow
-        brk = ~cont
+        brk = ~((ks[:-1] < h) & inside[:-1] & grow)
         has_brk = jnp.any(brk)
         j = jnp.argmax(brk).astype(jnp.int32)
-        s_next_k = jnp.where(has_brk, ks[j], k + BLOCK)
-        s_phase = jnp.where(has_brk, jnp.where(inside[j], EXIT, ENTRY), STRETCH)
-        s_first = jnp.where(has_brk & inside[j], ks[j], k_first)
+        in_stretch = phase == STRETCH
+        at = jnp.where(in_stretch, j, 0)
+        phase = jnp.where(in_stretch & has_brk, jnp.where(inside[j], EXIT, ENTRY), phase)
+        k_first = jnp.where(in_stretch & has_brk & inside[j], ks[j], k_first)
         # ENTRY: first tick within δc, else skip ahead by the Lipschitz bound
-        has_in = jnp.any(inside)
-        ji = jnp.argmax(inside).astype(jnp.int32)
+        in_entry = phase == ENTRY
+        entering = inside & (offs >= at)
+        has_in = jnp.any(entering)
+        ji = jnp.argmax(entering).astype(jnp.int32)
         gap = jnp.floor((d[BLOCK] - dc) / lip).astype(jnp.int32)
-        e_next_k = jnp.where(has_in, ks[ji], ks[BLOCK] + jnp.maximum(1, gap))
+        if isinstance(arm_model, PointArms):
+            gap = jnp.maximum(gap, _linear_ticks(tail, dc + EXACT_MARGIN, within=False))
         e_over = ~has_in & (ks[BLOCK] >= h)
-        e_phase = jnp.where(has_in, EXIT, jnp.where(e_over, FINISHED, ENTRY))
-        e_first = jnp.where(has_in, ks[ji], k_first)
+        phase = jnp.where(in_entry, jnp.where(has_in, EXIT, jnp.where(e_over, FINISHED, ENTRY)), phase)
+        k_first = jnp.where(in_entry & has_in, ks[ji], k_first)
+        at = jnp.where(in_entry & has_in, ji, at)
         # EXIT: first tick outside δc (or past the horizon) ends the run
-        out = ~inside
-        has_out = jnp.any(out)
-        jo = jnp.argmax(out).astype(jnp.int32)
+        in_exit = phase == EXIT
+        leaving = ~inside & (offs >= at)
+        has_out = jnp.any(leaving)
+        jo = jnp.argmax(leaving).astype(jnp.int32)
         room = jnp.floor((dc - d[BLOCK]) / lip).astype(jnp.int32)
-        x_next_k = ks[BLOCK] + jnp.maximum(1, room)
-        x_last = jnp.minimum(ks[jo] - 1, h)
-        x_phase = jnp.where(has_out, FINISHED, EXIT)
-        new_k = jnp.select([phase == STRETCH, phase == ENTRY], [s_next_k, e_next_k], x_next_k)
-        new_phase = jnp.select([phase == STRETCH, phase == ENTRY], [s_phase, e_phase], x_phase)
-        new_first = jnp.select([phase == STRETCH, phase == ENTRY], [s_first, e_first], k_first)
-        new_last = jnp.where((phase == EXIT) & has_out, x_last, k_last)
-        new_found = found | ((phase == EXIT) & has_out)
-        return new_k, new_phase, new_first, new_last, new_found
+        if isinstance(arm_model, PointArms):
+            room = jnp.maximum(room, _linear_ticks(tail, dc - EXACT_MARGIN, within=True))
+        ends = in_exit & has_out
+        new_k = jnp.select([phase == STRETCH, phase == ENTRY], [k + BLOCK, ks[BLOCK] + jnp.maximum(1, gap)],
+                           ks[BLOCK] + jnp.maximum(1, room))
+        return (new_k, jnp.where(ends, FINISHED, phase), k_first, jnp.where(ends, jnp.minimum(ks[jo] - 1, h), k_last),
+                found | ends)
 
     init = (jnp.int32(0), jnp.where(active, STRETCH, FINISHED), jnp.int32(0), jnp.int32(0), jnp.asarray(False))
     _, _, k_first, k_last, found = jax.lax.while_loop(lambda c: c[1] != FINISHED, body, init)

@@ -127,14 +127,29 @@ def test_arm_stopping_on_the_others_path_slows_the_other():
     assert sep[-1] == pytest.approx(P.detection_range, abs=S0)
 
 
-def test_block_search_finds_the_same_run_as_the_dense_check():
-    """The block-and-skip collision run equals the per-tick check (SPEC §5)."""
+def _search_and_dense(pts):
+    """(found, k_first, k_last) of the simulator's collision-run search, and the oracle's
+    per-tick run (None if none), at tick 0 of the two-polyline scene `pts`."""
     import jax.numpy as jnp
 
     from bivo_jax import sim
-    from bivo_jax.runner import _prepare
     from bivo_jax.oracle import Oracle
+    from bivo_jax.runner import _prepare
 
+    task = scripted_task([[pts[0]], [pts[1]]], P.tau)
+    o = Oracle(task, P)
+    o.bookkeeping(0)
+    dense = o.collision_run(0)
+    sp, tasks, cfg, state = _prepare(stack_tasks([task], 8), P, (), jnp.float32, None)
+    one = jax_tree_index(state, 0)
+    task0 = jax_tree_index(tasks, 0)
+    one = sim.bookkeeping(one, task0, sp, cfg.mode)
+    found, k1, k2 = sim.collision_run(one, task0, sp, sim.PointArms())
+    return (bool(found), int(k1), int(k2)), dense
+
+
+def test_block_search_finds_the_same_run_as_the_dense_check():
+    """The block-and-skip collision run equals the per-tick check (SPEC §5)."""
     rng = np.random.default_rng(3)
     checked = 0
     for trial in range(60):
@@ -142,21 +157,33 @@ def test_block_search_finds_the_same_run_as_the_dense_check():
         # push half of the pairs together so that runs are common
         if trial % 2:
             pts[1][-1] = pts[0][len(pts[0]) // 2] + rng.normal(0, 0.02, 3)
-        task = scripted_task([[pts[0]], [pts[1]]], P.tau)
-        o = Oracle(task, P)
-        o.bookkeeping(0)
-        dense = o.collision_run(0)
-        sp, tasks, cfg, state = _prepare(stack_tasks([task], 8), P, (), jnp.float32, None)
-        one = jax_tree_index(state, 0)
-        task0 = jax_tree_index(tasks, 0)
-        one = sim.bookkeeping(one, task0, sp, cfg.mode)
-        found, k1, k2 = sim.collision_run(one, task0, sp, sim.PointArms())
+        (found, k1, k2), dense = _search_and_dense(pts)
         if dense is None:
-            assert not bool(found)
+            assert not found
         else:
             checked += 1
-            assert bool(found) and (int(k1), int(k2)) == dense
+            assert found and (k1, k2) == dense
     assert checked >= 15
+
+
+def test_block_search_follows_long_runs_across_segments():
+    """Arms that keep company near δc for thousands of ticks, over several segments each:
+    the search's long skips (solved on each pair of straight segments) end on the same
+    ticks as the per-tick check, inside, outside and grazing δc."""
+    rng = np.random.default_rng(11)
+    lengths, checked = [], 0
+    for trial in range(24):
+        base = np.cumsum(rng.uniform(-0.06, 0.06, size=(rng.integers(3, 7), 3)), axis=0)
+        offset = rng.normal(size=3)
+        offset *= rng.uniform(0.035, 0.065) / np.linalg.norm(offset)
+        pts = [base, base + offset + rng.normal(0, 0.004, base.shape)]
+        (found, k1, k2), dense = _search_and_dense(pts)
+        assert found == (dense is not None)
+        if dense is not None:
+            checked += 1
+            lengths.append(dense[1] - dense[0])
+            assert (k1, k2) == dense
+    assert checked >= 8 and max(lengths) > 10 * 32  # runs many blocks long
 
 
 def jax_tree_index(tree, i):
