@@ -23,7 +23,7 @@ from . import sim
 from . import status as st
 from .oracle import ReplanRequest
 from .params import Params
-from .tasks import TaskArrays
+from .tasks import TaskArrays, padded_polylines
 
 # replanner(request) -> (n, 3) path from the arm's position to its goal, or None
 HostReplanner = Callable[[ReplanRequest], Optional[np.ndarray]]
@@ -79,50 +79,45 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
     host = {k: v[: len(idx)] for k, v in jax.device_get(_requests(state, rows)).items()}
     w = tasks.paths_pts.shape[-2]
     dtype = tasks.paths_pts.dtype
-    upd = {k: [] for k in ("ok_idx", "ok_arm", "pts", "cum", "len", "start", "n", "fail_idx", "fail_status", "fail_tick",
-                          "fail_unres")}
-    reqs = []
-    for j, i in enumerate(idx):
-        arm = int(host["arm"][j])
-        kind = "deadlock" if host["kind"][j] == sim.REQ_DEADLOCK else "done_arm"
-        req = ReplanRequest(
-            kind=kind,
+    n_req = len(idx)
+    arms = host["arm"].astype(np.int64)
+    rows_ = np.arange(n_req)
+    starts = host["pos"][rows_, arms].astype(float)
+    goals = host["goal"][rows_, arms].astype(float)
+    centers = host["center"].astype(float)
+    deadlock = (host["kind"] == sim.REQ_DEADLOCK).tolist()
+    sizes, n_prev, trials = host["size"].astype(float).tolist(), host["n_replans"].tolist(), trial_ids[idx].tolist()
+    reqs = [
+        ReplanRequest(
+            kind="deadlock" if deadlock[j] else "done_arm",
             arm=arm,
-            start=np.asarray(host["pos"][j, arm], float),
-            goal=np.asarray(host["goal"][j, arm], float),
-            center=np.asarray(host["center"][j], float),
-            shape=params.deadlock_shape if kind == "deadlock" else "sphere",
-            size=params.deadlock_box if kind == "deadlock" else float(host["size"][j]),
+            start=starts[j],
+            goal=goals[j],
+            center=centers[j],
+            shape=params.deadlock_shape if deadlock[j] else "sphere",
+            size=params.deadlock_box if deadlock[j] else sizes[j],
             escape=params.deadlock_escape,
-            seed_index=int(host["n_replans"][j]),
-            trial=int(trial_ids[i]),
+            seed_index=n_prev[j],
+            trial=trials[j],
         )
-        reqs.append(req)
+        for j, arm in enumerate(arms.tolist())
+    ]
     if replanner is None:
         paths = [None] * len(reqs)
     elif hasattr(replanner, "plan_many"):
         paths = replanner.plan_many(reqs)
     else:
         paths = [replanner(r) for r in reqs]
-    for j, (i, req, path) in enumerate(zip(idx, reqs, paths)):
-        arm, kind = req.arm, req.kind
-        if path is not None and len(path) <= w:
-            from .tasks import clean_polyline, polyline_arrays
-
-            pts, cum, length = polyline_arrays(clean_polyline(path), w)
-            upd["ok_idx"].append(i)
-            upd["ok_arm"].append(arm)
-            upd["pts"].append(pts)
-            upd["cum"].append(cum)
-            upd["len"].append(length)
-            upd["start"].append(pts[0])
-            upd["n"].append(int(np.sum(np.isfinite(cum))))
-        else:
-            upd["fail_idx"].append(i)
-            unresolved = kind == "deadlock"
-            upd["fail_status"].append(st.UNRESOLVED_DEADLOCK if unresolved else st.PLANNING_FAILED)
-            upd["fail_tick"].append(int(host["t"][j]))
-            upd["fail_unres"].append(int(unresolved))
+    ok = [j for j, path in enumerate(paths) if path is not None and len(path) <= w]
+    fail = np.setdiff1d(rows_, ok)
+    unresolved = np.asarray(deadlock, bool)[fail]  # a deadlock with no escape; else planning failed
+    ok_pts, ok_cum, ok_len = padded_polylines([paths[j] for j in ok], w)
+    upd = {
+        "ok_idx": idx[ok], "ok_arm": arms[ok], "pts": ok_pts, "cum": ok_cum, "len": ok_len,
+        "start": ok_pts[:, 0], "n": np.sum(np.isfinite(ok_cum), axis=1),
+        "fail_idx": idx[fail], "fail_status": np.where(unresolved, st.UNRESOLVED_DEADLOCK, st.PLANNING_FAILED),
+        "fail_tick": host["t"][fail], "fail_unres": unresolved.astype(np.int32),
+    }
     b = state.t.shape[0]
     size = _bucket(len(idx))
 

@@ -270,6 +270,38 @@ def polyline_arrays(pts: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndar
     return out_pts, out_cum, float(cum[-1])
 
 
+def padded_polylines(paths: Sequence, capacity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`polyline_arrays(clean_polyline(p), capacity)` for many paths at once:
+    (m, capacity, 3) points, (m, capacity) arc lengths, (m,) lengths. Paths of one
+    length without repeated waypoints are done together; the others one by one."""
+    m = len(paths)
+    pts_out = np.empty((m, capacity, 3))
+    cum_out = np.full((m, capacity), np.inf)
+    len_out = np.empty(m)
+    by_len: dict[int, list[int]] = {}
+    arrays = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in paths]
+    for j, a in enumerate(arrays):
+        by_len.setdefault(len(a), []).append(j)
+    for n, js in by_len.items():
+        group = np.stack([arrays[j] for j in js]) if n >= 2 else None
+        plain = np.ones(len(js), bool) if group is None else ~np.any(np.all(group[:, 1:] == group[:, :-1], axis=2), axis=1)
+        plain &= n >= 2
+        for j in np.asarray(js)[~plain]:
+            pts_out[j], cum_out[j], len_out[j] = polyline_arrays(clean_polyline(arrays[j]), capacity)
+        if not plain.any():
+            continue
+        if n > capacity:
+            raise ValueError(f"a path has {n} waypoints, more than max_waypoints = {capacity}")
+        sel, g = np.asarray(js)[plain], group[plain]
+        cum = np.concatenate([np.zeros((len(sel), 1)), np.cumsum(np.linalg.norm(np.diff(g, axis=1), axis=2), axis=1)],
+                             axis=1)
+        pts_out[sel, :n] = g
+        pts_out[sel, n:] = g[:, -1:]
+        cum_out[sel, :n] = cum
+        len_out[sel] = cum[:, -1]
+    return pts_out, cum_out, len_out
+
+
 def _pow2(n: int) -> int:
     return 1 << max(1, int(n - 1).bit_length())
 

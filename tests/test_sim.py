@@ -214,3 +214,84 @@ def test_early_stop_for_suspended_trials_changes_no_row(trials64, monkeypatch):
     assert n_eager > len(calls)  # the eager calls did stop early
     for key, v in late.items():
         np.testing.assert_array_equal(eager[key], v, err_msg=key)
+
+
+def test_padded_polylines_equal_one_by_one():
+    """`tasks.padded_polylines` (the replan serving's batch conversion) gives bit for bit
+    what `polyline_arrays(clean_polyline(p))` gives path by path, with repeated waypoints,
+    one-point paths and lists mixed in."""
+    from bivo_jax.tasks import clean_polyline, padded_polylines, polyline_arrays
+
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(200):
+        p = rng.uniform(-1, 1, (int(rng.integers(1, 9)), 3))
+        if i % 5 == 0 and len(p) > 1:
+            p[1] = p[0]
+        if i % 7 == 0 and len(p) > 1:
+            p[-1] = p[-2]
+        paths.append(p if i % 2 else p.tolist())
+    pts, cum, length = padded_polylines(paths, 16)
+    for j, p in enumerate(paths):
+        one = polyline_arrays(clean_polyline(p), 16)
+        np.testing.assert_array_equal(pts[j], one[0])
+        np.testing.assert_array_equal(cum[j], one[1])
+        assert length[j] == one[2]
+    assert padded_polylines([], 16)[0].shape == (0, 16, 3)
+
+
+def test_serving_answers_each_suspended_trial():
+    """`runner._serve_replans` on 40 trials forced to ask (deadlock and DONE-arm requests,
+    either arm): a failed plan ends the trial at its clock (unresolved deadlock, or planning
+    failed), a plan resumes it on its arm's replan slot holding that path; the other trials
+    are untouched."""
+    import jax.numpy as jnp
+
+    from bivo_jax import runner
+    from bivo_jax.tasks import padded_polylines
+    from sweeps.gpu_throughput import retreat_straight, vector_trials
+
+    b = 40
+    arrs, sc = vector_trials(b, P.n_objects, seed=2)
+    sp, tasks, cfg, state = runner._prepare(arrs, P, sc.obstacles, np.dtype("float32"), None)
+    state = sim.run_chunk(cfg, sp, tasks, state, 50)
+    rows = np.arange(b)
+    asks = rows % 5 != 4
+    kind = np.where(rows % 3 == 0, sim.REQ_DONE_ARM, sim.REQ_DEADLOCK)
+    arm = rows % 2
+    state = state.replace(status=jnp.where(asks, st.SUSPENDED, state.status).astype(state.status.dtype),
+                          req_kind=jnp.asarray(kind, state.req_kind.dtype), req_arm=jnp.asarray(arm, state.req_arm.dtype),
+                          req_center=state.pos[:, 1])
+    before = jax_tree_np(state)
+    asked = []
+
+    def planner(req):
+        asked.append(req.trial)
+        row = req.trial - 100
+        assert req.kind == ("done_arm" if row % 3 == 0 else "deadlock") and req.arm == row % 2
+        return None if req.trial % 7 == 0 else retreat_straight(req)
+
+    new, new_tasks = runner._serve_replans(state, tasks, P, planner, rows + 100)
+    after, paths_pts = jax_tree_np(new), np.asarray(new_tasks.paths_pts)
+    assert asked == list(rows[asks] + 100)
+    n_leg = arrs.legs_ok.shape[1]
+    for i in rows:
+        if not asks[i]:
+            assert after.status[i] == before.status[i] and after.n_replans[i] == before.n_replans[i]
+        elif (i + 100) % 7 == 0:
+            assert after.status[i] == (st.PLANNING_FAILED if kind[i] == sim.REQ_DONE_ARM else st.UNRESOLVED_DEADLOCK)
+            assert after.end_tick[i] == before.t[i]
+        else:
+            assert after.status[i] == st.RUNNING and after.path[i, arm[i]] == n_leg + arm[i]
+            req_path = retreat_straight(type("R", (), dict(start=before.pos[i, arm[i]].astype(float),
+                                                           goal=before.goal[i, arm[i]].astype(float),
+                                                           center=before.pos[i, 1].astype(float)))())
+            want = padded_polylines([req_path], paths_pts.shape[-2])[0][0]
+            np.testing.assert_allclose(paths_pts[i, n_leg + arm[i]], want, rtol=1e-6, atol=1e-7)
+            assert after.n_replans[i] == before.n_replans[i] + 1 and after.s[i, arm[i]] == 0
+
+
+def jax_tree_np(tree):
+    import jax
+
+    return jax.tree.map(np.asarray, tree)
