@@ -259,47 +259,46 @@ def hcsm_sides(objects: np.ndarray, n: int | None = None) -> np.ndarray:
 
 def polyline_arrays(pts: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Pad one polyline to `capacity` waypoints; return (pts, cum, length)."""
-    pts = np.asarray(pts, dtype=np.float64)
-    n = len(pts)
+    out_pts, out_cum, length = _pad_polylines(np.asarray(pts, dtype=np.float64)[None], capacity)
+    return out_pts[0], out_cum[0], float(length[0])
+
+
+def _pad_polylines(group: np.ndarray, capacity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`polyline_arrays` of m polylines of n waypoints each, (m, n, 3)."""
+    n = group.shape[1]
     if n > capacity:
         raise ValueError(f"a path has {n} waypoints, more than max_waypoints = {capacity}")
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    out_pts = np.concatenate([pts, np.repeat(pts[-1:], capacity - n, axis=0)])
-    out_cum = np.concatenate([cum, np.full(capacity - n, np.inf)])
-    return out_pts, out_cum, float(cum[-1])
+    seg = np.linalg.norm(np.diff(group, axis=1), axis=2)
+    cum = np.concatenate([np.zeros((len(group), 1)), np.cumsum(seg, axis=1)], axis=1)
+    out_pts = np.concatenate([group, np.repeat(group[:, -1:], capacity - n, axis=1)], axis=1)
+    out_cum = np.concatenate([cum, np.full((len(group), capacity - n), np.inf)], axis=1)
+    return out_pts, out_cum, cum[:, -1]
 
 
 def padded_polylines(paths: Sequence, capacity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`polyline_arrays(clean_polyline(p), capacity)` for many paths at once:
     (m, capacity, 3) points, (m, capacity) arc lengths, (m,) lengths. Paths of one
-    length without repeated waypoints are done together; the others one by one."""
-    m = len(paths)
-    pts_out = np.empty((m, capacity, 3))
-    cum_out = np.full((m, capacity), np.inf)
-    len_out = np.empty(m)
-    by_len: dict[int, list[int]] = {}
+    length are padded together; the few with repeated waypoints are cleaned first."""
     arrays = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in paths]
-    for j, a in enumerate(arrays):
-        by_len.setdefault(len(a), []).append(j)
-    for n, js in by_len.items():
-        group = np.stack([arrays[j] for j in js]) if n >= 2 else None
-        plain = np.ones(len(js), bool) if group is None else ~np.any(np.all(group[:, 1:] == group[:, :-1], axis=2), axis=1)
-        plain &= n >= 2
-        for j in np.asarray(js)[~plain]:
-            pts_out[j], cum_out[j], len_out[j] = polyline_arrays(clean_polyline(arrays[j]), capacity)
-        if not plain.any():
-            continue
-        if n > capacity:
-            raise ValueError(f"a path has {n} waypoints, more than max_waypoints = {capacity}")
-        sel, g = np.asarray(js)[plain], group[plain]
-        cum = np.concatenate([np.zeros((len(sel), 1)), np.cumsum(np.linalg.norm(np.diff(g, axis=1), axis=2), axis=1)],
-                             axis=1)
-        pts_out[sel, :n] = g
-        pts_out[sel, n:] = g[:, -1:]
-        cum_out[sel, :n] = cum
-        len_out[sel] = cum[:, -1]
+    for js in _by_length(arrays):
+        g = np.stack([arrays[j] for j in js])
+        repeats = (g.shape[1] < 2) | np.any(np.all(g[:, 1:] == g[:, :-1], axis=2), axis=1)
+        for j in np.asarray(js)[repeats]:
+            arrays[j] = clean_polyline(arrays[j])
+    pts_out = np.empty((len(arrays), capacity, 3))
+    cum_out = np.empty((len(arrays), capacity))
+    len_out = np.empty(len(arrays))
+    for js in _by_length(arrays):
+        pts_out[js], cum_out[js], len_out[js] = _pad_polylines(np.stack([arrays[j] for j in js]), capacity)
     return pts_out, cum_out, len_out
+
+
+def _by_length(arrays: Sequence[np.ndarray]) -> list[list[int]]:
+    """Indices of `arrays`, grouped by their length."""
+    groups: dict[int, list[int]] = {}
+    for j, a in enumerate(arrays):
+        groups.setdefault(len(a), []).append(j)
+    return list(groups.values())
 
 
 def _pow2(n: int) -> int:
