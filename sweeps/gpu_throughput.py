@@ -19,6 +19,8 @@ iteration). Prints one JSON line per size and configuration.
 from __future__ import annotations
 
 import argparse
+import functools
+import itertools
 import json
 import time
 
@@ -63,15 +65,42 @@ def vector_trials(b: int, n_obj: int, seed: int = 0):
     ), sc
 
 
+@functools.lru_cache(maxsize=1)
+def _trials(b: int, n_obj: int):
+    """`vector_trials`, built once for the configurations tried in turn at one size."""
+    return vector_trials(b, n_obj)
+
+
 def retreat_straight(req):
-    away = req.start - req.center
-    away = away / (np.linalg.norm(away) or 1.0)
-    up = np.array([0.0, 0.0, 0.08])
-    return np.stack([req.start, req.start + 0.08 * away, req.start + 0.08 * away + up, req.goal + up, req.goal])
+    """The stand-in replanner: back off 8 cm from the volume's centre, rise 8 cm, go
+    over to 8 cm above the goal and down (no planning: the simulator is what is timed)."""
+    return RETREAT_STRAIGHT.plan_many([req])[0]
+
+
+class RetreatStraight:
+    """`retreat_straight` for every suspended trial of a device call at once
+    (`runner._serve_replans` calls `plan_many`), with whole-array NumPy."""
+
+    def __call__(self, req):
+        return self.plan_many([req])[0]
+
+    def plan_many(self, reqs) -> list:
+        if not len(reqs):
+            return []
+        start = np.array([r.start for r in reqs], float)
+        away = start - np.array([r.center for r in reqs], float)
+        norm = np.sqrt(np.sum(away * away, axis=1, keepdims=True))
+        away = away / np.where(norm > 0, norm, 1.0)
+        up = np.array([0.0, 0.0, 0.08])
+        goal = np.array([r.goal for r in reqs], float)
+        return list(np.stack([start, start + 0.08 * away, start + 0.08 * away + up, goal + up, goal], axis=1))
+
+
+RETREAT_STRAIGHT = RetreatStraight()
 
 
 def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=None, slot_divisor=None,
-            slot_tiers=None, steady: bool = True, log_calls: bool = False) -> dict:
+            slot_tiers=None, steady: bool = True, log_calls: bool = False, ticks_per_iteration=None) -> dict:
     import dataclasses
 
     import jax
@@ -81,7 +110,7 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
 
     p = Params()
     t0 = time.perf_counter()
-    arrs, sc = vector_trials(b, p.n_objects)
+    arrs, sc = _trials(b, p.n_objects)
     build_s = time.perf_counter() - t0
     prec = runner.resolve_precision(precision)
     out = {"trials": b, "precision": prec, "device": jax.devices()[0].device_kind, "build_s": round(build_s, 2)}
@@ -93,7 +122,10 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
             cfg = dataclasses.replace(cfg, slot_divisor=slot_divisor)
         if slot_tiers is not None:
             cfg = dataclasses.replace(cfg, slot_tiers=slot_tiers)
+        if ticks_per_iteration is not None:
+            cfg = dataclasses.replace(cfg, ticks_per_iteration=ticks_per_iteration)
         out["max_skip"], out["slot_divisor"], out["slot_tiers"] = cfg.max_skip, cfg.slot_divisor, list(cfg.slot_tiers)
+        out["motion_ticks_per_iteration"] = cfg.ticks_per_iteration
         sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), cfg)
         out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
     if steady:
@@ -154,7 +186,7 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
     try:
         with bench._timed_serving(runner) as serving:
             t0 = time.perf_counter()
-            fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=retreat_straight, precision=prec, cfg=cfg)
+            fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=RETREAT_STRAIGHT, precision=prec, cfg=cfg)
             wall = time.perf_counter() - t0
     finally:
         sim.run_chunk = original
@@ -187,6 +219,8 @@ def main(argv=None):
     ap.add_argument("--slot-divisor", default="", help="SimConfig.slot_divisor values to try, comma-separated")
     ap.add_argument("--slot-tiers", default="",
                     help="SimConfig.slot_tiers to try, ';'-separated lists of multiples, e.g. '1;1,4,16'")
+    ap.add_argument("--ticks-per-iteration", default="",
+                    help="SimConfig.ticks_per_iteration values to try, comma-separated")
     ap.add_argument("--no-steady", action="store_true", help="skip the compile and steady-state timing")
     ap.add_argument("--log-calls", action="store_true",
                     help="list every device call of the full run (running trials, iterations, ticks per iteration)")
@@ -194,13 +228,11 @@ def main(argv=None):
     skips = [int(v) for v in args.max_skip.split(",") if v] or [None]
     divisors = [int(v) for v in args.slot_divisor.split(",") if v] or [None]
     tiers = [tuple(int(m) for m in t.split(",")) for t in args.slot_tiers.split(";") if t] or [None]
-    for b in (int(v) for v in args.sizes.split(",")):
-        for k in skips:
-            for d in divisors:
-                for t in tiers:
-                    row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t,
-                                  not args.no_steady, args.log_calls)
-                    print(json.dumps(row), flush=True)
+    per_iter = [int(v) for v in args.ticks_per_iteration.split(",") if v] or [None]
+    for b, k, d, t, n in itertools.product([int(v) for v in args.sizes.split(",")], skips, divisors, tiers, per_iter):
+        row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t, not args.no_steady,
+                      args.log_calls, n)
+        print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":

@@ -171,3 +171,30 @@ def test_gpu_throughput_full_run_accounts_for_every_tick():
     assert out["statuses"] == {int(k): int(v) for k, v in zip(*np.unique(plain["status"], return_counts=True))}
     assert np.isclose(out["mean_ticks_per_trial"], plain["end_tick"].mean())
     assert sim.run_chunk is not None and sim.run_chunk.__name__ == "run_chunk"  # the patch was undone
+
+
+def test_stand_in_replanner_answers_many_as_one_by_one():
+    """The full run's stand-in replanner (`RetreatStraight.plan_many`, whole arrays) gives
+    the path the readable one-request version gives, including a start at the centre."""
+    import numpy as np
+
+    from bivo_jax.oracle import ReplanRequest
+    from sweeps import gpu_throughput
+
+    def readable(req):
+        away = req.start - req.center
+        away = away / (np.linalg.norm(away) or 1.0)
+        up = np.array([0.0, 0.0, 0.08])
+        return np.stack([req.start, req.start + 0.08 * away, req.start + 0.08 * away + up, req.goal + up, req.goal])
+
+    rng = np.random.default_rng(3)
+    reqs = [ReplanRequest(kind="deadlock", arm=j % 2, start=rng.normal(size=3), goal=rng.normal(size=3),
+                          center=rng.normal(size=3), shape="box", size=0.05, escape="up", seed_index=0, trial=j)
+            for j in range(50)]
+    reqs[7].center[:] = reqs[7].start  # nowhere to back away from: no NaN, straight up
+    many = gpu_throughput.RETREAT_STRAIGHT.plan_many(reqs)
+    assert len(many) == len(reqs) and gpu_throughput.RETREAT_STRAIGHT.plan_many([]) == []
+    for req, path in zip(reqs, many):
+        np.testing.assert_allclose(path, readable(req), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(gpu_throughput.retreat_straight(reqs[3]), many[3])
+    assert np.all(np.isfinite(many[7])) and np.allclose(many[7][1], reqs[7].start)
