@@ -980,12 +980,28 @@ def _block(kind: str, key: str) -> tuple[str, str]:
     return f"<!-- bench:{kind} {key} -->", f"<!-- bench:end-{kind} {key} -->"
 
 
+def _partial_scope(report: dict) -> list[str]:
+    """What a run that skipped a part measured ([] for a run of every part): a run of
+    the end-to-end cell alone must not replace the block of a complete run."""
+    if report.get("planning") is not None and report.get("e2e") is not None:
+        return []
+    sizes = ",".join(str(r["batch"]) for r in report.get("simulator") or [])
+    parts = [f"sizes {sizes}"]
+    if report.get("planning") is not None:
+        parts.append("planning")
+    if report.get("e2e") is not None:
+        parts.append(f"e2e {report['settings']['e2e_trials']}")
+    return parts
+
+
 def upsert_markdown(text: str, report: dict) -> str:
     """Put this run's block into the document: one section per machine, one block per
     precision within it; a block for the same machine and precision is replaced,
-    everything else (other machines, hand-written text) is kept."""
+    everything else (other machines, hand-written text) is kept. A run that skipped
+    the planning or the end-to-end part has a block of its own, keyed by what it
+    measured, so that it replaces neither a complete run's block nor a different part."""
     label = report["machine"]["label"]
-    run_key = f"{label} | {report['precision']}"
+    run_key = f"{label} | {report['precision']}" + "".join(f" | {part}" for part in _partial_scope(report))
     block = "\n".join([_block("run", run_key)[0], markdown_run_block(report), _block("run", run_key)[1]])
     m_begin, m_end = _block("machine", label)
     if MARK_MACHINES_BEGIN not in text:

@@ -89,6 +89,17 @@ def test_markdown_block_is_replaced_not_duplicated_and_keeps_other_text(quick_re
     three = bench.upsert_markdown(two, gpu)
     assert "## GPU (H100)" in three and three.count("<!-- bench:run ") == 3
     assert three.index(f"## {report['machine']['label']}") < three.index("## GPU (H100)")
+    # a run that skipped a part has a block of its own: it never replaces a complete run's
+    label, prec = report["machine"]["label"], report["precision"]
+    assert bench._partial_scope(report) == ["sizes 4,8", "planning"]  # the fixture skipped the e2e cell
+    assert bench._partial_scope(dict(report, e2e={"trials": 10})) == []
+    complete = text.replace(f"{label} | {prec} | sizes 4,8 | planning", f"{label} | {prec}")
+    block = complete[complete.index(f"<!-- bench:run {label} | {prec} -->"):
+                     complete.index(f"<!-- bench:end-run {label} | {prec} -->")]
+    kept = bench.upsert_markdown(complete, report)
+    assert kept.count("<!-- bench:run ") == 2 and block in kept
+    assert bench.upsert_markdown(kept, report) == kept
+    assert bench.upsert_markdown(kept, dict(report, planning=None)).count("<!-- bench:run ") == 3
 
 
 def test_from_json_renders_without_measuring(quick_report, tmp_path, capsys):
