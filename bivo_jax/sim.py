@@ -1175,13 +1175,42 @@ def booking_due(st_: State, sp: SimParams, model: int = VO) -> jax.Array:
     return ~st_.booked & (st_.status == st.RUNNING) & event
 
 
+class _TrialRows:
+    """Trial i's part of a batched table, read in place: `view[k]` is `table[i][k]`.
+
+    A slot's task reads a few rows of the path table (a leg's arc lengths, a segment's
+    two points); gathering the trial's whole table into the slot first would move
+    (L + 2) × W points per slot and iteration."""
+
+    def __init__(self, table: jax.Array, i: jax.Array):
+        self.table, self.i = table, i
+
+    def __getitem__(self, key):
+        return self.table[(self.i, *(key if isinstance(key, tuple) else (key,)))]
+
+    @property
+    def shape(self):
+        return self.table.shape[1:]
+
+    @property
+    def dtype(self):
+        return self.table.dtype
+
+
+def _slot_task(tasks: Task, i: jax.Array) -> Task:
+    """Trial i's task for a slot: its path points and arc lengths read in place, the rest gathered."""
+    big = ("paths_pts", "paths_cum")
+    return Task(**{f.name: _TrialRows(getattr(tasks, f.name), i) if f.name in big else getattr(tasks, f.name)[i]
+                   for f in dataclasses.fields(Task)})
+
+
 def _on_slots(fn, state: State, tasks: Task, due: jax.Array, k: int) -> State:
     """Apply the per-trial `fn(state, task)` to at most k trials where `due`
     (gathered into slots, scattered back); the others are unchanged."""
     b = due.shape[0]
     (idx,) = jnp.nonzero(due, size=k, fill_value=b)
     safe = jnp.minimum(idx, b - 1)
-    sub = jax.vmap(fn)(jax.tree.map(lambda x: x[safe], state), jax.tree.map(lambda x: x[safe], tasks))
+    sub = jax.vmap(lambda s_, i: fn(s_, _slot_task(tasks, i)))(jax.tree.map(lambda x: x[safe], state), safe)
     return jax.tree.map(lambda full, part: full.at[idx].set(part.astype(full.dtype), mode="drop"), state, sub)
 
 
