@@ -193,6 +193,7 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
     end = np.asarray(fin["end_tick"], np.int64)
     log = np.asarray(calls, float).reshape(-1, 5)
     out = {"full_run_s": round(wall, 2), "serve_s": round(serving["s"], 2), "device_calls": len(calls),
+           "suspend_share": runner.SUSPEND_SHARE,
            "device_s": round(float(log[:, 4].sum()), 2), "iterations": int(log[:, 2].sum()),
            "full_trial_ticks_per_s": float(end.sum()) / wall, "mean_ticks_per_trial": float(end.mean()),
            "max_ticks_per_trial": int(end.max()), "predictions_per_trial": float(np.mean(fin["predictions"])),
@@ -221,6 +222,8 @@ def main(argv=None):
                     help="SimConfig.slot_tiers to try, ';'-separated lists of multiples, e.g. '1;1,4,16'")
     ap.add_argument("--ticks-per-iteration", default="",
                     help="SimConfig.ticks_per_iteration values to try, comma-separated")
+    ap.add_argument("--suspend-share", type=int, default=None,
+                    help="runner.SUSPEND_SHARE: a device call stops once 1/N of the live trials wait for a replan")
     ap.add_argument("--no-steady", action="store_true", help="skip the compile and steady-state timing")
     ap.add_argument("--log-calls", action="store_true",
                     help="list every device call of the full run (running trials, iterations, ticks per iteration)")
@@ -229,6 +232,10 @@ def main(argv=None):
     divisors = [int(v) for v in args.slot_divisor.split(",") if v] or [None]
     tiers = [tuple(int(m) for m in t.split(",")) for t in args.slot_tiers.split(";") if t] or [None]
     per_iter = [int(v) for v in args.ticks_per_iteration.split(",") if v] or [None]
+    if args.suspend_share is not None:
+        from bivo_jax import runner
+
+        runner.SUSPEND_SHARE = args.suspend_share
     for b, k, d, t, n in itertools.product([int(v) for v in args.sizes.split(",")], skips, divisors, tiers, per_iter):
         row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t, not args.no_steady,
                       args.log_calls, n)
