@@ -406,6 +406,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         row["state_bytes_per_trial"] = _tree_bytes(state) / batch
         row["task_bytes_per_trial"] = _tree_bytes(tasks) / batch
         row["predict_slots"] = cfg.slots(batch) if hasattr(cfg, "slots") else None
+        row["motion_ticks_per_iteration"] = cfg.motion_ticks() if hasattr(cfg, "motion_ticks") else None
         trial_ids = np.arange(batch)
 
         t0 = time.perf_counter()
@@ -432,7 +433,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             return state, tasks, dt, time.perf_counter() - t0, ticks, running * n
 
         # Warm-up: the executable's first run and the tick-0 burst, when every
-        # trial wants a prediction and there are only B/64 prediction slots.
+        # trial wants a prediction and there are only slots(B) prediction slots.
         state, tasks, dt, _, ticks, _ = advance(state, tasks, max(1, settings.warmup))
         row["warmup_iterations"] = max(1, settings.warmup)
         row["warmup_s"] = dt

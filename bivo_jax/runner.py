@@ -233,9 +233,10 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
     finished = 0
     n_live = arrs.n_trials
+    share = SUSPEND_SHARE or sim.auto_schedule()["suspend_share"]
     while True:
         # a call ends early once a share of the running trials waits for a replan
-        state = sim.run_chunk(cfg, sp, tasks, state, chunk, np.int32(max(1, -(-n_live // SUSPEND_SHARE))))
+        state = sim.run_chunk(cfg, sp, tasks, state, chunk, np.int32(max(1, -(-n_live // share))))
         state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids[np.maximum(where, 0)])
         status = np.asarray(state.status)
         live = (status == st.RUNNING) | (status == st.SUSPENDED)
@@ -270,8 +271,8 @@ COMPACT_FACTOR = 8
 COMPACT_MIN = 256
 # A device call stops once 1/SUSPEND_SHARE of the trials that were live at its start
 # are suspended: they idle until the host serves them, and every iteration costs the
-# same whether they advance or not.
-SUSPEND_SHARE = 16
+# same whether they advance or not. None: the backend's (`sim.AUTO_SCHEDULE`).
+SUSPEND_SHARE: Optional[int] = None
 
 
 def _collect(results: dict, state: sim.State, where: np.ndarray, rows: np.ndarray, n: int) -> None:

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Protocol
+from typing import Optional, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -1120,6 +1120,22 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
 # ---- the batched iteration ----------------------------------------------------------
 
 
+# The loop's schedule where SimConfig leaves it automatic, per JAX backend: prediction slots
+# per iteration (B / slot_divisor), motion ticks per iteration, and the share of suspended
+# trials that ends a device call (`runner.simulate`). None of them changes a row (SPEC §11);
+# each is the fastest full run measured on that backend (docs/benchmarks.md, "Schedules").
+AUTO_SCHEDULE = {
+    "cpu": dict(slot_divisor=32, ticks_per_iteration=1, suspend_share=16),
+    "accelerator": dict(slot_divisor=8, ticks_per_iteration=4, suspend_share=64),
+}
+
+
+def auto_schedule(backend: Optional[str] = None) -> dict:
+    """The automatic schedule of `backend` (default: JAX's default backend)."""
+    backend = backend or jax.default_backend()
+    return AUTO_SCHEDULE["cpu" if backend == "cpu" else "accelerator"]
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Static configuration: changing any field recompiles."""
@@ -1127,19 +1143,25 @@ class SimConfig:
     mode: int = PICK_AND_PLACE
     model: int = VO  # VO, INDEPENDENT, HCSM or SEQUENTIAL
     predict_slots: int = 0  # trials booked/predicted per iteration; 0: automatic (ceil(B / slot_divisor), at least 1)
-    slot_divisor: int = 64  # the automatic slot count's share of the batch
+    slot_divisor: int = 0  # the automatic slot count's share of the batch; 0: the backend's (`AUTO_SCHEDULE`)
     # multiples of slots(B) an iteration may use when more trials are due (`_gathered`): each
     # iteration takes the smallest that serves every due trial, else the largest (capped at B)
     slot_tiers: tuple = (1,)
     arm_model: ArmModel = PointArms()
     replan_done_arm: bool = True
-    ticks_per_iteration: int = 1  # motion steps a trial may take per loop iteration
+    ticks_per_iteration: int = 0  # motion steps a trial may take per loop iteration; 0: the backend's
     max_skip: int = 1  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick.
     # Rows do not depend on it (tests/test_sim.py). On the CPU the bounds cost more than the ticks they
     # save (docs/benchmarks.md); on accelerators it is not measured yet.
 
+    def divisor(self) -> int:
+        return self.slot_divisor or auto_schedule()["slot_divisor"]
+
+    def motion_ticks(self) -> int:
+        return self.ticks_per_iteration or auto_schedule()["ticks_per_iteration"]
+
     def slots(self, b: int) -> int:
-        k = self.predict_slots or max(1, -(-b // self.slot_divisor))
+        k = self.predict_slots or max(1, -(-b // self.divisor()))
         return min(k, b)
 
     def tiers(self, b: int) -> tuple:
@@ -1277,7 +1299,7 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
         due = due | ((state.status == st.RUNNING) & state.pending)
     state = _gathered(cfg, sp, tasks, state, due)
     state = _tick(cfg, sp, tasks, state)
-    for _ in range(cfg.ticks_per_iteration - 1):
+    for _ in range(cfg.motion_ticks() - 1):
         state, _ = _book_quiet(cfg, sp, state)
         state = _tick(cfg, sp, tasks, state)
     return state

@@ -124,8 +124,8 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
             cfg = dataclasses.replace(cfg, slot_tiers=slot_tiers)
         if ticks_per_iteration is not None:
             cfg = dataclasses.replace(cfg, ticks_per_iteration=ticks_per_iteration)
-        out["max_skip"], out["slot_divisor"], out["slot_tiers"] = cfg.max_skip, cfg.slot_divisor, list(cfg.slot_tiers)
-        out["motion_ticks_per_iteration"] = cfg.ticks_per_iteration
+        out["max_skip"], out["slot_divisor"], out["slot_tiers"] = cfg.max_skip, cfg.divisor(), list(cfg.slot_tiers)
+        out["motion_ticks_per_iteration"] = cfg.motion_ticks()
         sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), cfg)
         out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
     if steady:
@@ -193,7 +193,7 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
     end = np.asarray(fin["end_tick"], np.int64)
     log = np.asarray(calls, float).reshape(-1, 5)
     out = {"full_run_s": round(wall, 2), "serve_s": round(serving["s"], 2), "device_calls": len(calls),
-           "suspend_share": runner.SUSPEND_SHARE,
+           "suspend_share": runner.SUSPEND_SHARE or sim.auto_schedule()["suspend_share"],
            "device_s": round(float(log[:, 4].sum()), 2), "iterations": int(log[:, 2].sum()),
            "full_trial_ticks_per_s": float(end.sum()) / wall, "mean_ticks_per_trial": float(end.mean()),
            "max_ticks_per_trial": int(end.max()), "predictions_per_trial": float(np.mean(fin["predictions"])),

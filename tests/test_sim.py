@@ -4,7 +4,7 @@ lengths, no recompilation, errors as statuses, symmetry."""
 import numpy as np
 import pytest
 
-from bivo_jax import sim
+from bivo_jax import runner, sim
 from bivo_jax import status as st
 from bivo_jax.params import Params
 from bivo_jax.runner import simulate
@@ -63,6 +63,28 @@ def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
     two_ticks = run(trials64, ids, cfg=sim.SimConfig(ticks_per_iteration=3))
     for key, v in whole.items():
         np.testing.assert_array_equal(two_ticks[key], v, err_msg=f"{key} with 3 ticks per iteration")
+    # the accelerators' automatic schedule (more slots, 4 motion ticks, later call ends), run here
+    acc = sim.auto_schedule("gpu")
+    runner.SUSPEND_SHARE = acc["suspend_share"]
+    try:
+        scheduled = run(trials64, ids, cfg=sim.SimConfig(slot_divisor=acc["slot_divisor"],
+                                                         ticks_per_iteration=acc["ticks_per_iteration"]))
+    finally:
+        runner.SUSPEND_SHARE = None
+    for key, v in whole.items():
+        np.testing.assert_array_equal(scheduled[key], v, err_msg=f"{key} with the accelerators' schedule")
+
+
+def test_automatic_schedule_is_the_backends_and_explicit_values_win():
+    cpu, acc = sim.auto_schedule("cpu"), sim.auto_schedule("gpu")
+    assert sim.auto_schedule("tpu") == acc != cpu
+    cfg = sim.SimConfig()
+    assert cfg.slot_divisor == 0 and cfg.ticks_per_iteration == 0  # automatic
+    assert (cfg.divisor(), cfg.motion_ticks()) == (cpu["slot_divisor"], cpu["ticks_per_iteration"])  # tests run on CPU
+    assert cfg.slots(1000) == -(-1000 // cpu["slot_divisor"]) and cfg.slots(3) == 1
+    mine = sim.SimConfig(slot_divisor=5, ticks_per_iteration=2)
+    assert (mine.divisor(), mine.motion_ticks(), mine.slots(1000)) == (5, 2, 200)
+    assert sim.SimConfig(predict_slots=7).slots(1000) == 7
 
 
 @pytest.mark.parametrize("model", ["vo", "hcsm", "sequential"])
