@@ -18,9 +18,13 @@ state. So each iteration first marks booked every trial whose bookkeeping is
 a no-op (`booking_due` is a cheap test), then gathers at most `slots(B)`
 trials whose bookkeeping or prediction is due, books and predicts those, and
 scatters them back; a due trial that found no slot simply does not advance
-this iteration. Every trial has its own clock `t`, so waiting changes nothing
-in its result (SPEC §11): the same mechanism suspends a trial while the host
-plans a deadlock escape.
+this iteration. Then every booked trial with no prediction due moves one tick,
+and, where `SimConfig.motion_ticks()` > 1, more ticks while its bookkeeping stays a
+no-op. Every trial has its own clock `t`, so waiting changes nothing in its
+result (SPEC §11): the same mechanism suspends a trial while the host plans a
+deadlock escape. How many slots and motion ticks an iteration has is chosen
+per backend (`AUTO_SCHEDULE`): on the CPU each slot's work is paid in full, on
+a GPU a wider iteration costs far less than the iterations it saves.
 
 The collision run (SPEC §5) is found exactly at tick resolution, without
 evaluating every tick: blocks of `BLOCK` ticks are evaluated, each read
