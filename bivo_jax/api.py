@@ -102,9 +102,13 @@ class HostReplanner:
     boundary at once, across `workers` processes (answers do not depend on
     the worker count: each request carries its own seed).
 
+    With several workers, `submit` / `wait` / `answer` plan in the background:
+    `runner.simulate` hands over each device call's requests and runs the next
+    call meanwhile (`overlaps`).
+
     wall_s sums the planners' own times; elapsed_s is the wall time callers
     waited for answers (with several workers, less than wall_s; the pool's
-    start-up included).
+    start-up included; with overlapping, only the time spent blocked).
     """
 
     scene: Scene
@@ -161,6 +165,15 @@ class HostReplanner:
         finally:
             self.elapsed_s += time.perf_counter() - t0
 
+    def _executor(self):
+        if self._pool is None:
+            import concurrent.futures
+            import multiprocessing
+
+            self._pool = concurrent.futures.ProcessPoolExecutor(self.workers,
+                                                                mp_context=multiprocessing.get_context("spawn"))
+        return self._pool
+
     def plan_many(self, reqs: Sequence[ReplanRequest]) -> list[Optional[np.ndarray]]:
         from planners.legs import plan_escape_job
 
@@ -168,16 +181,44 @@ class HostReplanner:
         try:
             if self.workers <= 1 or len(reqs) < 2:
                 return [self._plan(r) for r in reqs]
-            if self._pool is None:
-                import concurrent.futures
-                import multiprocessing
-
-                self._pool = concurrent.futures.ProcessPoolExecutor(self.workers,
-                                                                    mp_context=multiprocessing.get_context("spawn"))
-            results = list(self._pool.map(plan_escape_job, [self._job(r) for r in reqs]))
+            results = list(self._executor().map(plan_escape_job, [self._job(r) for r in reqs]))
             return [self._finish(r, res) for r, res in zip(reqs, results)]
         finally:
             self.elapsed_s += time.perf_counter() - t0
+
+    # Background planning (`runner.simulate` overlaps it with the next device call).
+
+    @property
+    def overlaps(self) -> bool:
+        """True when requests are planned in worker processes, so `submit` returns at once."""
+        return self.workers > 1
+
+    def submit(self, reqs: Sequence[ReplanRequest]) -> list:
+        """Start planning `reqs` in the workers; one future per request (see `answer`)."""
+        from planners.legs import plan_escape_job
+
+        t0 = time.perf_counter()
+        try:
+            pool = self._executor()
+            return [pool.submit(plan_escape_job, self._job(r)) for r in reqs]
+        finally:
+            self.elapsed_s += time.perf_counter() - t0
+
+    def wait(self, futures: Sequence, block: bool) -> set:
+        """The futures that are done; with `block`, after all of them are."""
+        import concurrent.futures
+
+        t0 = time.perf_counter()
+        try:
+            if block:
+                concurrent.futures.wait(futures)
+            return {f for f in futures if f.done()}
+        finally:
+            self.elapsed_s += time.perf_counter() - t0
+
+    def answer(self, req: ReplanRequest, future) -> Optional[np.ndarray]:
+        """The path for `req` from its finished future, as `__call__` would return it."""
+        return self._finish(req, future.result())
 
     def close(self):
         if self._pool is not None:

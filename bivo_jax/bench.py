@@ -330,19 +330,39 @@ class _CountingReplanner:
         return self.inner(req)
 
 
-def _timed_serving(runner):
-    """Context manager timing `runner._serve_replans` (host serving) inside `simulate`."""
+def compile_timer():
+    """Context manager: the seconds JAX spends tracing, lowering and compiling inside
+    the block (from its monitoring events), in the yielded dict's "s"."""
     import contextlib
 
-    @contextlib.contextmanager
-    def patch():
-        box = {"s": 0.0, "calls": 0}
-        original = getattr(runner, "_serve_replans", None)
-        if original is None:
-            yield box
-            return
+    import jax
 
-        def timed(*args, **kwargs):
+    @contextlib.contextmanager
+    def timer():
+        box = {"s": 0.0}
+
+        def on_event(name, secs, **_):
+            if name.startswith("/jax/core/compile/"):
+                box["s"] += secs
+
+        jax.monitoring.register_event_duration_secs_listener(on_event)
+        try:
+            yield box
+        finally:
+            jax.monitoring.unregister_event_duration_listener(on_event)
+
+    return timer()
+
+
+def _timed_serving(runner):
+    """Context manager timing the host's serving of suspended trials inside `simulate`
+    (`runner._serve_replans`, and `runner._serve_overlapped` for background replanners)."""
+    import contextlib
+
+    names = [n for n in ("_serve_replans", "_serve_overlapped") if hasattr(runner, n)]
+
+    def timed(original, box):
+        def serve(*args, **kwargs):
             import jax
 
             jax.block_until_ready(args[0])  # the chunk before it ran asynchronously: not serving time
@@ -353,11 +373,19 @@ def _timed_serving(runner):
                 box["s"] += time.perf_counter() - t0
                 box["calls"] += 1
 
-        runner._serve_replans = timed
+        return serve
+
+    @contextlib.contextmanager
+    def patch():
+        box = {"s": 0.0, "calls": 0}
+        originals = {n: getattr(runner, n) for n in names}
+        for n, f in originals.items():
+            setattr(runner, n, timed(f, box))
         try:
             yield box
         finally:
-            runner._serve_replans = original
+            for n, f in originals.items():
+                setattr(runner, n, f)
 
     return patch()
 
@@ -604,7 +632,9 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     cache); replanning = the time the simulation waited for deadlock escapes
     (`HostReplanner.elapsed_s`; its planners' summed times are `replan_plan_s`),
     planned as `bivo run` plans them, across `e2e_workers` processes (None: one per
-    core); simulation = `simulate` wall minus replanning (compiles included);
+    core; with two or more, in the background while the next device call runs, so
+    `replan_plan_s` can exceed the wait); simulation = `simulate` wall minus replanning
+    (compiles included: `simulation_compile_s`, one set per new batch shape);
     reporting = DataFrame, summary, status counts and files.
     """
     import numpy as np
@@ -619,7 +649,8 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     from .tasks import stack_tasks
 
     params, scene, planner = Params(), DEFAULT_SCENE, PlannerSettings()
-    t = {"planning_s": 0.0, "simulate_s": 0.0, "replanning_s": 0.0, "replan_plan_s": 0.0, "reporting_s": 0.0}
+    t = {"planning_s": 0.0, "simulate_s": 0.0, "replanning_s": 0.0, "replan_plan_s": 0.0, "reporting_s": 0.0,
+         "compile_s": 0.0}
     replans = 0
     frames = []
     start = time.perf_counter()
@@ -635,12 +666,14 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
                                       workers=settings.e2e_workers or os.cpu_count() or 1)
             t0 = time.perf_counter()
             try:
-                final = simulate(stack_tasks(tasks, planner.max_waypoints), params, obstacles=scene.obstacles,
-                                 replanner=replanner, trial_ids=ids, precision=settings.precision)
+                with compile_timer() as compiling:
+                    final = simulate(stack_tasks(tasks, planner.max_waypoints), params, obstacles=scene.obstacles,
+                                     replanner=replanner, trial_ids=ids, precision=settings.precision)
             finally:
                 if hasattr(replanner, "close"):
                     replanner.close()
             t["simulate_s"] += time.perf_counter() - t0
+            t["compile_s"] += compiling["s"]
             t["replanning_s"] += replanner.elapsed_s
             t["replan_plan_s"] += replanner.wall_s
             replans += replanner.calls
@@ -673,6 +706,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
         "replan_plan_s": t["replan_plan_s"],
         "replan_workers": settings.e2e_workers or os.cpu_count() or 1,
         "simulation_s": simulation,
+        "simulation_compile_s": t["compile_s"],
         "reporting_s": t["reporting_s"],
         "planning_fraction": planning_all / total if total > 0 else None,
         "status_counts": {str(k): int(v) for k, v in counts.iloc[0].items()},
@@ -829,7 +863,10 @@ def evaluate_targets(report: dict) -> list[dict]:
     v = e2e["planning_fraction"] if e2e else None
     add("planning share of the end-to-end cell", v, f"<= {TARGET_PLANNING_FRACTION}",
         None if v is None else v <= TARGET_PLANNING_FRACTION,
-        (f"{e2e['trials']} trials (target is stated for 10^4)" if e2e and e2e["trials"] != 10_000 else "")
+        "; ".join(filter(None, [
+            f"{e2e['trials']} trials (target is stated for 10^4)" if e2e["trials"] != 10_000 else "",
+            f"legs + replans waited for; the replans' planners ran {e2e['replan_plan_s']:.0f} s "
+            f"alongside the simulation" if e2e.get("replan_plan_s", 0) > e2e["replanning_s"] else ""]))
         if e2e else "e2e not run")
     v = max((r["state_bytes_per_trial"] for r in rows), default=None)
     add("state per trial, bytes", v, f"< {TARGET_STATE_BYTES}", None if v is None else v < TARGET_STATE_BYTES,
@@ -901,10 +938,13 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
     e = report.get("e2e")
     if e:
         out.append(("End to end", _table(
-            ["trials", "total s", "planning s", "replanning s (replans)", "simulation s", "reporting s",
-             "planning share", "final statuses"],
-            [[_g(e["trials"]), _g(e["total_s"]), _g(e["planning_s"]), f"{_g(e['replanning_s'])} ({e['replans']})",
-              _g(e["simulation_s"]), _g(e["reporting_s"]), _g(e["planning_fraction"]),
+            ["trials", "total s", "planning s", "replans waited s (replans; their planner s)", "simulation s",
+             "reporting s", "planning share", "final statuses"],
+            [[_g(e["trials"]), _g(e["total_s"]), _g(e["planning_s"]),
+              f"{_g(e['replanning_s'])} ({e['replans']}; {_g(e.get('replan_plan_s'))})",
+              _g(e["simulation_s"]) + (f" (compiles {_g(e['simulation_compile_s'])})"
+                                       if e.get("simulation_compile_s") is not None else ""),
+              _g(e["reporting_s"]), _g(e["planning_fraction"]),
               ", ".join(f"{k} {v}" for k, v in e.get("status_counts", {}).items() if v and k != "total")]],
             markdown)))
     if report.get("targets"):

@@ -64,29 +64,21 @@ def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: 
     return sp, tasks, cfg, state
 
 
-def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner: Optional[HostReplanner],
-                   trial_ids: np.ndarray) -> tuple[sim.State, sim.Task]:
-    """Plan for every suspended trial on the host, then resume or end it.
-
-    A new path goes into the arm's replan slot of the task table (row L + arm).
-    """
-    status = np.asarray(state.status)
-    idx = np.nonzero(status == st.SUSPENDED)[0]
-    if len(idx) == 0:
-        return state, tasks
-    rows = np.full(_bucket(len(idx)), idx[0], np.int32)
-    rows[: len(idx)] = idx
-    host = {k: v[: len(idx)] for k, v in jax.device_get(_requests(state, rows)).items()}
-    w = tasks.paths_pts.shape[-2]
-    dtype = tasks.paths_pts.dtype
-    n_req = len(idx)
+def _read_requests(state: sim.State, rows: np.ndarray, params: Params,
+                   trials: np.ndarray) -> tuple[list[ReplanRequest], np.ndarray]:
+    """The requests of suspended batch rows `rows` (trial ids `trials`), and their clocks."""
+    if len(rows) == 0:
+        return [], np.zeros(0, np.int64)
+    padded_rows = np.full(_bucket(len(rows)), rows[0], np.int32)
+    padded_rows[: len(rows)] = rows
+    host = {k: v[: len(rows)] for k, v in jax.device_get(_requests(state, padded_rows)).items()}
     arms = host["arm"].astype(np.int64)
-    rows_ = np.arange(n_req)
-    starts = host["pos"][rows_, arms].astype(float)
-    goals = host["goal"][rows_, arms].astype(float)
+    at = np.arange(len(rows))
+    starts = host["pos"][at, arms].astype(float)
+    goals = host["goal"][at, arms].astype(float)
     centers = host["center"].astype(float)
     deadlock = (host["kind"] == sim.REQ_DEADLOCK).tolist()
-    sizes, n_prev, trials = host["size"].astype(float).tolist(), host["n_replans"].tolist(), trial_ids[idx].tolist()
+    sizes, n_prev = host["size"].astype(float).tolist(), host["n_replans"].tolist()
     reqs = [
         ReplanRequest(
             kind="deadlock" if deadlock[j] else "done_arm",
@@ -98,16 +90,41 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
             size=params.deadlock_box if deadlock[j] else sizes[j],
             escape=params.deadlock_escape,
             seed_index=n_prev[j],
-            trial=trials[j],
+            trial=int(trials[j]),
         )
         for j, arm in enumerate(arms.tolist())
     ]
+    return reqs, host["t"].astype(np.int64)
+
+
+def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner: Optional[HostReplanner],
+                   trial_ids: np.ndarray) -> tuple[sim.State, sim.Task]:
+    """Plan for every suspended trial on the host (and wait), then resume or end it."""
+    idx = np.nonzero(np.asarray(state.status) == st.SUSPENDED)[0]
+    if len(idx) == 0:
+        return state, tasks
+    reqs, ticks = _read_requests(state, idx, params, trial_ids[idx])
     if replanner is None:
         paths = [None] * len(reqs)
     elif hasattr(replanner, "plan_many"):
         paths = replanner.plan_many(reqs)
     else:
         paths = [replanner(r) for r in reqs]
+    return _apply_answers(state, tasks, idx, reqs, ticks, paths)
+
+
+def _apply_answers(state: sim.State, tasks: sim.Task, idx: np.ndarray, reqs: Sequence[ReplanRequest],
+                   ticks: np.ndarray, paths: Sequence[Optional[np.ndarray]]) -> tuple[sim.State, sim.Task]:
+    """Resume suspended rows `idx` on their new paths (row L + arm of the task table),
+    or end them where the answer is None (or longer than the table's rows)."""
+    if len(idx) == 0:
+        return state, tasks
+    w = tasks.paths_pts.shape[-2]
+    dtype = tasks.paths_pts.dtype
+    n_req = len(idx)
+    rows_ = np.arange(n_req)
+    arms = np.array([r.arm for r in reqs], np.int64)
+    deadlock = [r.kind == "deadlock" for r in reqs]
     ok = [j for j, path in enumerate(paths) if path is not None and len(path) <= w]
     fail = np.setdiff1d(rows_, ok)
     unresolved = np.asarray(deadlock, bool)[fail]  # a deadlock with no escape; else planning failed
@@ -116,7 +133,7 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
         "ok_idx": idx[ok], "ok_arm": arms[ok], "pts": ok_pts, "cum": ok_cum, "len": ok_len,
         "start": ok_pts[:, 0], "n": np.sum(np.isfinite(ok_cum), axis=1),
         "fail_idx": idx[fail], "fail_status": np.where(unresolved, st.UNRESOLVED_DEADLOCK, st.PLANNING_FAILED),
-        "fail_tick": host["t"][fail], "fail_unres": unresolved.astype(np.int32),
+        "fail_tick": np.asarray(ticks)[fail], "fail_unres": unresolved.astype(np.int32),
     }
     b = state.t.shape[0]
     size = _bucket(len(idx))
@@ -234,10 +251,16 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     finished = 0
     n_live = arrs.n_trials
     share = SUSPEND_SHARE or sim.auto_schedule()["suspend_share"]
+    overlap = _overlaps(replanner)
+    inflight: dict[int, tuple] = {}  # trial position -> (request, its clock, future): planning meanwhile
     while True:
-        # a call ends early once a share of the running trials waits for a replan
-        state = sim.run_chunk(cfg, sp, tasks, state, chunk, np.int32(max(1, -(-n_live // share))))
-        state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids[np.maximum(where, 0)])
+        # a call ends early once a share of the running trials newly waits for a replan
+        quota = len(inflight) + max(1, -(-n_live // share))
+        state = sim.run_chunk(cfg, sp, tasks, state, chunk, np.int32(quota))
+        if overlap:
+            state, tasks = _serve_overlapped(state, tasks, params, replanner, trial_ids, where, inflight)
+        else:
+            state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids[np.maximum(where, 0)])
         status = np.asarray(state.status)
         live = (status == st.RUNNING) | (status == st.SUSPENDED)
         now = arrs.n_trials - int(np.sum(live & (where >= 0)))
@@ -262,6 +285,46 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
         bar.close()
     _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials)
     return results
+
+
+def _overlaps(replanner) -> bool:
+    """Does `replanner` plan in the background (`submit`, `wait`, `answer`, `overlaps`)?"""
+    return bool(getattr(replanner, "overlaps", False)) and all(
+        callable(getattr(replanner, m, None)) for m in ("submit", "wait", "answer"))
+
+
+def _serve_overlapped(state: sim.State, tasks: sim.Task, params: Params, replanner, trial_ids: np.ndarray,
+                      where: np.ndarray, inflight: dict) -> tuple[sim.State, sim.Task]:
+    """Hand new requests to a background replanner and resume the trials whose answers are in.
+
+    The next device call runs while the requests are planned: a suspended trial
+    stands still, so when its answer is applied changes no row (SPEC §11), only
+    the wall time. Blocks for every outstanding answer once no more trials run
+    than wait (a device call for a handful of trials costs as much as one for
+    the whole batch).
+    """
+    status = np.asarray(state.status)
+    suspended = np.nonzero(status == st.SUSPENDED)[0]
+    new = suspended[~np.isin(where[suspended], np.fromiter(inflight, np.int64, len(inflight)))]
+    if len(new):
+        reqs, ticks = _read_requests(state, new, params, trial_ids[where[new]])
+        for pos, req, tick, future in zip(where[new].tolist(), reqs, ticks, replanner.submit(reqs)):
+            inflight[pos] = (req, tick, future)
+    if not inflight:
+        return state, tasks
+    block = int(np.sum(status == st.RUNNING)) <= len(inflight)
+    done = replanner.wait([f for _, _, f in inflight.values()], block=block)
+    positions = [pos for pos, (_, _, f) in inflight.items() if f in done]
+    if not positions:
+        return state, tasks
+    answered = [inflight.pop(pos) for pos in positions]
+    n_valid = int(np.sum(where >= 0))  # `where` is increasing on its valid prefix
+    rows = np.searchsorted(where[:n_valid], positions).astype(np.int64)
+    if not np.array_equal(where[np.minimum(rows, n_valid - 1)], positions):
+        raise RuntimeError("background replans: answered trials are no longer in the batch")
+    reqs = [a[0] for a in answered]
+    paths = [replanner.answer(req, f) for req, _, f in answered]
+    return _apply_answers(state, tasks, rows, reqs, np.array([a[1] for a in answered]), paths)
 
 
 # Once at most 1/COMPACT_FACTOR of a batch of at least COMPACT_MIN rows still

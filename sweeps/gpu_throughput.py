@@ -182,17 +182,33 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
                       time.perf_counter() - t0))
         return state
 
+    host = {"prepare_s": 0.0, "collect_s": 0.0}  # moving the batch to the device, and results off it
+
+    def timed(name, f):
+        def run(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return jax.block_until_ready(f(*args, **kwargs))
+            finally:
+                host[name] += time.perf_counter() - t0
+        return run
+
+    originals = (runner._prepare, runner._collect)
     sim.run_chunk = counted
+    runner._prepare, runner._collect = timed("prepare_s", runner._prepare), timed("collect_s", runner._collect)
     try:
-        with bench._timed_serving(runner) as serving:
+        with bench._timed_serving(runner) as serving, bench.compile_timer() as compiling:
             t0 = time.perf_counter()
             fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=RETREAT_STRAIGHT, precision=prec, cfg=cfg)
             wall = time.perf_counter() - t0
     finally:
         sim.run_chunk = original
+        runner._prepare, runner._collect = originals
     end = np.asarray(fin["end_tick"], np.int64)
     log = np.asarray(calls, float).reshape(-1, 5)
     out = {"full_run_s": round(wall, 2), "serve_s": round(serving["s"], 2), "device_calls": len(calls),
+           "prepare_s": round(host["prepare_s"], 2), "collect_s": round(host["collect_s"], 2),
+           "compile_s": round(compiling["s"], 2),
            "suspend_share": runner.SUSPEND_SHARE or sim.auto_schedule()["suspend_share"],
            "device_s": round(float(log[:, 4].sum()), 2), "iterations": int(log[:, 2].sum()),
            "full_trial_ticks_per_s": float(end.sum()) / wall, "mean_ticks_per_trial": float(end.mean()),
@@ -222,8 +238,9 @@ def main(argv=None):
                     help="SimConfig.slot_tiers to try, ';'-separated lists of multiples, e.g. '1;1,4,16'")
     ap.add_argument("--ticks-per-iteration", default="",
                     help="SimConfig.ticks_per_iteration values to try, comma-separated")
-    ap.add_argument("--suspend-share", type=int, default=None,
-                    help="runner.SUSPEND_SHARE: a device call stops once 1/N of the live trials wait for a replan")
+    ap.add_argument("--suspend-share", default="",
+                    help="runner.SUSPEND_SHARE values to try, comma-separated: a device call stops once 1/N of "
+                         "the live trials wait for a replan")
     ap.add_argument("--no-steady", action="store_true", help="skip the compile and steady-state timing")
     ap.add_argument("--log-calls", action="store_true",
                     help="list every device call of the full run (running trials, iterations, ticks per iteration)")
@@ -232,11 +249,12 @@ def main(argv=None):
     divisors = [int(v) for v in args.slot_divisor.split(",") if v] or [None]
     tiers = [tuple(int(m) for m in t.split(",")) for t in args.slot_tiers.split(";") if t] or [None]
     per_iter = [int(v) for v in args.ticks_per_iteration.split(",") if v] or [None]
-    if args.suspend_share is not None:
-        from bivo_jax import runner
+    shares = [int(v) for v in args.suspend_share.split(",") if v] or [None]
+    from bivo_jax import runner
 
-        runner.SUSPEND_SHARE = args.suspend_share
-    for b, k, d, t, n in itertools.product([int(v) for v in args.sizes.split(",")], skips, divisors, tiers, per_iter):
+    for b, k, d, t, n, share in itertools.product([int(v) for v in args.sizes.split(",")], skips, divisors, tiers,
+                                                  per_iter, shares):
+        runner.SUSPEND_SHARE = share
         row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t, not args.no_steady,
                       args.log_calls, n)
         print(json.dumps(row), flush=True)

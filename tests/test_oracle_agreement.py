@@ -35,6 +35,7 @@ FIELDS = ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "e
           "collisions_detected")
 COMBOS = [(vf, rp) for vf in ("step", "quadratic", "natlog") for rp in ("first", "last")]
 TRIALS = 200
+OVERLAP_KEY = ("natlog", "first", 6)  # also run with replans planned in the background
 WINDOW = 4000  # ticks: the longest horizon over which one prediction's outcome acts
 
 
@@ -91,6 +92,16 @@ def results(cache_dir):
                 fin = simulate(stack_tasks(tasks[n], 32), p, obstacles=DEFAULT_SCENE.obstacles, replanner=rep,
                                precision=precision, cfg=cfg)
                 out[key][precision] = np.stack([fin[f] for f in FIELDS], axis=1)
+            if key == OVERLAP_KEY:
+                # the same run with the replans planned in 2 worker processes during the device calls
+                rep = HostReplanner(DEFAULT_SCENE, p, 11, planner(), PlanCache(cache_dir), workers=2)
+                try:
+                    fin = simulate(stack_tasks(tasks[n], 32), p, obstacles=DEFAULT_SCENE.obstacles, replanner=rep,
+                                   precision="float64")
+                finally:
+                    rep.close()
+                out[key]["overlapped"] = np.stack([fin[f] for f in FIELDS], axis=1)
+                out[key]["overlapped_calls"] = rep.calls
         for i, (row, near) in zip(idx, part):
             out[key]["oracle"][i] = row
             out[key]["near"][i] = near
@@ -140,3 +151,13 @@ def test_the_comparison_covers_the_interesting_events(results):
     assert (col["emergency_stops"] > 0).sum() > 20
     assert (col["path_recalculations"] > 0).sum() > 20
     assert (col["status"] == 1).sum() > 0.5 * len(rows)
+
+
+def test_background_replans_give_the_same_rows(results):
+    """Replans planned by OMPL in 2 worker processes while the next device call runs
+    (`HostReplanner.overlaps`) give every trial the row of replans planned in the main
+    process while the device waits."""
+    out, _ = results
+    r = out[OVERLAP_KEY]
+    assert r["overlapped_calls"] > 20  # the background planner did answer many replans
+    np.testing.assert_array_equal(r["overlapped"], r["float64"])

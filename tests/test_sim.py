@@ -195,6 +195,54 @@ def test_straggler_compaction_changes_no_row(trials64, monkeypatch):
         np.testing.assert_array_equal(compacted[key], v, err_msg=key)
 
 
+class LateReplanner:
+    """A background replanner whose answers come late and out of order: each request's
+    answer (`retreat_straight`) is ready only after 0 to 3 non-blocking `wait` calls."""
+
+    overlaps = True
+
+    def __init__(self, seed):
+        self.rng = np.random.default_rng(seed)
+        self.pending = []  # [future, request, polls left]
+        self.partial = 0  # non-blocking waits that returned some answers while others were still out
+
+    def submit(self, reqs):
+        import concurrent.futures
+
+        futures = [concurrent.futures.Future() for _ in reqs]
+        self.pending += [[f, r, int(self.rng.integers(0, 4))] for f, r in zip(futures, reqs)]
+        return futures
+
+    def wait(self, futures, block):
+        for item in self.pending:
+            item[2] -= 1
+            if item[2] < 0 or (block and item[0] in futures):
+                item[0].set_result(retreat_straight(item[1]))
+        self.pending = [item for item in self.pending if not item[0].done()]
+        done = {f for f in futures if f.done()}
+        self.partial += bool(done) and len(done) < len(futures)
+        return done
+
+    def answer(self, req, future):
+        return future.result()
+
+
+def test_late_background_answers_change_no_row(trials64, monkeypatch):
+    """Answers that arrive calls later and out of order, while the batch shrinks
+    (straggler compaction), give the rows of answers served at once."""
+    ids = np.arange(64)
+    at_once = run(trials64, ids, chunk=500)
+    monkeypatch.setattr(runner, "COMPACT_MIN", 16)
+    monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
+    late = LateReplanner(seed=3)
+    got = simulate(stack_tasks(trials64, 8), P, obstacles=DEFAULT_SCENE.obstacles, replanner=late, trial_ids=ids,
+                   chunk=500)
+    assert late.partial > 0 and not late.pending  # answers did come late, and all came
+    assert at_once["path_recalculations"].sum() > 0
+    for key, v in at_once.items():
+        np.testing.assert_array_equal(got[key], v, err_msg=key)
+
+
 def test_slot_tiers_serve_every_due_trial_at_once(trials64):
     """At tick 0 every trial's prediction is due: one slot serves one trial per iteration,
     tiers up to the batch serve them all in the first iteration."""
