@@ -156,9 +156,23 @@ def _segment_hits_sphere(a, d, sphere) -> bool:
 
 
 def segment_free_packed(a: tuple[float, float, float], b: tuple[float, float, float], packed: PackedObstacles) -> bool:
-    """`segment_free` on already packed obstacles and float tuples (the hot path)."""
-    d = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
+    """`segment_free` on already packed obstacles and float tuples (the hot path).
+
+    A box is skipped when the segment's bounding box misses it (an upper bound on
+    one axis at or below the box's low face, or a lower bound at or above its high
+    face): then no point of the segment is strictly inside, and the slab test,
+    whose rounding is monotone in the end points, would say so too, so the answer
+    is the slab test's in every case (tested on face-snapped segments).
+    """
+    ax, ay, az = a
+    bx, by, bz = b
+    d = (bx - ax, by - ay, bz - az)
+    x0, x1 = (ax, bx) if ax <= bx else (bx, ax)
+    y0, y1 = (ay, by) if ay <= by else (by, ay)
+    z0, z1 = (az, bz) if az <= bz else (bz, az)
     for box in packed.boxes:
+        if x1 <= box[0] or x0 >= box[3] or y1 <= box[1] or y0 >= box[4] or z1 <= box[2] or z0 >= box[5]:
+            continue
         if _segment_hits_box(a, d, box):
             return False
     for sphere in packed.spheres:

@@ -90,6 +90,36 @@ def test_segment_free_is_exact_for_boxes_and_spheres():
     assert segment_free((0.2, 0, 0), (1, 0, 0), [ball])  # pointing away, closest point = endpoint
 
 
+def test_bounding_box_reject_changes_no_segment_answer():
+    """`segment_free_packed` skips a box when the segment's bounding box misses it (the
+    OMPL motion validator's hot path). On 60 000 segments whose coordinates are often a
+    face's value exactly or one ulp beside it, it answers exactly as the slab and
+    closest-point tests alone do."""
+    from planners.geometry import _segment_hits_box, _segment_hits_sphere, pack_obstacles, segment_free_packed
+
+    packed = pack_obstacles([TABLE, WALL, Box((0.05, -0.1, 0.2), (0.03, 0.03, 0.03)), Sphere((-0.1, 0.1, 0.1), 0.04)])
+    faces = [sorted({b[i] for b in packed.boxes} | {b[i + 3] for b in packed.boxes}) for i in range(3)]
+    rng = np.random.default_rng(7)
+
+    def coordinate(axis):
+        pick = rng.integers(4)
+        if pick == 0:
+            return float(rng.uniform(LO[axis], HI[axis]))
+        v = float(rng.choice(faces[axis]))
+        return v if pick == 1 else float(np.nextafter(v, np.inf if pick == 2 else -np.inf))
+
+    outcomes = {True: 0, False: 0}
+    for _ in range(60_000):
+        a = tuple(coordinate(i) for i in range(3))
+        b = tuple(coordinate(i) if rng.random() < 0.5 else a[i] + float(rng.normal(0, 0.05)) for i in range(3))
+        d = (b[0] - a[0], b[1] - a[1], b[2] - a[2])
+        want = not any(_segment_hits_box(a, d, box) for box in packed.boxes) and not any(
+            _segment_hits_sphere(a, d, sp) for sp in packed.spheres)
+        assert segment_free_packed(a, b, packed) == want, (a, b)
+        outcomes[want] += 1
+    assert min(outcomes.values()) > 10_000  # both answers are common
+
+
 # ---- legs -------------------------------------------------------------------------
 
 
