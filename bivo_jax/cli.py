@@ -105,6 +105,7 @@ def _run(args: argparse.Namespace) -> int:
     )
 
     # Imported here: the api pulls in JAX and OMPL, which `bivo --help` doesn't need.
+    importlib.import_module("bivo_jax.xla_cache").enable()
     api = importlib.import_module("bivo_jax.api")
     df = api.run_pick_and_place(config, progress=not args.no_progress)
 
@@ -127,6 +128,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # `sweep` and `report` parse their own options
     if argv and argv[0] == "sweep":
+        if not {"-h", "--help"} & set(argv[1:]):
+            importlib.import_module("bivo_jax.xla_cache").enable()
         return importlib.import_module("sweeps.runner").sweep_main(argv[1:])
     if argv and argv[0] == "report":
         return importlib.import_module("bivo_jax.report").report_main(argv[1:])

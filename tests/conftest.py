@@ -1,7 +1,13 @@
 """Shared test set-up."""
 
+import os
+
 import jax
 import pytest
+
+# The commands' persistent compilation cache (bivo_jax.xla_cache) stays off in tests:
+# every test compiles what it runs. tests/test_cli.py turns it on in a directory of its own.
+os.environ["BIVO_XLA_CACHE_DIR"] = "off"
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -124,3 +124,54 @@ def test_bad_choice_is_an_argparse_error(capsys):
         cli.main(["run", "--velocity-function", "cubic"])
     assert info.value.code == 2
     assert "cubic" in capsys.readouterr().err
+
+
+CACHE_SCRIPT = """
+import json, sys
+import jax
+import numpy as np
+from bivo_jax import runner, xla_cache
+from bivo_jax.params import Params
+from sweeps.gpu_throughput import retreat_straight, vector_trials
+
+assert str(xla_cache.enable()) == sys.argv[1]
+events = []
+jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
+arrs, scene = vector_trials(8, Params().n_objects, seed=4)
+fin = runner.simulate(arrs, Params(), obstacles=scene.obstacles, replanner=retreat_straight, precision="float32")
+print(json.dumps({"hits": events.count("/jax/compilation_cache/cache_hits"),
+                  "rows": {k: np.asarray(v).tolist() for k, v in fin.items()}}))
+"""
+
+
+def test_compiled_simulator_comes_from_the_cache_in_a_second_process(tmp_path):
+    """`xla_cache.enable()` (what `bivo run` and `bivo sweep` call): a second process
+    loads the simulator's executables from the directory the first wrote, and its rows
+    are the first's."""
+    import json
+    import os
+
+    directory = tmp_path / "xla"
+    env = dict(os.environ, BIVO_XLA_CACHE_DIR=str(directory))
+
+    def run():
+        proc = subprocess.run([sys.executable, "-c", CACHE_SCRIPT, str(directory)], capture_output=True, text=True,
+                              env=env, cwd=Path(__file__).resolve().parents[1])
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    first = run()
+    assert first["hits"] == 0 and any(directory.iterdir())
+    second = run()
+    assert second["hits"] >= 1
+    assert second["rows"] == first["rows"]
+
+
+@pytest.mark.parametrize("value,expected", [("off", None), ("", None), ("OFF", None), ("/x/y", "/x/y")])
+def test_cache_directory_follows_the_environment(monkeypatch, value, expected):
+    from bivo_jax import xla_cache
+
+    monkeypatch.setenv(xla_cache.ENV, value)
+    assert (None if xla_cache.cache_dir() is None else str(xla_cache.cache_dir())) == expected
+    monkeypatch.delenv(xla_cache.ENV)
+    assert xla_cache.cache_dir() == Path.home() / ".cache" / "bivo_jax" / "xla"
