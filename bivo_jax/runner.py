@@ -13,6 +13,7 @@ trajectories for plots.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, Optional, Sequence
 
 import jax
@@ -171,12 +172,14 @@ def _bucket(n: int) -> int:
     return max(8, 1 << max(0, int(n) - 1).bit_length())
 
 
-@jax.jit
+@functools.partial(jax.jit, donate_argnames=("state", "tasks"))
 def _apply_replans(state: sim.State, tasks: sim.Task, req_idx, ok_idx, ok_arm, pts, cum, n, length, start, fail_idx,
                    fail_status, fail_tick, fail_unres) -> tuple[sim.State, sim.Task]:
     """The device side of `_serve_replans`. Index arrays are padded with B (out of
     range: those updates are dropped). Trials `req_idx` had a request answered; trials
-    `ok_idx` resume on the new path in their arm's replan slot; trials `fail_idx` end."""
+    `ok_idx` resume on the new path in their arm's replan slot; trials `fail_idx` end. The state and
+    the task table are donated: at 10^6 trials the table is ~15 GB in float32, and a copy per
+    device call would double the peak memory."""
     n_leg = tasks.legs_ok.shape[1]
     drop = dict(mode="drop")
     state = state.replace(n_replans=state.n_replans.at[req_idx].add(1, **drop),
