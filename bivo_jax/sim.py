@@ -713,67 +713,84 @@ def _linear_ticks(tail, radius: jax.Array, within: bool) -> jax.Array:
     return jnp.where(ok, jnp.maximum(jnp.floor(j), 0), 0).astype(jnp.int32)
 
 
+# search phases (the carry's `phase`)
+STRETCH, ENTRY, EXIT, FINISHED = range(4)
+
+
+def _search_start(st_: State, sp: SimParams, active=True) -> tuple:
+    """The search's carry before its first trip: (k, phase, k_first, k_last, found, h);
+    active=False: already finished (no trips)."""
+    moving = st_.phase == MOVE
+    rem = _remaining_ticks(st_, sp)
+    h = jnp.where(moving[0] & moving[1], jnp.minimum(rem[0], rem[1]), jnp.where(moving[0], rem[0], rem[1]))
+    return (jnp.int32(0), jnp.where(active, STRETCH, FINISHED).astype(jnp.int32), jnp.int32(0), jnp.int32(0),
+            jnp.asarray(False), h.astype(jnp.int32))
+
+
+def _search_trip(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, c: tuple) -> tuple:
+    """One trip of the search: one block of ticks, read through as far as it goes (a phase
+    that ends inside the block hands its tick to the next phase, which reads on from there),
+    then the skip to the next block."""
+    k, phase, k_first, k_last, found, h = c
+    dc = sp.detection_range
+    lip = 2 * sp.s0 * LIPSCHITZ_MARGIN
+    offs = jnp.arange(BLOCK + 1, dtype=jnp.int32)
+    ks = k + offs
+    d, growth, tail = _future_distance(st_, task, sp, arm_model, jnp.minimum(ks, h))
+    valid = ks <= h
+    inside = (d <= dc) & valid
+    # STRETCH: departing arms already within δc are not a conflict
+    grow = growth > GROWTH_TOL
+    brk = ~((ks[:-1] < h) & inside[:-1] & grow)
+    has_brk = jnp.any(brk)
+    j = jnp.argmax(brk).astype(jnp.int32)
+    in_stretch = phase == STRETCH
+    at = jnp.where(in_stretch, j, 0)
+    phase = jnp.where(in_stretch & has_brk, jnp.where(inside[j], EXIT, ENTRY), phase)
+    k_first = jnp.where(in_stretch & has_brk & inside[j], ks[j], k_first)
+    # ENTRY: first tick within δc, else skip ahead by the Lipschitz bound
+    in_entry = phase == ENTRY
+    entering = inside & (offs >= at)
+    has_in = jnp.any(entering)
+    ji = jnp.argmax(entering).astype(jnp.int32)
+    gap = jnp.floor((d[BLOCK] - dc) / lip).astype(jnp.int32)
+    if isinstance(arm_model, PointArms):
+        gap = jnp.maximum(gap, _linear_ticks(tail, dc + EXACT_MARGIN, within=False))
+    e_over = ~has_in & (ks[BLOCK] >= h)
+    phase = jnp.where(in_entry, jnp.where(has_in, EXIT, jnp.where(e_over, FINISHED, ENTRY)), phase)
+    k_first = jnp.where(in_entry & has_in, ks[ji], k_first)
+    at = jnp.where(in_entry & has_in, ji, at)
+    # EXIT: first tick outside δc (or past the horizon) ends the run
+    in_exit = phase == EXIT
+    leaving = ~inside & (offs >= at)
+    has_out = jnp.any(leaving)
+    jo = jnp.argmax(leaving).astype(jnp.int32)
+    room = jnp.floor((dc - d[BLOCK]) / lip).astype(jnp.int32)
+    if isinstance(arm_model, PointArms):
+        room = jnp.maximum(room, _linear_ticks(tail, dc - EXACT_MARGIN, within=True))
+    ends = in_exit & has_out
+    new_k = jnp.select([phase == STRETCH, phase == ENTRY], [k + BLOCK, ks[BLOCK] + jnp.maximum(1, gap)],
+                       ks[BLOCK] + jnp.maximum(1, room))
+    return (new_k, jnp.where(ends, FINISHED, phase).astype(jnp.int32), k_first,
+            jnp.where(ends, jnp.minimum(ks[jo] - 1, h), k_last), found | ends, h)
+
+
+def _search_result(st_: State, c: tuple) -> tuple:
+    _, _, k_first, k_last, found, _ = c
+    return found & jnp.any(st_.phase == MOVE), k_first, k_last
+
+
 def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, active=True):
     """First contiguous run [k_first, k_last] of ticks 0..H within δc (SPEC §5).
 
     Returns (found, k_first, k_last). Exact at tick resolution: see the module
     docstring for the block-and-skip search. active=False: no search (under
     vmap, a lane whose prediction is not due then adds no trips to the loop).
+    The gathered step runs the same trips over its slots with `_search_slots`.
     """
-    moving = st_.phase == MOVE
-    rem = _remaining_ticks(st_, sp)
-    h = jnp.where(moving[0] & moving[1], jnp.minimum(rem[0], rem[1]), jnp.where(moving[0], rem[0], rem[1]))
-    dc = sp.detection_range
-    lip = 2 * sp.s0 * LIPSCHITZ_MARGIN
-    offs = jnp.arange(BLOCK + 1, dtype=jnp.int32)
-    STRETCH, ENTRY, EXIT, FINISHED = (jnp.int32(v) for v in range(4))
-
-    def body(c):
-        # one block of ticks, read through as far as it goes: a phase that ends inside the
-        # block hands its tick to the next phase, which reads on from there
-        k, phase, k_first, k_last, found = c
-        ks = k + offs
-        d, growth, tail = _future_distance(st_, task, sp, arm_model, jnp.minimum(ks, h))
-        valid = ks <= h
-        inside = (d <= dc) & valid
-        # STRETCH: departing arms already within δc are not a conflict
-        grow = growth > GROWTH_TOL
-        brk = ~((ks[:-1] < h) & inside[:-1] & grow)
-        has_brk = jnp.any(brk)
-        j = jnp.argmax(brk).astype(jnp.int32)
-        in_stretch = phase == STRETCH
-        at = jnp.where(in_stretch, j, 0)
-        phase = jnp.where(in_stretch & has_brk, jnp.where(inside[j], EXIT, ENTRY), phase)
-        k_first = jnp.where(in_stretch & has_brk & inside[j], ks[j], k_first)
-        # ENTRY: first tick within δc, else skip ahead by the Lipschitz bound
-        in_entry = phase == ENTRY
-        entering = inside & (offs >= at)
-        has_in = jnp.any(entering)
-        ji = jnp.argmax(entering).astype(jnp.int32)
-        gap = jnp.floor((d[BLOCK] - dc) / lip).astype(jnp.int32)
-        if isinstance(arm_model, PointArms):
-            gap = jnp.maximum(gap, _linear_ticks(tail, dc + EXACT_MARGIN, within=False))
-        e_over = ~has_in & (ks[BLOCK] >= h)
-        phase = jnp.where(in_entry, jnp.where(has_in, EXIT, jnp.where(e_over, FINISHED, ENTRY)), phase)
-        k_first = jnp.where(in_entry & has_in, ks[ji], k_first)
-        at = jnp.where(in_entry & has_in, ji, at)
-        # EXIT: first tick outside δc (or past the horizon) ends the run
-        in_exit = phase == EXIT
-        leaving = ~inside & (offs >= at)
-        has_out = jnp.any(leaving)
-        jo = jnp.argmax(leaving).astype(jnp.int32)
-        room = jnp.floor((dc - d[BLOCK]) / lip).astype(jnp.int32)
-        if isinstance(arm_model, PointArms):
-            room = jnp.maximum(room, _linear_ticks(tail, dc - EXACT_MARGIN, within=True))
-        ends = in_exit & has_out
-        new_k = jnp.select([phase == STRETCH, phase == ENTRY], [k + BLOCK, ks[BLOCK] + jnp.maximum(1, gap)],
-                           ks[BLOCK] + jnp.maximum(1, room))
-        return (new_k, jnp.where(ends, FINISHED, phase), k_first, jnp.where(ends, jnp.minimum(ks[jo] - 1, h), k_last),
-                found | ends)
-
-    init = (jnp.int32(0), jnp.where(active, STRETCH, FINISHED), jnp.int32(0), jnp.int32(0), jnp.asarray(False))
-    _, _, k_first, k_last, found = jax.lax.while_loop(lambda c: c[1] != FINISHED, body, init)
-    return found & jnp.any(moving), k_first, k_last
+    c = jax.lax.while_loop(lambda c: c[1] != FINISHED, lambda c: _search_trip(st_, task, sp, arm_model, c),
+                           _search_start(st_, sp, active))
+    return _search_result(st_, c)
 
 
 def _slow_down(st_: State, slow, mu, c_fast, where) -> State:
@@ -793,12 +810,22 @@ def predict(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, replan_d
             active=True) -> State:
     """SPEC §5–§6: one prediction; its outcome replaces what came before (active=False:
     the result is to be discarded, and its search is skipped)."""
+    st_ = _predict_setup(st_)
+    return _predict_apply(st_, sp, replan_done_arm, *collision_run(st_, task, sp, arm_model, active), task)
+
+
+def _predict_setup(st_: State) -> State:
+    """What a prediction does before its search."""
     st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32), pending=jnp.asarray(False),
                       predictions=st_.predictions + 1)
     for a in range(2):
         st_ = _anchor(st_, a, st_.mode[a] != FREE)  # an arm already at v0 keeps its anchor
+    return st_
+
+
+def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_first, k_last, task: Task) -> State:
+    """A prediction's outcome, given its search's collision run (SPEC §5–§6)."""
     moving = st_.phase == MOVE
-    found, k_first, k_last = collision_run(st_, task, sp, arm_model, active)
     both = moving[0] & moving[1]
     k_c = jnp.where(both & sp.reset_last, k_last, k_first)
     slow = _choose_slow_arm(st_)
@@ -1231,12 +1258,12 @@ def _slot_task(tasks: Task, i: jax.Array) -> Task:
 
 
 def _on_slots(fn, state: State, tasks: Task, due: jax.Array, k: int) -> State:
-    """Apply the per-trial `fn(state, task)` to at most k trials where `due`
-    (gathered into slots, scattered back); the others are unchanged."""
+    """Apply `fn(states, rows)` (a batch of trials in, the same batch out) to at most k
+    trials where `due` (gathered into slots, scattered back); the others are unchanged."""
     b = due.shape[0]
     (idx,) = jnp.nonzero(due, size=k, fill_value=b)
     safe = jnp.minimum(idx, b - 1)
-    sub = jax.vmap(lambda s_, i: fn(s_, _slot_task(tasks, i)))(jax.tree.map(lambda x: x[safe], state), safe)
+    sub = fn(jax.tree.map(lambda x: x[safe], state), safe)
     return jax.tree.map(lambda full, part: full.at[idx].set(part.astype(full.dtype), mode="drop"), state, sub)
 
 
@@ -1261,21 +1288,76 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     return jax.tree.map(lambda n, o: n.astype(o.dtype), moved, state)
 
 
-def _book_and_predict(cfg: SimConfig, sp: SimParams, st_: State, task: Task) -> State:
-    """Steps (1) and (2) of one trial: bookkeeping, then the prediction if one is due."""
-    st_ = refresh_segments(bookkeeping(st_, task, sp, cfg.mode, cfg.model), task)
+# Every slot's search takes SEARCH_TRIPS trips together; the searches still going then
+# go on, gathered into slots / TAIL_DIVISOR lanes, to their ends (`_search_slots`).
+SEARCH_TRIPS = 2
+TAIL_DIVISOR = 16
+
+
+def _book_and_predict(cfg: SimConfig, sp: SimParams, tasks: Task, sub: State, rows: jax.Array) -> State:
+    """Steps (1) and (2) of the trials in slots (`rows` of the batch): bookkeeping, then
+    the prediction where one is due, its search run across the slots (`_search_slots`)."""
+
+    def book(st_, i):
+        return refresh_segments(bookkeeping(st_, _slot_task(tasks, i), sp, cfg.mode, cfg.model), _slot_task(tasks, i))
+
+    sub = jax.vmap(book)(sub, rows)
     if cfg.model != VO:  # the baselines never predict
-        return st_
-    due = (st_.status == st.RUNNING) & st_.pending
-    new = predict(st_, task, sp, cfg.arm_model, cfg.replan_done_arm, active=due)
-    return jax.tree.map(lambda n, o: jnp.where(due, n, o).astype(o.dtype), new, st_)
+        return sub
+    due = (sub.status == st.RUNNING) & sub.pending
+    pre = jax.vmap(_predict_setup)(sub)
+    found, k_first, k_last = _search_slots(cfg, sp, tasks, pre, rows, due)
+    new = jax.vmap(lambda p, i, f, k1, k2: _predict_apply(p, sp, cfg.replan_done_arm, f, k1, k2, _slot_task(tasks, i)))(
+        pre, rows, found, k_first, k_last)
+    return jax.tree.map(lambda n, o: jnp.where(_lanes(due, n), n, o).astype(o.dtype), new, sub)
+
+
+def _lanes(mask: jax.Array, like: jax.Array) -> jax.Array:
+    """`mask` (one value per lane) shaped to broadcast against `like` (lanes first)."""
+    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
+
+
+def _search_slots(cfg: SimConfig, sp: SimParams, tasks: Task, pre: State, rows: jax.Array, due: jax.Array):
+    """`collision_run` of every slot where `due` (the slots' states after `_predict_setup`).
+
+    Under vmap a loop runs until its longest lane ends, and while most predictions take
+    two trips of the search, one in a hundred takes 3 to 22 (a 500-trial full run:
+    97 % took 2): over 125 000 slots nearly every iteration would wait for a 20-trip
+    search. So every slot takes up to SEARCH_TRIPS trips together, and the searches
+    still going are gathered into slots / TAIL_DIVISOR lanes and run to their ends
+    (again, until none is left). The trips are each lane's own, so the runs are those
+    of `collision_run`.
+    """
+    k = due.shape[0]
+
+    def trips(p, i, c, limit):
+        task = _slot_task(tasks, i)
+        c, _ = jax.lax.while_loop(lambda cn: (cn[0][1] != FINISHED) & (cn[1] < limit),
+                                  lambda cn: (_search_trip(p, task, sp, cfg.arm_model, cn[0]), cn[1] + 1),
+                                  (c, jnp.int32(0)))
+        return c
+
+    c = jax.vmap(_search_start, in_axes=(0, None, 0))(pre, sp, due)
+    c = jax.vmap(trips, in_axes=(0, 0, 0, None))(pre, rows, c, SEARCH_TRIPS)
+    k2 = max(1, k // TAIL_DIVISOR)
+    never = jnp.iinfo(jnp.int32).max
+
+    def tail(c):
+        (j,) = jnp.nonzero(c[1] != FINISHED, size=k2, fill_value=k)
+        sj = jnp.minimum(j, k - 1)
+        part = jax.vmap(trips, in_axes=(0, 0, 0, None))(jax.tree.map(lambda x: x[sj], pre), rows[sj],
+                                                       jax.tree.map(lambda x: x[sj], c), never)
+        return jax.tree.map(lambda full, p: full.at[j].set(p, mode="drop"), c, part)
+
+    c = jax.lax.while_loop(lambda c: jnp.any(c[1] != FINISHED), tail, c)
+    return jax.vmap(_search_result)(pre, c)
 
 
 def _gathered(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, due: jax.Array) -> State:
     """Steps (1)–(2) for the due trials, on the fewest slots of `cfg.tiers(B)` that hold
     them all (else the most): a due trial that finds no slot waits, and every slot costs
     a prediction whether it is used or not."""
-    step12 = functools.partial(_book_and_predict, cfg, sp)
+    step12 = functools.partial(_book_and_predict, cfg, sp, tasks)
     tiers = cfg.tiers(due.shape[0])
     branches = [functools.partial(_on_slots, step12, k=k) for k in tiers]
     if len(branches) == 1:

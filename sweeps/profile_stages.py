@@ -11,7 +11,7 @@ is and once with each stage replaced by a no-op:
 |---------------|-------------------------------------------------------------|
 | full          | nothing                                                     |
 | no-bookkeeping| `sim.bookkeeping` only marks the tick booked (arms never start legs, so the other stages then see idle arms) |
-| no-prediction | `sim.predict` only clears the request                      |
+| no-prediction | the slots' searches find no run and a prediction only clears the request (`sim._search_slots`, `sim._predict_apply`) |
 | no-motion     | `sim.advance` only moves the clock                         |
 | no-slots      | `sim._on_slots` (the gathered bookkeeping + prediction) is skipped |
 
@@ -37,11 +37,14 @@ VARIANTS = ("full", "no-bookkeeping", "no-prediction", "no-motion", "no-slots")
 def _patched(variant: str):
     from bivo_jax import sim
 
-    saved = {name: getattr(sim, name) for name in ("bookkeeping", "predict", "advance", "_on_slots")}
+    saved = {name: getattr(sim, name) for name in ("bookkeeping", "_search_slots", "_predict_apply", "advance",
+                                                   "_on_slots")}
     if variant == "no-bookkeeping":
         sim.bookkeeping = lambda s, *a, **k: s.replace(booked=jnp.asarray(True))
     elif variant == "no-prediction":
-        sim.predict = lambda s, *a, **k: s.replace(pending=jnp.asarray(False))
+        sim._search_slots = lambda cfg, sp, tasks, pre, rows, due: (jnp.zeros_like(due),) + (
+            jnp.zeros(due.shape, jnp.int32),) * 2
+        sim._predict_apply = lambda s, *a, **k: s
     elif variant == "no-motion":
         sim.advance = lambda s, *a, **k: s.replace(t=s.t + 1, booked=jnp.asarray(False))
     elif variant == "no-slots":
@@ -90,7 +93,7 @@ def main(argv=None) -> int:
     parser.add_argument("--iters", type=int, default=400, help="timed iterations (default 400)")
     parser.add_argument("--warm", type=int, default=300, help="warm-up iterations (default 300)")
     parser.add_argument("--unique", type=int, default=2000, help="distinct trials built (default 2000)")
-    parser.add_argument("--slots", type=int, default=0, help="SimConfig.predict_slots (default 0: automatic, B/64)")
+    parser.add_argument("--slots", type=int, default=0, help="SimConfig.predict_slots (default 0: the backend's, sim.AUTO_SCHEDULE)")
     parser.add_argument("--max-skip", type=int, default=1, help="SimConfig.max_skip (default 1: tick by tick)")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ", ".join(VARIANTS))
     args = parser.parse_args(argv)

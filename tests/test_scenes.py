@@ -186,6 +186,67 @@ def test_block_search_follows_long_runs_across_segments():
     assert checked >= 8 and max(lengths) > 10 * 32  # runs many blocks long
 
 
+def test_slot_search_runs_each_lanes_own_search(monkeypatch):
+    """`sim._search_slots` (every slot's first SEARCH_TRIPS trips together, the searches
+    still going gathered into slots / TAIL_DIVISOR lanes) returns each lane's
+    `collision_run`, and the per-tick check's run, on a batch of scenes where many
+    searches outlast the first trips and more of them than the tail has lanes (so the
+    tail runs several rounds); lanes whose prediction is not due find nothing."""
+    import jax
+    import jax.numpy as jnp
+
+    from bivo_jax import sim
+    from bivo_jax.oracle import Oracle
+    from bivo_jax.runner import _prepare
+
+    rng = np.random.default_rng(5)
+    scenes = []
+    for trial in range(48):
+        if trial % 2:  # company near δc over several segments: long searches
+            base = np.cumsum(rng.uniform(-0.06, 0.06, size=(rng.integers(3, 7), 3)), axis=0)
+            offset = rng.normal(size=3)
+            offset *= rng.uniform(0.035, 0.065) / np.linalg.norm(offset)
+            scenes.append([base, base + offset + rng.normal(0, 0.004, base.shape)])
+        else:
+            pts = [rng.uniform(-0.15, 0.15, size=(rng.integers(2, 5), 3)) for _ in range(2)]
+            pts[1][-1] = pts[0][len(pts[0]) // 2] + rng.normal(0, 0.02, 3)
+            scenes.append(pts)
+    tasks_np = [scripted_task([[p[0]], [p[1]]], P.tau) for p in scenes]
+    sp, tasks, cfg, state = _prepare(stack_tasks(tasks_np, 8), P, (), jnp.float32, None)
+    pre = jax.vmap(lambda s_, t: sim._predict_setup(sim.bookkeeping(s_, t, sp, cfg.mode)))(state, tasks)
+    rows = jnp.arange(len(scenes))
+    due = jnp.asarray(np.arange(len(scenes)) % 8 != 7)
+    monkeypatch.setattr(sim, "TAIL_DIVISOR", 12)  # 4 tail lanes
+
+    def trips(s_, i):
+        task = sim._slot_task(tasks, i)
+        c, n = jax.lax.while_loop(lambda cn: cn[0][1] != sim.FINISHED,
+                                  lambda cn: (sim._search_trip(s_, task, sp, cfg.arm_model, cn[0]), cn[1] + 1),
+                                  (sim._search_start(s_, sp), 0))
+        return n
+
+    n_trips = np.asarray(jax.vmap(trips)(pre, rows))
+    long = np.asarray(due) & (n_trips > sim.SEARCH_TRIPS)
+    assert long.sum() > 2 * (len(scenes) // 12), long.sum()  # several tail rounds
+    found, k1, k2 = (np.asarray(v) for v in jax.jit(
+        lambda p, r, d: sim._search_slots(cfg, sp, tasks, p, r, d))(pre, rows, due))
+    own = jax.vmap(lambda s_, i: sim.collision_run(s_, sim._slot_task(tasks, i), sp, cfg.arm_model))(pre, rows)
+    checked = 0
+    for j, task in enumerate(tasks_np):
+        if not due[j]:
+            assert not found[j]
+            continue
+        assert (found[j], k1[j], k2[j]) == tuple(np.asarray(v)[j] for v in own)
+        o = Oracle(task, P)
+        o.bookkeeping(0)
+        dense = o.collision_run(0)
+        assert bool(found[j]) == (dense is not None)
+        if dense is not None:
+            checked += 1
+            assert (int(k1[j]), int(k2[j])) == dense
+    assert checked >= 10
+
+
 def jax_tree_index(tree, i):
     import jax
 
