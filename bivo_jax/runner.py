@@ -284,6 +284,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
             state = jax.tree.map(lambda x: x[rows], state)
             tasks = jax.tree.map(lambda x: x[rows], tasks)
             where = np.concatenate([where[keep], np.full(len(pad), -1)])
+            cfg = _straggler_cfg(cfg)
     if bar is not None:
         bar.close()
     _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials)
@@ -339,6 +340,20 @@ COMPACT_MIN = 256
 # are suspended: they idle until the host serves them, and every iteration costs the
 # same whether they advance or not. None: the backend's (`sim.AUTO_SCHEDULE`).
 SUSPEND_SHARE: Optional[int] = None
+# Quiet ticks fast-forwarded at once (`SimConfig.max_skip`) in the batches of stragglers,
+# where a configuration left at tick by tick (max_skip 1) has point arms; None: the
+# backend's (`sim.AUTO_SCHEDULE`: on accelerators a compacted batch is latency-bound, and
+# fast-forward cuts its iterations ninefold; on the CPU its compile costs more than it
+# saves). 1: tick by tick throughout. No row depends on it (tests/test_sim.py).
+STRAGGLER_MAX_SKIP: Optional[int] = None
+
+
+def _straggler_cfg(cfg: sim.SimConfig) -> sim.SimConfig:
+    """The configuration of a compacted batch (see STRAGGLER_MAX_SKIP)."""
+    skip = STRAGGLER_MAX_SKIP or sim.auto_schedule()["straggler_max_skip"]
+    if cfg.max_skip == 1 and skip > 1 and isinstance(cfg.arm_model, sim.PointArms):
+        return dataclasses.replace(cfg, max_skip=skip)
+    return cfg
 
 
 def _collect(results: dict, state: sim.State, where: np.ndarray, rows: np.ndarray, n: int) -> None:

@@ -210,6 +210,7 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
            "prepare_s": round(host["prepare_s"], 2), "collect_s": round(host["collect_s"], 2),
            "compile_s": round(compiling["s"], 2),
            "suspend_share": runner.SUSPEND_SHARE or sim.auto_schedule()["suspend_share"],
+           "straggler_max_skip": runner._straggler_cfg(cfg).max_skip,
            "device_s": round(float(log[:, 4].sum()), 2), "iterations": int(log[:, 2].sum()),
            "full_trial_ticks_per_s": float(end.sum()) / wall, "mean_ticks_per_trial": float(end.mean()),
            "max_ticks_per_trial": int(end.max()), "predictions_per_trial": float(np.mean(fin["predictions"])),
@@ -241,6 +242,11 @@ def main(argv=None):
     ap.add_argument("--suspend-share", default="",
                     help="runner.SUSPEND_SHARE values to try, comma-separated: a device call stops once 1/N of "
                          "the live trials wait for a replan")
+    ap.add_argument("--straggler-max-skip", default="",
+                    help="runner.STRAGGLER_MAX_SKIP values to try, comma-separated: quiet ticks fast-forwarded at "
+                         "once in the compacted batches of stragglers (0: the backend's)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run each configuration this many times in the process (after the first, nothing compiles)")
     ap.add_argument("--no-steady", action="store_true", help="skip the compile and steady-state timing")
     ap.add_argument("--log-calls", action="store_true",
                     help="list every device call of the full run (running trials, iterations, ticks per iteration)")
@@ -250,13 +256,15 @@ def main(argv=None):
     tiers = [tuple(int(m) for m in t.split(",")) for t in args.slot_tiers.split(";") if t] or [None]
     per_iter = [int(v) for v in args.ticks_per_iteration.split(",") if v] or [None]
     shares = [int(v) for v in args.suspend_share.split(",") if v] or [None]
+    straggler = [int(v) or None for v in args.straggler_max_skip.split(",") if v] or [None]
     from bivo_jax import runner
 
-    for b, k, d, t, n, share in itertools.product([int(v) for v in args.sizes.split(",")], skips, divisors, tiers,
-                                                  per_iter, shares):
-        runner.SUSPEND_SHARE = share
+    for b, k, d, t, n, share, ss, rep in itertools.product([int(v) for v in args.sizes.split(",")], skips, divisors,
+                                                           tiers, per_iter, shares, straggler, range(args.repeat)):
+        runner.SUSPEND_SHARE, runner.STRAGGLER_MAX_SKIP = share, ss
         row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t, not args.no_steady,
                       args.log_calls, n)
+        row["repeat"] = rep
         print(json.dumps(row), flush=True)
 
 

@@ -193,6 +193,17 @@ def test_straggler_compaction_changes_no_row(trials64, monkeypatch):
     assert len(calls) >= 3 and calls[1] < 64  # it did shrink the batch, more than once
     for key, v in whole.items():
         np.testing.assert_array_equal(compacted[key], v, err_msg=key)
+    # the accelerators' stragglers: compacted batches fast-forward quiet ticks
+    skips = []
+    real_chunk = sim.run_chunk
+    monkeypatch.setattr(sim, "run_chunk", lambda cfg, *a: (skips.append((a[2].t.shape[0], cfg.max_skip)),
+                                                          real_chunk(cfg, *a))[1])
+    monkeypatch.setattr(runner, "STRAGGLER_MAX_SKIP", sim.FAST_FORWARD)
+    fast = run(trials64, ids, chunk=500)
+    assert {k for b, k in skips if b == 64} == {1} and {k for b, k in skips if b < 64} == {sim.FAST_FORWARD}
+    for key, v in whole.items():
+        np.testing.assert_array_equal(fast[key], v, err_msg=f"{key}, stragglers fast-forwarded")
+    assert runner._straggler_cfg(sim.SimConfig(max_skip=3)).max_skip == 3  # an explicit value wins
 
 
 class LateReplanner:
