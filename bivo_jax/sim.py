@@ -1156,8 +1156,9 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
 # trials that ends a device call (`runner.simulate`). None of them changes a row (SPEC §11);
 # each is the fastest full run measured on that backend (docs/benchmarks.md, "Schedules").
 AUTO_SCHEDULE = {
-    "cpu": dict(slot_divisor=32, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1),
-    "accelerator": dict(slot_divisor=8, ticks_per_iteration=4, suspend_share=64, straggler_max_skip=FAST_FORWARD),
+    "cpu": dict(slot_divisor=32, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1, tail_lanes=1),
+    "accelerator": dict(slot_divisor=8, ticks_per_iteration=4, suspend_share=64, straggler_max_skip=FAST_FORWARD,
+                        tail_lanes=1024),
 }
 
 
@@ -1289,7 +1290,9 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
 
 
 # Every slot's search takes SEARCH_TRIPS trips together; the searches still going then
-# go on, gathered into slots / TAIL_DIVISOR lanes, to their ends (`_search_slots`).
+# go on, gathered into slots / TAIL_DIVISOR lanes (at least the backend's `tail_lanes` of
+# `AUTO_SCHEDULE`, where a lane costs nothing until thousands run), to their ends
+# (`_search_slots`).
 SEARCH_TRIPS = 2
 TAIL_DIVISOR = 16
 
@@ -1324,8 +1327,8 @@ def _search_slots(cfg: SimConfig, sp: SimParams, tasks: Task, pre: State, rows: 
     two trips of the search, one in a hundred takes 3 to 22 (a 500-trial full run:
     97 % took 2): over 125 000 slots nearly every iteration would wait for a 20-trip
     search. So every slot takes up to SEARCH_TRIPS trips together, and the searches
-    still going are gathered into slots / TAIL_DIVISOR lanes and run to their ends
-    (again, until none is left). The trips are each lane's own, so the runs are those
+    still going are gathered into slots / TAIL_DIVISOR lanes (at least `tail_lanes`) and
+    run to their ends (again, until none is left). The trips are each lane's own, so the runs are those
     of `collision_run`.
     """
     k = due.shape[0]
@@ -1339,7 +1342,7 @@ def _search_slots(cfg: SimConfig, sp: SimParams, tasks: Task, pre: State, rows: 
 
     c = jax.vmap(_search_start, in_axes=(0, None, 0))(pre, sp, due)
     c = jax.vmap(trips, in_axes=(0, 0, 0, None))(pre, rows, c, SEARCH_TRIPS)
-    k2 = max(1, k // TAIL_DIVISOR)
+    k2 = min(k, max(1, k // TAIL_DIVISOR, auto_schedule()["tail_lanes"]))
     never = jnp.iinfo(jnp.int32).max
 
     def tail(c):

@@ -186,12 +186,14 @@ def test_block_search_follows_long_runs_across_segments():
     assert checked >= 8 and max(lengths) > 10 * 32  # runs many blocks long
 
 
-def test_slot_search_runs_each_lanes_own_search(monkeypatch):
+@pytest.mark.parametrize("tail_lanes", [1, 64])
+def test_slot_search_runs_each_lanes_own_search(monkeypatch, tail_lanes):
     """`sim._search_slots` (every slot's first SEARCH_TRIPS trips together, the searches
     still going gathered into slots / TAIL_DIVISOR lanes) returns each lane's
     `collision_run`, and the per-tick check's run, on a batch of scenes where many
     searches outlast the first trips and more of them than the tail has lanes (so the
-    tail runs several rounds); lanes whose prediction is not due find nothing."""
+    tail runs several rounds), and with a floor of tail lanes above the slot count (one
+    round); lanes whose prediction is not due find nothing."""
     import jax
     import jax.numpy as jnp
 
@@ -216,7 +218,8 @@ def test_slot_search_runs_each_lanes_own_search(monkeypatch):
     pre = jax.vmap(lambda s_, t: sim._predict_setup(sim.bookkeeping(s_, t, sp, cfg.mode)))(state, tasks)
     rows = jnp.arange(len(scenes))
     due = jnp.asarray(np.arange(len(scenes)) % 8 != 7)
-    monkeypatch.setattr(sim, "TAIL_DIVISOR", 12)  # 4 tail lanes
+    monkeypatch.setattr(sim, "TAIL_DIVISOR", 12)  # 4 tail lanes, or all 48 (the accelerators' floor)
+    monkeypatch.setitem(sim.AUTO_SCHEDULE["cpu"], "tail_lanes", tail_lanes)
 
     def trips(s_, i):
         task = sim._slot_task(tasks, i)
