@@ -34,7 +34,10 @@ bound |Δd| ≤ 2·S0 per tick (both arms move at most S0 per tick), and, for
 point arms, the exact entry or exit of the current pair of straight segments
 solved as a quadratic, less `EXACT_MARGIN`. So no tick is skipped whose side
 of δc is in doubt (`tests/test_scenes.py` checks it against the dense
-per-tick check), and a prediction takes about two blocks.
+per-tick check), and a prediction takes about two blocks. A few take ten times
+that, and under `vmap` a loop runs as long as its longest lane, so the slots'
+searches take their first two trips together and the searches still going run
+on in fewer lanes (`_search_slots`).
 
 Arm positions are recomputed from an anchor (s = anchor_s + d(x)) rather
 than accumulated, so float32 arc lengths do not drift over thousands of ticks.
@@ -1302,7 +1305,8 @@ def _book_and_predict(cfg: SimConfig, sp: SimParams, tasks: Task, sub: State, ro
     the prediction where one is due, its search run across the slots (`_search_slots`)."""
 
     def book(st_, i):
-        return refresh_segments(bookkeeping(st_, _slot_task(tasks, i), sp, cfg.mode, cfg.model), _slot_task(tasks, i))
+        task = _slot_task(tasks, i)
+        return refresh_segments(bookkeeping(st_, task, sp, cfg.mode, cfg.model), task)
 
     sub = jax.vmap(book)(sub, rows)
     if cfg.model != VO:  # the baselines never predict

@@ -247,6 +247,9 @@ def main(argv=None):
                          "once in the compacted batches of stragglers (0: the backend's)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="run each configuration this many times in the process (after the first, nothing compiles)")
+    ap.add_argument("--compile-cache", action="store_true",
+                    help="keep compiled executables on disk as `bivo run` does (bivo_jax.xla_cache, "
+                         "$BIVO_XLA_CACHE_DIR): a second process then times the run without most compiles")
     ap.add_argument("--no-steady", action="store_true", help="skip the compile and steady-state timing")
     ap.add_argument("--log-calls", action="store_true",
                     help="list every device call of the full run (running trials, iterations, ticks per iteration)")
@@ -257,7 +260,10 @@ def main(argv=None):
     per_iter = [int(v) for v in args.ticks_per_iteration.split(",") if v] or [None]
     shares = [int(v) for v in args.suspend_share.split(",") if v] or [None]
     straggler = [int(v) or None for v in args.straggler_max_skip.split(",") if v] or [None]
-    from bivo_jax import runner
+    from bivo_jax import runner, xla_cache
+
+    if args.compile_cache and xla_cache.enable() is None:
+        ap.error(f"--compile-cache: ${xla_cache.ENV} turns the cache off")
 
     for b, k, d, t, n, share, ss, rep in itertools.product([int(v) for v in args.sizes.split(",")], skips, divisors,
                                                            tiers, per_iter, shares, straggler, range(args.repeat)):
