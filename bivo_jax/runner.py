@@ -342,9 +342,10 @@ COMPACT_MIN = 256
 SUSPEND_SHARE: Optional[int] = None
 # Quiet ticks fast-forwarded at once (`SimConfig.max_skip`) in the batches of stragglers,
 # where a configuration left at tick by tick (max_skip 1) has point arms; None: the
-# backend's (`sim.AUTO_SCHEDULE`: on accelerators a compacted batch is latency-bound, and
-# fast-forward cuts its iterations ninefold; on the CPU its compile costs more than it
-# saves). 1: tick by tick throughout. No row depends on it (tests/test_sim.py).
+# backend's (`sim.AUTO_SCHEDULE`: on accelerators a compacted batch is latency-bound,
+# and fast-forward cut its iterations 3-9 fold in CPU runs of that schedule; on the CPU
+# its compile costs more than it saves). 1: tick by tick throughout. No row depends on
+# it (tests/test_sim.py).
 STRAGGLER_MAX_SKIP: Optional[int] = None
 
 
