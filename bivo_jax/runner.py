@@ -175,7 +175,7 @@ def _bucket(n: int) -> int:
 @functools.partial(jax.jit, donate_argnames=("state", "tasks"))
 def _apply_replans(state: sim.State, tasks: sim.Task, req_idx, ok_idx, ok_arm, pts, cum, n, length, start, fail_idx,
                    fail_status, fail_tick, fail_unres) -> tuple[sim.State, sim.Task]:
-    """The device side of `_serve_replans`. Index arrays are padded with B (out of
+    """The device side of `_apply_answers`. Index arrays are padded with B (out of
     range: those updates are dropped). Trials `req_idx` had a request answered; trials
     `ok_idx` resume on the new path in their arm's replan slot; trials `fail_idx` end. The state and
     the task table are donated: at 10^6 trials the table is ~15 GB in float32, and a copy per

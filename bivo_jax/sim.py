@@ -791,9 +791,17 @@ def collision_run(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, ac
     vmap, a lane whose prediction is not due then adds no trips to the loop).
     The gathered step runs the same trips over its slots with `_search_slots`.
     """
-    c = jax.lax.while_loop(lambda c: c[1] != FINISHED, lambda c: _search_trip(st_, task, sp, arm_model, c),
-                           _search_start(st_, sp, active))
-    return _search_result(st_, c)
+    return _search_result(st_, _search_trips(st_, task, sp, arm_model, _search_start(st_, sp, active)))
+
+
+def _search_trips(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, c: tuple,
+                  limit: Optional[int] = None) -> tuple:
+    """Trips of the search from carry `c` until it finishes, or after `limit` trips."""
+    if limit is None:
+        return jax.lax.while_loop(lambda c: c[1] != FINISHED, lambda c: _search_trip(st_, task, sp, arm_model, c), c)
+    c, _ = jax.lax.while_loop(lambda cn: (cn[0][1] != FINISHED) & (cn[1] < limit),
+                              lambda cn: (_search_trip(st_, task, sp, arm_model, cn[0]), cn[1] + 1), (c, jnp.int32(0)))
+    return c
 
 
 def _slow_down(st_: State, slow, mu, c_fast, where) -> State:
@@ -1261,9 +1269,10 @@ def _slot_task(tasks: Task, i: jax.Array) -> Task:
                    for f in dataclasses.fields(Task)})
 
 
-def _on_slots(fn, state: State, tasks: Task, due: jax.Array, k: int) -> State:
+def _on_slots(fn, state, due: jax.Array, k: int):
     """Apply `fn(states, rows)` (a batch of trials in, the same batch out) to at most k
-    trials where `due` (gathered into slots, scattered back); the others are unchanged."""
+    trials where `due` (gathered into slots, scattered back); the others are unchanged.
+    `state`: any tree of arrays with the trials first."""
     b = due.shape[0]
     (idx,) = jnp.nonzero(due, size=k, fill_value=b)
     safe = jnp.minimum(idx, b - 1)
@@ -1337,24 +1346,16 @@ def _search_slots(cfg: SimConfig, sp: SimParams, tasks: Task, pre: State, rows: 
     """
     k = due.shape[0]
 
-    def trips(p, i, c, limit):
-        task = _slot_task(tasks, i)
-        c, _ = jax.lax.while_loop(lambda cn: (cn[0][1] != FINISHED) & (cn[1] < limit),
-                                  lambda cn: (_search_trip(p, task, sp, cfg.arm_model, cn[0]), cn[1] + 1),
-                                  (c, jnp.int32(0)))
-        return c
+    def trips(limit):
+        return jax.vmap(lambda p, i, c: _search_trips(p, _slot_task(tasks, i), sp, cfg.arm_model, c, limit))
 
     c = jax.vmap(_search_start, in_axes=(0, None, 0))(pre, sp, due)
-    c = jax.vmap(trips, in_axes=(0, 0, 0, None))(pre, rows, c, SEARCH_TRIPS)
+    c = trips(SEARCH_TRIPS)(pre, rows, c)
     k2 = min(k, max(1, k // TAIL_DIVISOR, auto_schedule()["tail_lanes"]))
-    never = jnp.iinfo(jnp.int32).max
 
-    def tail(c):
-        (j,) = jnp.nonzero(c[1] != FINISHED, size=k2, fill_value=k)
-        sj = jnp.minimum(j, k - 1)
-        part = jax.vmap(trips, in_axes=(0, 0, 0, None))(jax.tree.map(lambda x: x[sj], pre), rows[sj],
-                                                       jax.tree.map(lambda x: x[sj], c), never)
-        return jax.tree.map(lambda full, p: full.at[j].set(p, mode="drop"), c, part)
+    def tail(c):  # the searches still going, k2 at a time (lanes `j` of the slots), to their ends
+        return _on_slots(lambda part, j: trips(None)(jax.tree.map(lambda x: x[j], pre), rows[j], part), c,
+                         c[1] != FINISHED, k2)
 
     c = jax.lax.while_loop(lambda c: jnp.any(c[1] != FINISHED), tail, c)
     return jax.vmap(_search_result)(pre, c)
@@ -1368,10 +1369,10 @@ def _gathered(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, due: jax
     tiers = cfg.tiers(due.shape[0])
     branches = [functools.partial(_on_slots, step12, k=k) for k in tiers]
     if len(branches) == 1:
-        return branches[0](state, tasks, due)
+        return branches[0](state, due)
     n_due = jnp.sum(due, dtype=jnp.int32)
     which = jnp.sum(n_due > jnp.asarray(tiers[:-1], jnp.int32))
-    return jax.lax.switch(which, branches, state, tasks, due)
+    return jax.lax.switch(which, branches, state, due)
 
 
 def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:

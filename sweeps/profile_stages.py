@@ -48,7 +48,7 @@ def _patched(variant: str):
     elif variant == "no-motion":
         sim.advance = lambda s, *a, **k: s.replace(t=s.t + 1, booked=jnp.asarray(False))
     elif variant == "no-slots":
-        sim._on_slots = lambda fn, state, tasks, due, k: state
+        sim._on_slots = lambda fn, state, due, k: state
     elif variant != "full":
         raise ValueError(f"variant {variant!r}: one of {', '.join(VARIANTS)}")
     return saved
