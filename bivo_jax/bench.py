@@ -332,18 +332,23 @@ class _CountingReplanner:
 
 def compile_timer():
     """Context manager: the seconds JAX spends tracing, lowering and compiling inside
-    the block (from its monitoring events), in the yielded dict's "s"."""
+    the block (from its monitoring events), in the yielded dict's "s"; per jitted
+    function, [compiles, seconds] in its "by_fun" (the XLA backend compiles only)."""
     import contextlib
 
     import jax
 
     @contextlib.contextmanager
     def timer():
-        box = {"s": 0.0}
+        box = {"s": 0.0, "by_fun": {}}
 
-        def on_event(name, secs, **_):
+        def on_event(name, secs, **kwargs):
             if name.startswith("/jax/core/compile/"):
                 box["s"] += secs
+            if name == "/jax/core/compile/backend_compile_duration":
+                entry = box["by_fun"].setdefault(str(kwargs.get("fun_name", "?")), [0, 0.0])
+                entry[0] += 1
+                entry[1] += secs
 
         jax.monitoring.register_event_duration_secs_listener(on_event)
         try:

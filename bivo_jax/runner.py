@@ -12,6 +12,7 @@ trajectories for plots.
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import functools
 from typing import Callable, Optional, Sequence
@@ -65,37 +66,62 @@ def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: 
     return sp, tasks, cfg, state
 
 
-def _read_requests(state: sim.State, rows: np.ndarray, params: Params,
-                   trials: np.ndarray) -> tuple[list[ReplanRequest], np.ndarray]:
-    """The requests of suspended batch rows `rows` (trial ids `trials`), and their clocks."""
-    if len(rows) == 0:
-        return [], np.zeros(0, np.int64)
-    padded_rows = np.full(_bucket(len(rows)), rows[0], np.int32)
-    padded_rows[: len(rows)] = rows
-    host = {k: v[: len(rows)] for k, v in jax.device_get(_requests(state, padded_rows)).items()}
-    arms = host["arm"].astype(np.int64)
-    at = np.arange(len(rows))
-    starts = host["pos"][at, arms].astype(float)
-    goals = host["goal"][at, arms].astype(float)
-    centers = host["center"].astype(float)
-    deadlock = (host["kind"] == sim.REQ_DEADLOCK).tolist()
-    sizes, n_prev = host["size"].astype(float).tolist(), host["n_replans"].tolist()
-    reqs = [
-        ReplanRequest(
-            kind="deadlock" if deadlock[j] else "done_arm",
-            arm=arm,
-            start=starts[j],
-            goal=goals[j],
-            center=centers[j],
-            shape=params.deadlock_shape if deadlock[j] else "sphere",
-            size=params.deadlock_box if deadlock[j] else sizes[j],
-            escape=params.deadlock_escape,
-            seed_index=n_prev[j],
-            trial=int(trials[j]),
+@dataclasses.dataclass(frozen=True, eq=False)
+class ReplanBatch(collections.abc.Sequence):
+    """The requests of one device call's suspended trials, as arrays: a sequence of
+    `ReplanRequest` (each built when it is indexed), whose fields a replanner's
+    `plan_many` may read whole instead (`deadlock`, `arm`, `start`, `goal`, `center`,
+    `size`, `seed_index`, `trial`; one row per request)."""
+
+    deadlock: np.ndarray  # (m,) bool: a deadlock escape, else a detour around a DONE arm
+    arm: np.ndarray  # (m,) int
+    start: np.ndarray  # (m, 3) the arm's position
+    goal: np.ndarray  # (m, 3) the arm's goal
+    center: np.ndarray  # (m, 3) the volume's centre
+    size: np.ndarray  # (m,) the DONE-arm sphere's radius (deadlocks use params.deadlock_box)
+    seed_index: np.ndarray  # (m,) replans the trial asked for before
+    trial: np.ndarray  # (m,) the trials' indices in their sweep
+    params: Params
+
+    def __len__(self) -> int:
+        return len(self.arm)
+
+    def __getitem__(self, j):
+        if isinstance(j, slice):
+            return [self[i] for i in range(*j.indices(len(self)))]
+        j = range(len(self))[j]  # IndexError past the end; negative indices count from it
+        deadlock, p = bool(self.deadlock[j]), self.params
+        return ReplanRequest(
+            kind="deadlock" if deadlock else "done_arm",
+            arm=int(self.arm[j]),
+            start=self.start[j],
+            goal=self.goal[j],
+            center=self.center[j],
+            shape=p.deadlock_shape if deadlock else "sphere",
+            size=p.deadlock_box if deadlock else float(self.size[j]),
+            escape=p.deadlock_escape,
+            seed_index=int(self.seed_index[j]),
+            trial=int(self.trial[j]),
         )
-        for j, arm in enumerate(arms.tolist())
-    ]
-    return reqs, host["t"].astype(np.int64)
+
+
+def _read_requests(state: sim.State, rows: np.ndarray, params: Params,
+                   trials: np.ndarray) -> tuple[ReplanBatch, np.ndarray]:
+    """The requests of suspended batch rows `rows` (trial ids `trials`), and their clocks."""
+    m = len(rows)
+    if m == 0:
+        return [], np.zeros(0, np.int64)
+    padded_rows = np.full(_bucket(m), rows[0], np.int32)
+    padded_rows[:m] = rows
+    host = {k: v[:m] for k, v in jax.device_get(_requests(state, padded_rows)).items()}
+    arms = host["arm"].astype(np.int64)
+    at = np.arange(m)
+    batch = ReplanBatch(
+        deadlock=host["kind"] == sim.REQ_DEADLOCK, arm=arms, start=host["pos"][at, arms].astype(float),
+        goal=host["goal"][at, arms].astype(float), center=host["center"].astype(float),
+        size=host["size"].astype(float), seed_index=host["n_replans"].astype(np.int64),
+        trial=np.asarray(trials, np.int64)[:m], params=params)
+    return batch, host["t"].astype(np.int64)
 
 
 def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner: Optional[HostReplanner],
@@ -124,12 +150,20 @@ def _apply_answers(state: sim.State, tasks: sim.Task, idx: np.ndarray, reqs: Seq
     dtype = tasks.paths_pts.dtype
     n_req = len(idx)
     rows_ = np.arange(n_req)
-    arms = np.array([r.arm for r in reqs], np.int64)
-    deadlock = [r.kind == "deadlock" for r in reqs]
-    ok = [j for j, path in enumerate(paths) if path is not None and len(path) <= w]
+    if isinstance(reqs, ReplanBatch):
+        arms, deadlock = reqs.arm, reqs.deadlock
+    else:
+        arms = np.array([r.arm for r in reqs], np.int64)
+        deadlock = np.array([r.kind == "deadlock" for r in reqs], bool)
+    if isinstance(paths, np.ndarray) and paths.ndim == 3:  # a path for every request, all of one length
+        ok = rows_ if paths.shape[1] <= w else rows_[:0]
+        ok_paths = paths[ok]
+    else:
+        ok = np.array([j for j, path in enumerate(paths) if path is not None and len(path) <= w], np.int64)
+        ok_paths = [paths[j] for j in ok]
     fail = np.setdiff1d(rows_, ok)
-    unresolved = np.asarray(deadlock, bool)[fail]  # a deadlock with no escape; else planning failed
-    ok_pts, ok_cum, ok_len = padded_polylines([paths[j] for j in ok], w)
+    unresolved = deadlock[fail]  # a deadlock with no escape; else planning failed
+    ok_pts, ok_cum, ok_len = padded_polylines(ok_paths, w)
     upd = {
         "ok_idx": idx[ok], "ok_arm": arms[ok], "pts": ok_pts, "cum": ok_cum, "len": ok_len,
         "start": ok_pts[:, 0], "n": np.sum(np.isfinite(ok_cum), axis=1),

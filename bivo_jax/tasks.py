@@ -275,21 +275,31 @@ def _pad_polylines(group: np.ndarray, capacity: int) -> tuple[np.ndarray, np.nda
     return out_pts, out_cum, cum[:, -1]
 
 
-def padded_polylines(paths: Sequence, capacity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def padded_polylines(paths, capacity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`polyline_arrays(clean_polyline(p), capacity)` for many paths at once:
-    (m, capacity, 3) points, (m, capacity) arc lengths, (m,) lengths. Paths of one
-    length are padded together; the few with repeated waypoints are cleaned first."""
-    arrays = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in paths]
-    for js in _by_length(arrays):
-        g = np.stack([arrays[j] for j in js])
+    (m, capacity, 3) points, (m, capacity) arc lengths, (m,) lengths. `paths` is a
+    sequence of (n_i, 3) paths, or one (m, n, 3) array of them. Paths of one length
+    are padded together; the few with repeated waypoints are cleaned first."""
+    if isinstance(paths, np.ndarray) and paths.ndim == 3:
+        groups = [(np.arange(len(paths)), paths.astype(np.float64, copy=False))]
+    else:
+        arrays = [np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in paths]
+        groups = [(np.asarray(js), np.stack([arrays[j] for j in js])) for js in _by_length(arrays)]
+    pts_out = np.empty((sum(len(js) for js, _ in groups), capacity, 3))
+    cum_out = np.empty((len(pts_out), capacity))
+    len_out = np.empty(len(pts_out))
+    todo = []
+    for js, g in groups:
         repeats = (g.shape[1] < 2) | np.any(np.all(g[:, 1:] == g[:, :-1], axis=2), axis=1)
-        for j in np.asarray(js)[repeats]:
-            arrays[j] = clean_polyline(arrays[j])
-    pts_out = np.empty((len(arrays), capacity, 3))
-    cum_out = np.empty((len(arrays), capacity))
-    len_out = np.empty(len(arrays))
-    for js in _by_length(arrays):
-        pts_out[js], cum_out[js], len_out[js] = _pad_polylines(np.stack([arrays[j] for j in js]), capacity)
+        if not repeats.any():
+            todo.append((js, g))
+            continue
+        todo.append((js[~repeats], g[~repeats]))
+        cleaned = [clean_polyline(p) for p in g[repeats]]
+        todo += [(js[repeats][ks], np.stack([cleaned[k] for k in ks])) for ks in _by_length(cleaned)]
+    for js, g in todo:
+        if len(js):
+            pts_out[js], cum_out[js], len_out[js] = _pad_polylines(g, capacity)
     return pts_out, cum_out, len_out
 
 

@@ -79,21 +79,26 @@ def retreat_straight(req):
 
 class RetreatStraight:
     """`retreat_straight` for every suspended trial of a device call at once
-    (`runner._serve_replans` calls `plan_many`), with whole-array NumPy."""
+    (`runner._serve_replans` calls `plan_many`), with whole-array NumPy: from a
+    `runner.ReplanBatch`'s arrays where it is given one, and into one (m, 5, 3) array."""
 
     def __call__(self, req):
         return self.plan_many([req])[0]
 
-    def plan_many(self, reqs) -> list:
+    def plan_many(self, reqs):
+        from bivo_jax.runner import ReplanBatch
+
         if not len(reqs):
             return []
-        start = np.array([r.start for r in reqs], float)
-        away = start - np.array([r.center for r in reqs], float)
+        if isinstance(reqs, ReplanBatch):
+            start, center, goal = reqs.start, reqs.center, reqs.goal
+        else:
+            start, center, goal = (np.array([getattr(r, f) for r in reqs], float) for f in ("start", "center", "goal"))
+        away = start - center
         norm = np.sqrt(np.sum(away * away, axis=1, keepdims=True))
         away = away / np.where(norm > 0, norm, 1.0)
         up = np.array([0.0, 0.0, 0.08])
-        goal = np.array([r.goal for r in reqs], float)
-        return list(np.stack([start, start + 0.08 * away, start + 0.08 * away + up, goal + up, goal], axis=1))
+        return np.stack([start, start + 0.08 * away, start + 0.08 * away + up, goal + up, goal], axis=1)
 
 
 RETREAT_STRAIGHT = RetreatStraight()
@@ -209,6 +214,8 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
     out = {"full_run_s": round(wall, 2), "serve_s": round(serving["s"], 2), "device_calls": len(calls),
            "prepare_s": round(host["prepare_s"], 2), "collect_s": round(host["collect_s"], 2),
            "compile_s": round(compiling["s"], 2),
+           "compiles": {k: [n, round(t, 2)] for k, (n, t) in
+                        sorted(compiling["by_fun"].items(), key=lambda kv: -kv[1][1])[:8]},
            "suspend_share": runner.SUSPEND_SHARE or sim.auto_schedule()["suspend_share"],
            "straggler_max_skip": runner._straggler_cfg(cfg).max_skip,
            "device_s": round(float(log[:, 4].sum()), 2), "iterations": int(log[:, 2].sum()),

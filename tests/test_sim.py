@@ -372,6 +372,59 @@ def test_serving_answers_each_suspended_trial():
             assert after.n_replans[i] == before.n_replans[i] + 1 and after.s[i, arm[i]] == 0
 
 
+def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
+    """`runner._read_requests` gives a `ReplanBatch`: indexed, each request carries the
+    suspended row's own fields (kind, arm, position, goal, centre, sizes, seeds); and a
+    replanner answering with one (m, n, 3) array leaves the state and table bit for bit
+    as the same paths answered as a list."""
+    import jax
+    import jax.numpy as jnp
+
+    from bivo_jax import runner
+    from sweeps.gpu_throughput import RETREAT_STRAIGHT, vector_trials
+
+    b = 24
+    arrs, sc = vector_trials(b, P.n_objects, seed=5)
+    sp, tasks, cfg, state = runner._prepare(arrs, P, sc.obstacles, np.dtype("float32"), None)
+    state = sim.run_chunk(cfg, sp, tasks, state, 30)
+    rows = np.arange(b)
+    kind = np.where(rows % 3 == 0, sim.REQ_DONE_ARM, sim.REQ_DEADLOCK)
+    state = state.replace(status=jnp.where(rows % 4 != 1, st.SUSPENDED, state.status).astype(state.status.dtype),
+                          req_kind=jnp.asarray(kind, state.req_kind.dtype),
+                          req_arm=jnp.asarray(rows % 2, state.req_arm.dtype), req_center=state.pos[:, 0] + 0.01,
+                          req_size=jnp.asarray(0.01 * rows, state.req_size.dtype),
+                          n_replans=jnp.asarray(rows % 5, state.n_replans.dtype))
+    host = jax_tree_np(state)
+    idx = np.nonzero(host.status == st.SUSPENDED)[0]
+    batch, ticks = runner._read_requests(state, idx, P, idx + 1000)
+    assert isinstance(batch, runner.ReplanBatch) and len(batch) == len(idx) == len(list(batch))
+    np.testing.assert_array_equal(ticks, host.t[idx])
+    for j, i in enumerate(idx):
+        req, arm = batch[j], i % 2
+        assert req.kind == ("done_arm" if i % 3 == 0 else "deadlock") and req.arm == arm and req.trial == i + 1000
+        assert req.seed_index == i % 5
+        np.testing.assert_array_equal(req.start, host.pos[i, arm].astype(float))
+        np.testing.assert_array_equal(req.goal, host.goal[i, arm].astype(float))
+        np.testing.assert_array_equal(req.center, host.req_center[i].astype(float))
+        if req.kind == "deadlock":
+            assert (req.shape, req.size) == (P.deadlock_shape, P.deadlock_box)
+        else:
+            assert req.shape == "sphere" and req.size == np.float32(0.01 * i)
+    assert batch[-1].trial == idx[-1] + 1000 and [r.trial for r in batch[1:3]] == list(idx[1:3] + 1000)
+    with pytest.raises(IndexError):
+        batch[len(idx)]
+    whole = RETREAT_STRAIGHT.plan_many(batch)
+    assert isinstance(whole, np.ndarray) and whole.shape == (len(idx), 5, 3)
+    np.testing.assert_array_equal(whole, RETREAT_STRAIGHT.plan_many(list(batch)))
+    outcomes = []
+    for reqs, paths in ((batch, whole), (list(batch), list(whole))):
+        copy = jax.tree.map(jnp.array, (state, tasks))  # `_apply_replans` donates its inputs
+        outcomes.append(jax_tree_np(runner._apply_answers(*copy, idx, reqs, ticks, paths)))
+    for a, c in zip(jax.tree.leaves(outcomes[0]), jax.tree.leaves(outcomes[1])):
+        np.testing.assert_array_equal(a, c)
+    assert np.all(outcomes[0][0].status[idx] == st.RUNNING)
+
+
 def jax_tree_np(tree):
     import jax
 
