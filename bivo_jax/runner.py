@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections.abc
 import dataclasses
 import functools
+import threading
 from typing import Callable, Optional, Sequence
 
 import jax
@@ -290,6 +291,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     share = SUSPEND_SHARE or sim.auto_schedule()["suspend_share"]
     overlap = _overlaps(replanner)
     inflight: dict[int, tuple] = {}  # trial position -> (request, its clock, future): planning meanwhile
+    ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk)
     while True:
         # a call ends early once a share of the running trials newly waits for a replan
         quota = len(inflight) + max(1, -(-n_live // share))
@@ -312,17 +314,25 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
             # stragglers: carry on with the live trials only (a smaller batch, one more compile)
             _collect(results, state, where, ~live, arrs.n_trials)
             keep = np.nonzero(live)[0]
-            size = max(8, 1 << (n_live - 1).bit_length())
+            size = _batch_size(n_live)
+            if ahead is not None and ahead[0] == size:
+                ahead[1].join()  # the rest of its compile, which the next call would otherwise do
             pad = np.full(size - len(keep), np.nonzero(~live)[0][0])  # finished rows: inert
-            rows = jnp.asarray(np.concatenate([keep, pad]))
-            state = jax.tree.map(lambda x: x[rows], state)
-            tasks = jax.tree.map(lambda x: x[rows], tasks)
+            state, tasks = _take_rows(state, tasks, np.concatenate([keep, pad]).astype(np.int32))
             where = np.concatenate([where[keep], np.full(len(pad), -1)])
             cfg = _straggler_cfg(cfg)
+            ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk)
     if bar is not None:
         bar.close()
     _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials)
     return results
+
+
+@jax.jit
+def _take_rows(state: sim.State, tasks: sim.Task, rows) -> tuple[sim.State, sim.Task]:
+    """Batch rows `rows` of the state and the task table (one compile per pair of sizes,
+    not one per field)."""
+    return jax.tree.map(lambda x: x[rows], (state, tasks))
 
 
 def _overlaps(replanner) -> bool:
@@ -381,6 +391,46 @@ SUSPEND_SHARE: Optional[int] = None
 # its compile costs more than it saves). 1: tick by tick throughout. No row depends on
 # it (tests/test_sim.py).
 STRAGGLER_MAX_SKIP: Optional[int] = None
+
+
+# Compile the device call of the next compacted batch in a background thread while the
+# batch runs, at the size it will most likely have (the live trials just under
+# 1/COMPACT_FACTOR of it); None: the backend's (`sim.AUTO_SCHEDULE`: on accelerators
+# the host's cores are idle meanwhile, on the CPU they run the batch).
+PRECOMPILE_STRAGGLERS: Optional[bool] = None
+
+
+def _batch_size(n_live: int) -> int:
+    """Rows of the compacted batch for `n_live` live trials: a power of two, at least 8."""
+    return max(8, 1 << (int(n_live) - 1).bit_length())
+
+
+def _precompile_stragglers(cfg: sim.SimConfig, sp: sim.SimParams, tasks: sim.Task, state: sim.State,
+                           chunk: int) -> Optional[tuple[int, threading.Thread]]:
+    """Start compiling `sim.run_chunk` for the next compacted batch of this one (see
+    PRECOMPILE_STRAGGLERS): (its size, the compiling thread), or None. A guess that
+    misses costs only the background compile; the call compiles its own shape then."""
+    on = PRECOMPILE_STRAGGLERS if PRECOMPILE_STRAGGLERS is not None else sim.auto_schedule()["precompile_stragglers"]
+    b = state.t.shape[0]
+    lower = getattr(sim.run_chunk, "lower", None)
+    if not on or lower is None or b < COMPACT_MIN:
+        return None
+    size = _batch_size(b // COMPACT_FACTOR)
+    rows = lambda x: jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype, weak_type=getattr(x, "weak_type", False))
+    args = (_straggler_cfg(cfg), sp, jax.tree.map(rows, tasks), jax.tree.map(rows, state), chunk, np.int32(0))
+
+    x64 = jax.config.jax_enable_x64  # a thread starts with the global value, not this context's
+
+    def compile_():
+        try:
+            with jax.enable_x64(x64):
+                lower(*args).compile()
+        except Exception:  # noqa: BLE001 - only a guess: the call itself compiles what it needs
+            pass
+
+    thread = threading.Thread(target=compile_, name="bivo-precompile", daemon=True)
+    thread.start()
+    return size, thread
 
 
 def _straggler_cfg(cfg: sim.SimConfig) -> sim.SimConfig:

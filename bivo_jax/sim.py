@@ -1167,9 +1167,10 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
 # trials that ends a device call (`runner.simulate`). None of them changes a row (SPEC §11);
 # each is the fastest full run measured on that backend (docs/benchmarks.md, "Schedules").
 AUTO_SCHEDULE = {
-    "cpu": dict(slot_divisor=32, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1, tail_lanes=1),
+    "cpu": dict(slot_divisor=32, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1, tail_lanes=1,
+                precompile_stragglers=False),
     "accelerator": dict(slot_divisor=8, ticks_per_iteration=4, suspend_share=64, straggler_max_skip=FAST_FORWARD,
-                        tail_lanes=1024),
+                        tail_lanes=1024, precompile_stragglers=True),
 }
 
 

@@ -187,6 +187,7 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
                       time.perf_counter() - t0))
         return state
 
+    counted.lower = sim.run_chunk_counted.lower  # what `runner._precompile_stragglers` compiles ahead
     host = {"prepare_s": 0.0, "collect_s": 0.0}  # moving the batch to the device, and results off it
 
     def timed(name, f):

@@ -206,6 +206,58 @@ def test_straggler_compaction_changes_no_row(trials64, monkeypatch):
     assert runner._straggler_cfg(sim.SimConfig(max_skip=3)).max_skip == 3  # an explicit value wins
 
 
+def test_stragglers_batch_compiled_ahead_in_the_background(trials64, monkeypatch):
+    """`runner._precompile_stragglers` compiles `run_chunk` for the next compacted batch in
+    another thread, with the very signature the loop then calls it with: the call on the
+    compacted rows compiles nothing in the calling thread."""
+    import threading
+
+    import jax
+
+    from bivo_jax import runner
+
+    monkeypatch.setattr(runner, "COMPACT_MIN", 16)
+    monkeypatch.setattr(runner, "PRECOMPILE_STRAGGLERS", True)
+    with jax.enable_x64(True):
+        _precompiled_call_compiles_nothing(stack_tasks(trials64, 8), monkeypatch)
+
+
+def _precompiled_call_compiles_nothing(arrs, monkeypatch):
+    import threading
+    import warnings
+
+    import jax
+
+    from bivo_jax import runner
+
+    sp, tasks, cfg, state = runner._prepare(arrs, P, DEFAULT_SCENE.obstacles, np.dtype("float64"), None, 16)
+    compiled = []  # (thread, function) of every XLA compile
+
+    def listen(name, secs, **kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiled.append((threading.current_thread().name, str(kw.get("fun_name"))))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            size, thread = runner._precompile_stragglers(cfg, sp, tasks, state, 7)
+            thread.join()
+        assert not [w for w in caught if "float64" in str(w.message)]  # traced in this thread's precision
+        assert size == 64 // runner.COMPACT_FACTOR and ("bivo-precompile", "jit(run_chunk)") in compiled
+        rows = np.arange(0, 64, 64 // size).astype(np.int32)
+        small_state, small_tasks = runner._take_rows(state, tasks, rows)
+        del compiled[:]
+        out = sim.run_chunk(runner._straggler_cfg(cfg), sp, small_tasks, small_state, 7, np.int32(3))
+        jax.block_until_ready(out)
+        assert not [c for c in compiled if "run_chunk" in c[1]], compiled
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert runner._precompile_stragglers(cfg, sp, small_tasks, out, 7) is None  # below COMPACT_MIN: no guess
+    monkeypatch.setattr(runner, "PRECOMPILE_STRAGGLERS", None)  # the CPU's default: off
+    assert runner._precompile_stragglers(cfg, sp, tasks, state, 7) is None
+
+
 class LateReplanner:
     """A background replanner whose answers come late and out of order: each request's
     answer (`retreat_straight`) is ready only after 0 to 3 non-blocking `wait` calls."""
