@@ -29,6 +29,9 @@ from .params import Params
 from .tasks import TaskArrays, padded_polylines
 
 # replanner(request) -> (n, 3) path from the arm's position to its goal, or None
+# A replanner with `plan_many(batch)` gets each device call's requests at once: a
+# `ReplanBatch` (a sequence of requests that also holds their fields as arrays), and
+# returns one path or None per request, or one (m, n, 3) array of paths.
 HostReplanner = Callable[[ReplanRequest], Optional[np.ndarray]]
 
 FINAL_FIELDS = ("status", "end_tick", *sim.COUNTERS, "min_separation_m")
