@@ -230,6 +230,7 @@ def _precompiled_call_compiles_nothing(arrs, monkeypatch):
 
     from bivo_jax import runner
 
+    jax.clear_caches()  # earlier tests may have compiled these shapes already
     sp, tasks, cfg, state = runner._prepare(arrs, P, DEFAULT_SCENE.obstacles, np.dtype("float64"), None, 16)
     compiled = []  # (thread, function) of every XLA compile
 
