@@ -209,3 +209,21 @@ def test_stand_in_replanner_answers_many_as_one_by_one():
         np.testing.assert_allclose(path, readable(req), rtol=0, atol=1e-15)
     np.testing.assert_array_equal(gpu_throughput.retreat_straight(reqs[3]), many[3])
     assert np.all(np.isfinite(many[7])) and np.allclose(many[7][1], reqs[7].start)
+
+
+def test_profile_serving_times_each_stage_of_a_serving(capsys):
+    """`sweeps.profile_serving` forces trials to ask, serves them, and reports each stage
+    per request; it refuses more requests than trials, naming the option."""
+    import json
+
+    from sweeps import profile_serving
+
+    profile_serving.main(["--trials", "300", "--requests", "40", "--repeat", "1"])
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (row["trials"], row["requests"]) == (300, 40)
+    for key in ("prepare_s", "read_us", "plan_us", "apply_us", "padded_polylines_us"):
+        assert row[key] > 0, key
+    assert row["per_request_us"] == pytest.approx(row["read_us"] + row["plan_us"] + row["apply_us"], abs=1e-2)
+    with pytest.raises(SystemExit):
+        profile_serving.main(["--trials", "10", "--requests", "11"])
+    assert "--requests = 11" in capsys.readouterr().err
