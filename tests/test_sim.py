@@ -350,6 +350,30 @@ def test_early_stop_for_suspended_trials_changes_no_row(trials64, monkeypatch):
         np.testing.assert_array_equal(eager[key], v, err_msg=key)
 
 
+def test_device_path_table_is_the_padded_legs_then_the_replan_slots(trials64):
+    """`sim.to_device_tasks` pads on the device: each leg's own points then its last point
+    repeated (arc lengths inf), then per arm a replan slot holding its start (0, 0, inf...),
+    exactly as a NumPy fill of the table gives."""
+    import jax
+
+    arrs = stack_tasks(trials64[:5], 4)
+    for w in (4, 8):
+        with jax.enable_x64(True):
+            tasks = sim.to_device_tasks(arrs, np.float64, w)
+        b, n_leg, n = arrs.legs_pts.shape[:3]
+        pts = np.empty((b, n_leg + 2, w, 3))
+        pts[:, :n_leg, :n] = arrs.legs_pts
+        pts[:, :n_leg, n:] = arrs.legs_pts[:, :, -1:]
+        pts[:, n_leg:] = arrs.start[:, :, None]
+        cum = np.full((b, n_leg + 2, w), np.inf)
+        cum[:, :n_leg, :n] = arrs.legs_cum
+        cum[:, n_leg:, :2] = 0.0
+        np.testing.assert_array_equal(np.asarray(tasks.paths_pts), pts)
+        np.testing.assert_array_equal(np.asarray(tasks.paths_cum), cum)
+        assert np.asarray(tasks.paths_n)[:, n_leg:].tolist() == [[2, 2]] * b
+    assert sim.to_device_tasks(arrs, np.float32, 8).paths_pts.dtype == np.float32
+
+
 def test_padded_polylines_equal_one_by_one():
     """`tasks.padded_polylines` (the replan serving's batch conversion) gives bit for bit
     what `polyline_arrays(clean_polyline(p))` gives path by path, with repeated waypoints,
