@@ -204,10 +204,20 @@ def _requests(state: sim.State, rows) -> dict:
                 n_replans=state.n_replans[rows])
 
 
+# Padded lengths of the serving's index arrays: BUCKET_MIN × 4^k. Each bucket compiles
+# `_requests` and `_apply_replans` once; padding costs little (dropped scatter rows, a few
+# hundred kilobytes of host arrays), a compile far more (0.3-0.4 s each on the CPU).
+BUCKET_MIN = 1024
+BUCKET_GROWTH = 4
+
+
 def _bucket(n: int) -> int:
-    """Padded length of the index arrays of `_apply_replans`: a power of two, at least 8,
-    so that it compiles once per bucket rather than once per count of suspended trials."""
-    return max(8, 1 << max(0, int(n) - 1).bit_length())
+    """Padded length of the index arrays of `_requests` and `_apply_replans`, so that they
+    compile once per bucket rather than once per count of suspended trials."""
+    size = BUCKET_MIN
+    while size < n:
+        size *= BUCKET_GROWTH
+    return size
 
 
 @functools.partial(jax.jit, donate_argnames=("state", "tasks"))

@@ -506,3 +506,16 @@ def jax_tree_np(tree):
     import jax
 
     return jax.tree.map(np.asarray, tree)
+
+
+def test_serving_buckets_hold_every_count_in_few_sizes():
+    """`runner._bucket` pads any count of suspended trials to a size that holds it, drawn
+    from BUCKET_MIN × BUCKET_GROWTH^k only (each size compiles the serving once)."""
+    from bivo_jax import runner
+
+    counts = np.unique(np.r_[1:3000, np.geomspace(3000, 3e6, 400).astype(int)])
+    sizes = np.array([runner._bucket(n) for n in counts])
+    assert np.all(sizes >= counts) and np.all(np.diff(sizes) >= 0)
+    allowed = {runner.BUCKET_MIN * runner.BUCKET_GROWTH ** k for k in range(12)}
+    assert set(sizes.tolist()) <= allowed and len(set(sizes.tolist())) == 7
+    assert np.all(sizes < np.maximum(counts * runner.BUCKET_GROWTH, runner.BUCKET_MIN + 1))
