@@ -110,8 +110,9 @@ class ReplanBatch(collections.abc.Sequence):
 
 
 def _read_requests(state: sim.State, rows: np.ndarray, params: Params,
-                   trials: np.ndarray) -> tuple[ReplanBatch, np.ndarray]:
-    """The requests of suspended batch rows `rows` (trial ids `trials`), and their clocks."""
+                   trials: np.ndarray) -> tuple[Sequence[ReplanRequest], np.ndarray]:
+    """The requests of suspended batch rows `rows` (trial ids `trials`), as a `ReplanBatch`
+    ([] for no rows), and their clocks."""
     m = len(rows)
     if m == 0:
         return [], np.zeros(0, np.int64)
