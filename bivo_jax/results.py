@@ -71,19 +71,7 @@ COLUMNS = (
 )
 
 # The numeric metrics that `summarize` reports, in this order.
-METRICS = (
-    "completion_time_s",
-    "velocity_adjustments",
-    "adjustment_updates",
-    "emergency_stops",
-    "path_recalculations",
-    "unresolved_deadlocks",
-    "collisions_arm_arm",
-    "collisions_arm_env",
-    "task_error",
-    "min_separation_m",
-    "planning_time_s",
-)
+METRICS = COLUMNS[COLUMNS.index("completion_time_s"):]
 
 SUMMARY_COLUMNS = ("metric", "n", "mean", "sd", "ci95_low", "ci95_high", "ci95_half", "min", "max")
 
