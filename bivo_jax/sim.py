@@ -175,7 +175,8 @@ class State:
     path (2,): row of `Task.legs_*` the arm follows (a leg, or its replan slot);
     path_len (2,), goal (2, 3): that path's length and end, cached.
     kind (2,): the current leg's KIND_* (what arriving means).
-    s (2,): arc length along it; anchor_s, x, mode, mu: s = anchor_s + d(x).
+    s (2,): arc length along it; anchor_s, x, mode, mu: s = anchor_s + d(x);
+    rate (2,): `natlog_rate` of mu, written with it.
     slow: arm slowed by the active adjustment (-1 none); c_fast: the fast
     arm's collision point as arc length (inf: no path reset).
     booked: this tick's bookkeeping has run; pending: a prediction is due.
@@ -196,6 +197,7 @@ class State:
     x: jax.Array
     mode: jax.Array
     mu: jax.Array
+    rate: jax.Array
     s: jax.Array
     pos: jax.Array
     estop: jax.Array
@@ -387,8 +389,24 @@ def _dist(a, b):
 # ---- velocity functions (SPEC §6) ---------------------------------------------------
 
 
-def adjusted_distance(fn: jax.Array, x: jax.Array, mu: jax.Array, sp: SimParams) -> jax.Array:
-    """d(x) for the step, quadratic and natlog functions (eqs. 4.2–4.6, 3.9–3.11).
+def _safe_mu(mu: jax.Array, sp: SimParams) -> jax.Array:
+    return jnp.where(mu > sp.s0, mu, 2 * sp.s0)
+
+
+def _natlog_k(safe_mu: jax.Array, sp: SimParams) -> jax.Array:
+    return sp.k_scale * safe_mu * (1 + sp.m)
+
+
+def natlog_rate(mu: jax.Array, sp: SimParams) -> jax.Array:
+    """log1p(-S0/K): the natlog function's exponent per tick for a slowed arm's mu. Kept in
+    the state (`State.rate`) from the anchor on: log1p is the dearest op of a motion tick."""
+    return jnp.log1p(-sp.s0 / _natlog_k(_safe_mu(mu, sp), sp))
+
+
+def adjusted_distance(fn: jax.Array, x: jax.Array, mu: jax.Array, sp: SimParams,
+                      rate: Optional[jax.Array] = None) -> jax.Array:
+    """d(x) for the step, quadratic and natlog functions (eqs. 4.2–4.6, 3.9–3.11);
+    rate: `natlog_rate(mu, sp)` where the caller has it.
 
     Written in cancellation-free forms so that float32 keeps its digits:
     quadratic b = 2 S0 / (1 + r), a = -S0² / (mu (1 + r)²), r = √(1 - S0/mu);
@@ -396,14 +414,15 @@ def adjusted_distance(fn: jax.Array, x: jax.Array, mu: jax.Array, sp: SimParams)
     """
     s0 = sp.s0
     xf = x.astype(mu.dtype)
-    safe_mu = jnp.where(mu > s0, mu, 2 * s0)
+    safe_mu = _safe_mu(mu, sp)
     r = jnp.sqrt(1 - s0 / safe_mu)
     b = 2 * s0 / (1 + r)
     a = -(s0 * s0) / (safe_mu * (1 + r) ** 2)
     n = -b / (2 * a)
     quad = jnp.where(xf <= n, a * xf * xf + b * xf, safe_mu)
-    k = sp.k_scale * safe_mu * (1 + sp.m)
-    nat = jnp.minimum(safe_mu, -k * jnp.expm1(xf * jnp.log1p(-s0 / k)))
+    k = _natlog_k(safe_mu, sp)
+    rate = natlog_rate(mu, sp) if rate is None else rate
+    nat = jnp.minimum(safe_mu, -k * jnp.expm1(xf * rate))
     step = xf * sp.s_step
     d = jnp.select([fn == VF_STEP, fn == VF_QUADRATIC], [step, quad], nat)
     d = jnp.where(mu <= s0, jnp.where(x >= 1, mu, 0), d)
@@ -412,7 +431,7 @@ def adjusted_distance(fn: jax.Array, x: jax.Array, mu: jax.Array, sp: SimParams)
 
 def arm_distance(st_: State, a: int, x: jax.Array, sp: SimParams) -> jax.Array:
     free = x.astype(st_.s.dtype) * sp.s0
-    adj = adjusted_distance(sp.velocity_function, x, st_.mu[a], sp)
+    adj = adjusted_distance(sp.velocity_function, x, st_.mu[a], sp, st_.rate[a])
     return jnp.where(st_.mode[a] == FREE, free, adj)
 
 
@@ -441,6 +460,7 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         x=z2i,
         mode=z2i,
         mu=z2f,
+        rate=z2f,
         s=z2f,
         pos=task.start,
         estop=f2,
@@ -496,16 +516,20 @@ def init_batch(tasks: Task, sp: SimParams, mode: int) -> State:
 
 
 def _set(arr, a, value, where=True):
-    return arr.at[a].set(jnp.where(where, value, arr[a]))
+    """arr with row a (a static arm index) set to value where `where`: a select, not a
+    scatter (under vmap a scatter into a (B, 2) field is a separate, slow loop on the CPU)."""
+    hit = (jnp.arange(arr.shape[0]) == a) & where
+    return jnp.where(hit.reshape(hit.shape + (1,) * (arr.ndim - 1)), value, arr).astype(arr.dtype)
 
 
-def _anchor(st_: State, a: int, where, mode=FREE, mu=None) -> State:
-    mu = jnp.zeros((), st_.mu.dtype) if mu is None else mu
+def _anchor(st_: State, a: int, where, mode=FREE, mu=None, rate=None) -> State:
+    zero = jnp.zeros((), st_.mu.dtype)
     return st_.replace(
         anchor_s=_set(st_.anchor_s, a, st_.s[a], where),
         x=_set(st_.x, a, 0, where),
         mode=_set(st_.mode, a, mode, where),
-        mu=_set(st_.mu, a, mu, where),
+        mu=_set(st_.mu, a, zero if mu is None else mu, where),
+        rate=_set(st_.rate, a, zero if rate is None else rate, where),
     )
 
 
@@ -804,9 +828,10 @@ def _search_trips(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, c:
     return c
 
 
-def _slow_down(st_: State, slow, mu, c_fast, where) -> State:
+def _slow_down(st_: State, slow, mu, c_fast, where, sp: SimParams) -> State:
+    rate = natlog_rate(mu, sp)
     for a in range(2):
-        st_ = _anchor(st_, a, where & (slow == a), ADJUSTED, mu)
+        st_ = _anchor(st_, a, where & (slow == a), ADJUSTED, mu, rate)
     new_episode = where & (st_.episode_arm != slow)
     return st_.replace(
         slow=jnp.where(where, slow, st_.slow),
@@ -865,7 +890,7 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
     st_ = st_.replace(collisions_detected=st_.collisions_detected + found)
     mu = jnp.minimum(k_c.astype(rem.dtype) * sp.s0, rem[slow])
     c_fast = jnp.where(moving[fast], jnp.minimum(st_.s[fast] + k_c.astype(rem.dtype) * sp.s0, st_.path_len[fast]), jnp.inf)
-    st_ = _slow_down(st_, slow, mu, c_fast, path_case)
+    st_ = _slow_down(st_, slow, mu, c_fast, path_case, sp)
     if task.marks.shape[0]:
         # which crossing this response is about: the mark nearest the slow arm's collision point
         cp = arm_point(task, st_.path[slow], st_.s[slow] + mu)
@@ -873,7 +898,7 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
         st_ = st_.replace(marks_hit=jnp.where(path_case, st_.marks_hit | (1 << m), st_.marks_hit))
     common = ~found & both & (_dist(goal[0], goal[1]) <= sp.detection_range)
     slow_cg = jnp.where(rem[0] >= rem[1], 0, 1).astype(jnp.int32)
-    st_ = _slow_down(st_, slow_cg, rem[slow_cg], jnp.asarray(jnp.inf, rem.dtype), common)
+    st_ = _slow_down(st_, slow_cg, rem[slow_cg], jnp.asarray(jnp.inf, rem.dtype), common, sp)
     clear = ~found & ~common
     return st_.replace(
         slow=jnp.where(clear, -1, st_.slow),
