@@ -324,13 +324,14 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
         if now == arrs.n_trials:
             break
         n_live = int(live.sum())
-        if len(where) >= COMPACT_MIN and n_live * COMPACT_FACTOR <= len(where):
-            # stragglers: carry on with the live trials only (a smaller batch, one more compile)
+        # stragglers: carry on with the live trials only (a smaller batch). Where its call was
+        # compiled ahead, the batch has the size compiled, and stays as it is until that compile is done
+        # (on an accelerator a compile takes seconds, the rest of the stragglers' iterations often less)
+        if (len(where) >= COMPACT_MIN and n_live * COMPACT_FACTOR <= len(where)
+                and (ahead is None or not ahead[1].is_alive())):
             _collect(results, state, where, ~live, arrs.n_trials)
             keep = np.nonzero(live)[0]
-            size = _batch_size(n_live)
-            if ahead is not None and ahead[0] == size:
-                ahead[1].join()  # the rest of its compile, which the next call would otherwise do
+            size = _batch_size(n_live) if ahead is None else max(ahead[0], _batch_size(n_live))
             pad = np.full(size - len(keep), np.nonzero(~live)[0][0])  # finished rows: inert
             state, tasks = _take_rows(state, tasks, np.concatenate([keep, pad]).astype(np.int32))
             where = np.concatenate([where[keep], np.full(len(pad), -1)])
@@ -408,9 +409,10 @@ STRAGGLER_MAX_SKIP: Optional[int] = None
 
 
 # Compile the device call of the next compacted batch in a background thread while the
-# batch runs, at the size it will most likely have (the live trials just under
-# 1/COMPACT_FACTOR of it); None: the backend's (`sim.AUTO_SCHEDULE`: on accelerators
-# the host's cores are idle meanwhile, on the CPU they run the batch).
+# batch runs, at 1/COMPACT_FACTOR of its size (the most its live trials can be when it
+# shrinks, so every compaction then takes that size, once the compile is done);
+# None: the backend's (`sim.AUTO_SCHEDULE`: on accelerators the host's cores are idle
+# meanwhile, on the CPU they run the batch).
 PRECOMPILE_STRAGGLERS: Optional[bool] = None
 
 
@@ -422,8 +424,8 @@ def _batch_size(n_live: int) -> int:
 def _precompile_stragglers(cfg: sim.SimConfig, sp: sim.SimParams, tasks: sim.Task, state: sim.State,
                            chunk: int) -> Optional[tuple[int, threading.Thread]]:
     """Start compiling `sim.run_chunk` for the next compacted batch of this one (see
-    PRECOMPILE_STRAGGLERS): (its size, the compiling thread), or None. A guess that
-    misses costs only the background compile; the call compiles its own shape then."""
+    PRECOMPILE_STRAGGLERS): (its size, the compiling thread), or None. The loop compacts
+    to that size once the thread is done; if its compile failed, the call compiles then."""
     on = PRECOMPILE_STRAGGLERS if PRECOMPILE_STRAGGLERS is not None else sim.auto_schedule()["precompile_stragglers"]
     b = state.t.shape[0]
     lower = getattr(sim.run_chunk, "lower", None)
@@ -439,7 +441,7 @@ def _precompile_stragglers(cfg: sim.SimConfig, sp: sim.SimParams, tasks: sim.Tas
         try:
             with jax.enable_x64(x64):
                 lower(*args).compile()
-        except Exception:  # noqa: BLE001 - only a guess: the call itself compiles what it needs
+        except Exception:  # noqa: BLE001 - the call itself then compiles what it needs
             pass
 
     thread = threading.Thread(target=compile_, name="bivo-precompile", daemon=True)

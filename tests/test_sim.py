@@ -40,6 +40,12 @@ def trials64():
     return [straight_pick_and_place(i) for i in range(64)]
 
 
+@pytest.fixture(scope="module")
+def rows500(trials64):
+    """The 64 trials' rows, run in device calls of 500 iterations (no compaction: 64 < COMPACT_MIN)."""
+    return run(trials64, np.arange(64), chunk=500)
+
+
 def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
     ids = np.arange(64)
     whole = run(trials64, ids)
@@ -178,12 +184,12 @@ def test_swapping_the_arms_swaps_nothing_in_the_counts():
     assert one["velocity_adjustments"][0] >= 1
 
 
-def test_straggler_compaction_changes_no_row(trials64, monkeypatch):
+def test_straggler_compaction_changes_no_row(trials64, rows500, monkeypatch):
     """Moving the last live trials to a smaller batch (runner.COMPACT_*) leaves every row as it was."""
     from bivo_jax import runner
 
     ids = np.arange(64)
-    whole = run(trials64, ids, chunk=500)
+    whole = rows500
     monkeypatch.setattr(runner, "COMPACT_MIN", 16)
     monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
     calls = []
@@ -204,6 +210,42 @@ def test_straggler_compaction_changes_no_row(trials64, monkeypatch):
     for key, v in whole.items():
         np.testing.assert_array_equal(fast[key], v, err_msg=f"{key}, stragglers fast-forwarded")
     assert runner._straggler_cfg(sim.SimConfig(max_skip=3)).max_skip == 3  # an explicit value wins
+
+
+def test_compaction_waits_for_the_batch_compiled_ahead(trials64, rows500, monkeypatch):
+    """Where the next batch's call is compiled ahead (accelerators), a batch keeps its rows
+    while that compile runs, then shrinks to the size compiled (1/COMPACT_FACTOR of its
+    rows), never to a size nobody compiled; no row changes."""
+    monkeypatch.setattr(runner, "COMPACT_MIN", 16)
+    monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
+
+    class Compiling:  # a compile that is still running for the first two looks
+        def __init__(self):
+            self.looks = 2
+
+        def is_alive(self):
+            self.looks -= 1
+            return self.looks >= 0
+
+    ahead = []  # (rows of the batch, size compiled for its stragglers, its thread)
+
+    def precompile(cfg, sp, tasks, state, chunk):
+        b = state.t.shape[0]
+        if b < runner.COMPACT_MIN:
+            return None
+        ahead.append((b, runner._batch_size(b // runner.COMPACT_FACTOR), Compiling()))
+        return ahead[-1][1:]
+
+    taken = []  # (rows taken, whether the current batch's compile was done then)
+    real_take = runner._take_rows
+    monkeypatch.setattr(runner, "_precompile_stragglers", precompile)
+    monkeypatch.setattr(runner, "_take_rows", lambda s, t, rows: (taken.append((len(rows), ahead[-1][2].looks < 0)),
+                                                                  real_take(s, t, rows))[1])
+    got = run(trials64, np.arange(64), chunk=500)
+    assert len(taken) >= 2 and all(done for _, done in taken)  # it shrank, more than once, never mid-compile
+    assert [n for n, _ in taken] == [size for _, size, _ in ahead[: len(taken)]] == [32, 16, 8][: len(taken)]
+    for key, v in rows500.items():
+        np.testing.assert_array_equal(got[key], v, err_msg=key)
 
 
 def test_stragglers_batch_compiled_ahead_in_the_background(trials64, monkeypatch):
@@ -291,11 +333,11 @@ class LateReplanner:
         return future.result()
 
 
-def test_late_background_answers_change_no_row(trials64, monkeypatch):
+def test_late_background_answers_change_no_row(trials64, rows500, monkeypatch):
     """Answers that arrive calls later and out of order, while the batch shrinks
     (straggler compaction), give the rows of answers served at once."""
     ids = np.arange(64)
-    at_once = run(trials64, ids, chunk=500)
+    at_once = rows500
     monkeypatch.setattr(runner, "COMPACT_MIN", 16)
     monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
     late = LateReplanner(seed=3)
