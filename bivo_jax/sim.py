@@ -293,9 +293,9 @@ class PointArms:
         return _norm(pos[0] - pos[1])
 
     def env_collision(self, pos, sp):
-        inside_box = _all(jnp.abs(pos[:, None, :] - sp.boxes[None, :, 0]) < sp.boxes[None, :, 1], axis=-1)
+        inside_box = jnp.all(jnp.abs(pos[:, None, :] - sp.boxes[None, :, 0]) < sp.boxes[None, :, 1], axis=-1)
         inside_sph = _norm(pos[:, None, :] - sp.spheres[None, :, :3]) < sp.spheres[None, :, 3]
-        return _any(inside_box, axis=1) | _any(inside_sph, axis=1)
+        return jnp.any(inside_box, axis=1) | jnp.any(inside_sph, axis=1)
 
     def env_clearance(self, pos, sp):
         excess = jnp.abs(pos[:, None, :] - sp.boxes[None, :, 0]) - sp.boxes[None, :, 1]
@@ -355,23 +355,6 @@ def arm_point(task: Task, path: jax.Array, s: jax.Array) -> jax.Array:
     return on_segment(path_segment(task, path, s), s)
 
 
-def _all(x, axis=-1):
-    """jnp.all over a short static axis, written out (as `_norm`: XLA on the CPU reduces a
-    minor axis of 2 or 3 far slower than it combines the elements)."""
-    return _reduce_short(x, axis, jnp.logical_and, True)
-
-
-def _any(x, axis=-1):
-    """jnp.any over a short static axis, written out (see `_all`)."""
-    return _reduce_short(x, axis, jnp.logical_or, False)
-
-
-def _reduce_short(x, axis, op, empty):
-    axis = axis % x.ndim
-    parts = [jax.lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
-    return functools.reduce(op, parts) if parts else jnp.full(x.shape[:axis] + x.shape[axis + 1:], empty)
-
-
 def _norm(v):
     """Euclidean norm over the last axis of length 3, written out (XLA on the CPU
     reduces a minor axis of 3 far slower than it adds three squares)."""
@@ -387,7 +370,7 @@ def _cached_points(st_: State, new_s: jax.Array, need: jax.Array) -> tuple[jax.A
     seg = (st_.seg_a, st_.seg_b, st_.seg_c0, st_.seg_c1)
     pos = jax.vmap(on_segment)(seg, new_s)
     hit = (st_.seg_lo <= new_s) & (new_s < st_.seg_hi)
-    return pos, _any(need & jnp.isfinite(new_s) & ~hit)
+    return pos, jnp.any(need & jnp.isfinite(new_s) & ~hit)
 
 
 def refresh_segments(st_: State, task: Task) -> State:
@@ -532,12 +515,6 @@ def init_batch(tasks: Task, sp: SimParams, mode: int) -> State:
 # ---- small state updates ------------------------------------------------------------
 
 
-def _arm(arr, i):
-    """arr[i] for a traced arm index i (0 or 1; -1 reads arm 1, as indexing does): a
-    select, where under vmap an index would be a gather of its own."""
-    return jnp.where(i == 0, arr[0], arr[1])
-
-
 def _merge(mask, new, old):
     """`new` where `mask` (a scalar, or one value per lane), else `old`, leaf by leaf. A
     leaf that `new` did not touch (the same traced value) stays `old`'s, so that
@@ -680,7 +657,7 @@ def bookkeeping(st_: State, task: Task, sp: SimParams, mode: int, model: int = V
     run_it = ~st_.booked & (st_.status == st.RUNNING)
     new = _bookkeep_arm(st_, 0, task, sp, mode, model)
     new = _bookkeep_arm(new, 1, task, sp, mode, model)
-    both_done = _all(new.phase == DONE)
+    both_done = jnp.all(new.phase == DONE)
     new = _finish(new, st.OK, new.t, both_done)
     new = _finish(new, st.TIMEOUT, new.t, new.t >= sp.max_ticks)
     new = new.replace(booked=jnp.asarray(True))
@@ -944,7 +921,7 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
 def _stop(st_: State, a, where) -> State:
     """E-stop arm a (traced index) where `where`; count a new e-stop episode."""
     hit = jnp.arange(2) == a
-    new_ep = where & ~_arm(st_.estop, a) & ~_arm(st_.estop_episode, a)
+    new_ep = where & ~st_.estop[a] & ~st_.estop_episode[a]
     return st_.replace(
         estop=st_.estop | (hit & where),
         estop_episode=st_.estop_episode | (hit & where),
@@ -1129,7 +1106,7 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         prox_arm=jnp.where(release, -1, st_.prox_arm),
     )
     cand = _choose_slow_arm(st_)
-    prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & _arm(moving, cand)
+    prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & moving[cand]
     prox &= live
     st_ = _stop(st_, cand, prox)
     st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=jnp.where(live, sep, st_.prev_sep))
@@ -1155,8 +1132,8 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     # (7) velocity reset: the fast arm advanced to or past its collision point
     slow = st_.slow
     fast = jnp.clip(1 - slow, 0, 1)
-    reached = _arm(st_.s, fast) >= st_.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
-    reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & _arm(advanced, fast) & reached
+    reached = st_.s[fast] >= st_.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
+    reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & advanced[fast] & reached
     safe_slow = jnp.clip(slow, 0, 1)
     st_ = st_.replace(estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop))
     for a in range(2):
@@ -1176,11 +1153,11 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         velocity_adjustments=st_.velocity_adjustments - (deadlock & (st_.episode_arm >= 0)),
         episode_arm=jnp.where(deadlock, -1, st_.episode_arm),
         temp_active=st_.temp_active | deadlock,
-        temp_center=jnp.where(deadlock, _arm(st_.pos, stopped), st_.temp_center),
+        temp_center=jnp.where(deadlock, st_.pos[stopped], st_.temp_center),
         status=jnp.where(deadlock, st.SUSPENDED, st_.status),
         req_kind=jnp.where(deadlock, REQ_DEADLOCK, st_.req_kind),
         req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
-        req_center=jnp.where(deadlock, _arm(st_.pos, stopped), st_.req_center),
+        req_center=jnp.where(deadlock, st_.pos[stopped], st_.req_center),
     )
     return _taken(st0, st_, live, wait, target_s, k)
 
@@ -1200,7 +1177,7 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
     (window_min: that of the ticks a fast-forward skipped), NaN guard; only where
     the tick is taken (`live`)."""
     sep = arm_model.separation(st_.pos)
-    finite = _all(_all(jnp.isfinite(st_.pos)))
+    finite = jnp.all(jnp.isfinite(st_.pos))
     st_ = _finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite & live)
     colliding = sep < sp.collision_distance
     env = arm_model.env_collision(st_.pos, sp)
@@ -1292,7 +1269,7 @@ def booking_due(st_: State, sp: SimParams, model: int = VO) -> jax.Array:
     arrived = (st_.phase == MOVE) & (st_.path_len - st_.s <= ARRIVAL_TOL)
     over = (st_.phase == PAUSE) & (t >= st_.pause_end)
     starting = over & ((t == st_.pause_end) | ~_start_blocked(st_, model))
-    event = _any(arrived | starting) | _all(st_.phase == DONE) | (t >= sp.max_ticks)
+    event = jnp.any(arrived | starting) | jnp.all(st_.phase == DONE) | (t >= sp.max_ticks)
     return ~st_.booked & (st_.status == st.RUNNING) & event
 
 
