@@ -9,8 +9,9 @@ repeated up to the batch size) for `--warm` iterations, then `--iters` more unde
 `jax.profiler.trace`. The compiled module's HLO text names, for every op, the
 stack frame it came from (its FileLocations / StackFrames tables); the trace
 gives every op's duration. Output: ms per loop iteration by function (the
-innermost `bivo_jax` frame) and by source line, largest first. Ops from fusions
-that XLA merged across functions are attributed to the fusion's root.
+innermost `bivo_jax` frame) and by source line, largest first, then (`--ops N`)
+the N dearest XLA ops themselves (mostly fusions) with their output shapes.
+Ops from fusions that XLA merged across functions are attributed to the fusion's root.
 
 Complements `sweeps.profile_stages` (stages knocked out in turn): that one tells
 which stage to work on, this one which lines within it.
@@ -62,10 +63,12 @@ def source_map(hlo: str) -> dict[str, list[tuple[str, str, int]]]:
     return {m.group(1): stack(int(m.group(2))) for m in re.finditer(r"%([\w.\-]+) = .*?stack_frame_id=(\d+)", hlo)}
 
 
-def attribute(hlo: str, trace_events: list[dict], iters: int) -> tuple[float, collections.Counter, collections.Counter]:
-    """(ms per iteration attributed, by function, by function:line) from a trace's events."""
+def attribute(hlo: str, trace_events: list[dict], iters: int):
+    """(ms per iteration attributed, by function, by function:line, by op) from a trace's
+    events; by op: (op name, output shape, function:line) -> ms per iteration."""
     where = source_map(hlo)
-    by_fn, by_line = collections.Counter(), collections.Counter()
+    shapes = {m.group(1): m.group(2) for m in re.finditer(r"%([\w.\-]+) = (\S+) ", hlo)}
+    by_fn, by_line, by_op = collections.Counter(), collections.Counter(), collections.Counter()
     total = 0.0
     for e in trace_events:
         if e.get("ph") != "X" or e.get("name") not in where:
@@ -75,8 +78,9 @@ def attribute(hlo: str, trace_events: list[dict], iters: int) -> tuple[float, co
         ms = e["dur"] / 1e3 / iters
         by_fn[key[0]] += ms
         by_line[key] += ms
+        by_op[(e["name"], shapes.get(e["name"], "?"), f"{key[1]} {key[0]}")] += ms
         total += ms
-    return total, by_fn, by_line
+    return total, by_fn, by_line, by_op
 
 
 def profile(batch: int, precision: str, iters: int, warm: int, max_skip: int = 1, unique: int = 2000):
@@ -113,8 +117,9 @@ def main(argv=None) -> int:
     parser.add_argument("--warm", type=int, default=300, help="iterations before the profile (default 300)")
     parser.add_argument("--max-skip", type=int, default=1, help="SimConfig.max_skip (default 1: tick by tick)")
     parser.add_argument("--top", type=int, default=25, help="lines shown (default 25)")
+    parser.add_argument("--ops", type=int, default=0, help="also the N dearest XLA ops (default 0: none)")
     args = parser.parse_args(argv)
-    total, by_fn, by_line = profile(args.batch, args.precision, args.iters, args.warm, args.max_skip)
+    total, by_fn, by_line, by_op = profile(args.batch, args.precision, args.iters, args.warm, args.max_skip)
     print(f"device {jax.devices()[0].device_kind}, B = {args.batch}, {args.precision}: "
           f"{total:.3f} ms per iteration in attributed ops")
     print("by function:")
@@ -123,6 +128,10 @@ def main(argv=None) -> int:
     print("by line:")
     for (fn, line), ms in by_line.most_common(args.top):
         print(f"  {ms:8.3f} ms  {line:16s} {fn}")
+    if args.ops:
+        print("by XLA op:")
+        for (op, shape, where), ms in by_op.most_common(args.ops):
+            print(f"  {ms * 1e3:8.1f} us  {op[:40]:40s} {shape[:32]:32s} {where}")
     return 0
 
 

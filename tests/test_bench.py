@@ -153,10 +153,14 @@ def test_profile_ops_attributes_op_time_to_source_lines():
     ours = {name for name, stack in where.items() if any(f[1] == "_norm" for f in stack)}
     assert ours, "no op traced back to sim._norm"
     events = [{"ph": "X", "name": n, "dur": 1000.0} for n in ours] + [{"ph": "X", "name": "not-an-op", "dur": 5e6}]
-    total, by_fn, by_line = profile_ops.attribute(hlo, events, iters=2)
+    total, by_fn, by_line, by_op = profile_ops.attribute(hlo, events, iters=2)
     assert total == pytest.approx(0.5 * len(ours))  # 1 ms each over 2 iterations, the unknown event ignored
     assert by_fn["_norm"] == pytest.approx(0.5 * len(ours))
     assert all(re.fullmatch(r"sim\.py:\d+", line) for fn, line in by_line if fn == "_norm")
+    # each op on its own, with its output shape (float32 here) and its line
+    assert {op for op, _, _ in by_op} == ours and all(ms == pytest.approx(0.5) for ms in by_op.values())
+    assert all(re.fullmatch(r"f32\[[\d,]*\]\S*", shape) for _, shape, _ in by_op)
+    assert all(re.fullmatch(r"sim\.py:\d+ _norm", where) for _, _, where in by_op)
 
 
 def test_gpu_throughput_full_run_accounts_for_every_tick():

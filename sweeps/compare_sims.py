@@ -1,0 +1,114 @@
+"""Two or more versions of the simulator's core timed side by side, in one process.
+
+    python -m sweeps.compare_sims 4c2d588 HEAD WORKTREE [--batch 10000] [--rounds 20] [--iters 100]
+
+Each version is `bivo_jax/sim.py` at a git revision (`WORKTREE`: the file as it is on
+disk), loaded as a module of its own next to the installed package (the rest of
+`bivo_jax` is shared, so a version must fit today's `tasks`, `params` and `status`).
+Every version runs the same default pick-and-place trials (`bench.build_trials`,
+repeated up to the batch size): its `run_chunk` is compiled, warmed for `--warm`
+iterations, then timed in `--rounds` rounds of `--iters` iterations from that same
+state, the versions taking turns round by round, so that a slow spell of the machine
+falls on all of them. Output: per version, the median and the smallest ms per
+iteration, and every round.
+
+On the 2-core CPU, rounds of one executable spread widely when XLA runs it on both
+cores (1.6–2.8 ms at B = 10^4 on 2026-12-17) and far less on one (`taskset -c 1
+python -m sweeps.compare_sims ...`: 3.1–3.5 ms): compare medians of many rounds, and
+prefer one core for changes of a few per cent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+
+WORKTREE = "WORKTREE"
+
+
+def load_version(rev: str, tmp: str, i: int):
+    """`bivo_jax/sim.py` at git revision `rev` as module `bivo_jax._sim_v{i}`."""
+    import bivo_jax
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(bivo_jax.__file__)))
+    if rev == WORKTREE:
+        path = os.path.join(root, "bivo_jax", "sim.py")
+    else:
+        path = os.path.join(tmp, f"sim_{i}.py")
+        try:
+            text = subprocess.run(["git", "show", f"{rev}:bivo_jax/sim.py"], cwd=root, check=True,
+                                  capture_output=True, text=True).stdout
+        except subprocess.CalledProcessError as e:
+            raise SystemExit(f"revision {rev!r}: git show failed: {e.stderr.strip()}") from None
+        with open(path, "w") as fh:
+            fh.write(text)
+    spec = importlib.util.spec_from_file_location(f"bivo_jax._sim_v{i}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def prepare(sim, arrs, batch: int, dtype, iters: int, warm: int):
+    """(compiled run_chunk, params, tasks, warm state) of one version on the batch."""
+    from bivo_jax.params import Params
+    from bivo_jax.scene import DEFAULT_SCENE, Box, Sphere
+
+    obstacles = DEFAULT_SCENE.obstacles
+    sp = sim.SimParams.build(Params(), [o for o in obstacles if isinstance(o, Box)],
+                             [o for o in obstacles if isinstance(o, Sphere)], dtype)
+    tasks = sim.to_device_tasks(arrs, dtype, arrs.legs_pts.shape[2] + 2)
+    cfg = sim.SimConfig(mode=arrs.mode)
+    state = sim.init_batch(tasks, sp, cfg.mode)
+    idx = jnp.arange(batch) % arrs.n_trials
+    tasks = jax.tree.map(lambda x: x[idx], tasks)
+    state = jax.tree.map(lambda x: x[idx], state)
+    compiled = sim.run_chunk.lower(cfg, sp, tasks, state, iters).compile()
+    state = jax.block_until_ready(compiled(sp, tasks, state, warm))
+    return compiled, sp, tasks, state
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sweeps.compare_sims", description=__doc__.splitlines()[0])
+    parser.add_argument("revisions", nargs="+", help=f"git revisions of bivo_jax/sim.py, or {WORKTREE}")
+    parser.add_argument("--batch", type=int, default=10000)
+    parser.add_argument("--precision", choices=("float32", "float64"), default="float64")
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--iters", type=int, default=100, help="iterations per round (default 100)")
+    parser.add_argument("--warm", type=int, default=300, help="iterations before the rounds (default 300)")
+    parser.add_argument("--unique", type=int, default=2000, help="distinct trials built (default 2000)")
+    args = parser.parse_args(argv)
+    if args.rounds < 1 or args.iters < 1:
+        parser.error("--rounds and --iters must be positive")
+    from bivo_jax import bench
+
+    with jax.enable_x64(args.precision == "float64"), tempfile.TemporaryDirectory() as tmp:
+        _, arrs, _ = bench.build_trials(min(args.batch, args.unique))
+        runs = [prepare(load_version(rev, tmp, i), arrs, args.batch, jnp.dtype(args.precision), args.iters, args.warm)
+                for i, rev in enumerate(args.revisions)]
+        times = [[] for _ in runs]
+        for _ in range(args.rounds):
+            for i, (compiled, sp, tasks, state) in enumerate(runs):
+                start = jax.tree.map(lambda x: x.copy(), state)  # run_chunk donates its state
+                t0 = time.perf_counter()
+                jax.block_until_ready(compiled(sp, tasks, start, args.iters))
+                times[i].append((time.perf_counter() - t0) / args.iters * 1e3)
+    print(f"device {jax.devices()[0].device_kind}, B = {args.batch}, {args.precision}, {args.rounds} rounds of "
+          f"{args.iters} iterations after {args.warm}")
+    for rev, t in zip(args.revisions, times):
+        print(f"{rev:12s} median {statistics.median(t):6.3f}  min {min(t):6.3f} ms/iteration   rounds "
+              + " ".join(f"{x:.2f}" for x in t))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
