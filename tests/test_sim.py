@@ -185,41 +185,18 @@ def test_swapping_the_arms_swaps_nothing_in_the_counts():
 
 
 def test_straggler_compaction_changes_no_row(trials64, rows500, monkeypatch):
-    """Moving the last live trials to a smaller batch (runner.COMPACT_*) leaves every row as it was."""
+    """Moving the last live trials to a smaller batch (runner.COMPACT_*) leaves every row as
+    it was. Where the next batch's call is compiled ahead (accelerators), a batch keeps its
+    rows while that compile runs, then shrinks to the size compiled (1/COMPACT_FACTOR of its
+    rows), never to a size nobody compiled; without (the CPU), to its live trials' own size."""
     from bivo_jax import runner
 
     ids = np.arange(64)
     whole = rows500
     monkeypatch.setattr(runner, "COMPACT_MIN", 16)
     monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
-    calls = []
-    real = runner._collect
-    monkeypatch.setattr(runner, "_collect", lambda *a: (calls.append(len(a[2])), real(*a))[1])
-    compacted = run(trials64, ids, chunk=500)
-    assert len(calls) >= 3 and calls[1] < 64  # it did shrink the batch, more than once
-    for key, v in whole.items():
-        np.testing.assert_array_equal(compacted[key], v, err_msg=key)
-    # the accelerators' stragglers: compacted batches fast-forward quiet ticks
-    skips = []
-    real_chunk = sim.run_chunk
-    monkeypatch.setattr(sim, "run_chunk", lambda cfg, *a: (skips.append((a[2].t.shape[0], cfg.max_skip)),
-                                                          real_chunk(cfg, *a))[1])
-    monkeypatch.setattr(runner, "STRAGGLER_MAX_SKIP", sim.FAST_FORWARD)
-    fast = run(trials64, ids, chunk=500)
-    assert {k for b, k in skips if b == 64} == {1} and {k for b, k in skips if b < 64} == {sim.FAST_FORWARD}
-    for key, v in whole.items():
-        np.testing.assert_array_equal(fast[key], v, err_msg=f"{key}, stragglers fast-forwarded")
-    assert runner._straggler_cfg(sim.SimConfig(max_skip=3)).max_skip == 3  # an explicit value wins
 
-
-def test_compaction_waits_for_the_batch_compiled_ahead(trials64, rows500, monkeypatch):
-    """Where the next batch's call is compiled ahead (accelerators), a batch keeps its rows
-    while that compile runs, then shrinks to the size compiled (1/COMPACT_FACTOR of its
-    rows), never to a size nobody compiled; no row changes."""
-    monkeypatch.setattr(runner, "COMPACT_MIN", 16)
-    monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
-
-    class Compiling:  # a compile that is still running for the first two looks
+    class Compiling:  # a compile ahead that is still running for the first two looks
         def __init__(self):
             self.looks = 2
 
@@ -236,16 +213,31 @@ def test_compaction_waits_for_the_batch_compiled_ahead(trials64, rows500, monkey
         ahead.append((b, runner._batch_size(b // runner.COMPACT_FACTOR), Compiling()))
         return ahead[-1][1:]
 
-    taken = []  # (rows taken, whether the current batch's compile was done then)
-    real_take = runner._take_rows
+    calls, taken = [], []  # rows collected per batch; (rows taken, the compile ahead done then)
+    real_collect, real_take, real_precompile = runner._collect, runner._take_rows, runner._precompile_stragglers
+    monkeypatch.setattr(runner, "_collect", lambda *a: (calls.append(len(a[2])), real_collect(*a))[1])
     monkeypatch.setattr(runner, "_precompile_stragglers", precompile)
     monkeypatch.setattr(runner, "_take_rows", lambda s, t, rows: (taken.append((len(rows), ahead[-1][2].looks < 0)),
                                                                   real_take(s, t, rows))[1])
-    got = run(trials64, np.arange(64), chunk=500)
-    assert len(taken) >= 2 and all(done for _, done in taken)  # it shrank, more than once, never mid-compile
+    compacted = run(trials64, ids, chunk=500)
+    assert len(calls) >= 3 and calls[1] < 64  # it did shrink the batch, more than once
+    assert all(done for _, done in taken)  # never while the compile ahead was running
     assert [n for n, _ in taken] == [size for _, size, _ in ahead[: len(taken)]] == [32, 16, 8][: len(taken)]
-    for key, v in rows500.items():
-        np.testing.assert_array_equal(got[key], v, err_msg=key)
+    for key, v in whole.items():
+        np.testing.assert_array_equal(compacted[key], v, err_msg=key)
+    monkeypatch.setattr(runner, "_precompile_stragglers", real_precompile)  # the CPU's: none
+    monkeypatch.setattr(runner, "_take_rows", real_take)
+    # the accelerators' stragglers: compacted batches fast-forward quiet ticks
+    skips = []
+    real_chunk = sim.run_chunk
+    monkeypatch.setattr(sim, "run_chunk", lambda cfg, *a: (skips.append((a[2].t.shape[0], cfg.max_skip)),
+                                                          real_chunk(cfg, *a))[1])
+    monkeypatch.setattr(runner, "STRAGGLER_MAX_SKIP", sim.FAST_FORWARD)
+    fast = run(trials64, ids, chunk=500)
+    assert {k for b, k in skips if b == 64} == {1} and {k for b, k in skips if b < 64} == {sim.FAST_FORWARD}
+    for key, v in whole.items():
+        np.testing.assert_array_equal(fast[key], v, err_msg=f"{key}, stragglers fast-forwarded")
+    assert runner._straggler_cfg(sim.SimConfig(max_skip=3)).max_skip == 3  # an explicit value wins
 
 
 def test_stragglers_batch_compiled_ahead_in_the_background(trials64, monkeypatch):
