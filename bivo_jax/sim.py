@@ -1366,7 +1366,7 @@ def _book_and_predict(cfg: SimConfig, sp: SimParams, tasks: Task, sub: State, ro
 
 
 def _lanes(mask: jax.Array, like: jax.Array) -> jax.Array:
-    """`mask` (one value per lane) shaped to broadcast against `like` (lanes first)."""
+    """`mask` (a scalar, or one value per lane) shaped to broadcast against `like` (lanes first)."""
     return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
 
 
