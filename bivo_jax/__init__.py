@@ -15,13 +15,17 @@ Public API:
 Modules that jit (`sim`, `runner`) never import OMPL; `planners` is host-only.
 """
 
-from .params import Params
-from .scene import DEFAULT_SCENE, Box, Scene, Sphere
-from .tasks import TrialTask, scripted_task, stack_tasks
-from .oracle import simulate_trial
-from .runner import simulate, trace
-from .api import HostReplanner, build_pick_and_place, run_pick_and_place
-from .results import status_counts, summarize, to_dataframe, write_results
+from . import cpu_devices as _cpu_devices
+
+_cpu_devices.configure()  # before any JAX operation: one CPU device per core
+
+from .params import Params  # noqa: E402
+from .scene import DEFAULT_SCENE, Box, Scene, Sphere  # noqa: E402
+from .tasks import TrialTask, scripted_task, stack_tasks  # noqa: E402
+from .oracle import simulate_trial  # noqa: E402
+from .runner import simulate, trace  # noqa: E402
+from .api import HostReplanner, build_pick_and_place, run_pick_and_place  # noqa: E402
+from .results import status_counts, summarize, to_dataframe, write_results  # noqa: E402
 
 __all__ = [
     "Params", "Scene", "Box", "Sphere", "DEFAULT_SCENE", "TrialTask", "scripted_task", "stack_tasks",

@@ -102,6 +102,9 @@ class BenchSettings:
       plan_workers: worker counts tried.
       e2e: run the end-to-end part; e2e_trials, e2e_batch: its trials and batch size;
       e2e_workers: planning processes (None: automatic).
+      max_skip: `sim.SimConfig.max_skip` of the simulator part.
+      devices: the most devices a simulator batch is split over (`runner.devices_for`;
+      None: all of the default backend's, as `runner.simulate` does).
     """
 
     sizes: tuple[int, ...] = DEFAULT_SIZES
@@ -122,6 +125,7 @@ class BenchSettings:
     e2e_batch: int = 4096
     e2e_workers: Optional[int] = None
     max_skip: int = 1  # sim.SimConfig.max_skip (1: tick by tick, the default)
+    devices: Optional[int] = None
 
     def __post_init__(self):
         sizes = tuple(sorted({int(b) for b in self.sizes}))
@@ -134,6 +138,9 @@ class BenchSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} = {v!r}: must be an integer >= {lo}")
+        if self.devices is not None and (isinstance(self.devices, bool) or not isinstance(self.devices, int)
+                                         or self.devices < 1):
+            raise ValueError(f"devices = {self.devices!r}: must be an integer >= 1, or None for all")
         if self.precision not in ("auto", "float32", "float64"):
             raise ValueError(f"precision = {self.precision!r}: must be auto, float32 or float64")
         if not self.plan_workers or any(int(w) < 1 for w in self.plan_workers):
@@ -434,10 +441,16 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             idx = jnp.arange(batch) % n_unique
             tasks = jax.tree.map(lambda x: x[idx], tasks)
             state = jax.tree.map(lambda x: x[idx], state)
-        jax.block_until_ready((tasks, state))
-        row["prepare_s"] = time.perf_counter() - t0
         row["state_bytes_per_trial"] = _tree_bytes(state) / batch
         row["task_bytes_per_trial"] = _tree_bytes(tasks) / batch
+        # split over devices as `runner.simulate` splits it (padding rows are finished trials)
+        n_dev = runner.devices_for(batch, settings.devices) if hasattr(runner, "devices_for") else 1
+        if n_dev > 1:
+            cfg, state, tasks, _ = runner._split(cfg, state, tasks, np.arange(batch), n_dev)
+        place = (lambda x: sim.place(x, n_dev)) if hasattr(sim, "place") else (lambda x: x)
+        row["devices"] = n_dev
+        jax.block_until_ready((tasks, state))
+        row["prepare_s"] = time.perf_counter() - t0
         row["predict_slots"] = cfg.slots(batch) if hasattr(cfg, "slots") else None
         row["motion_ticks_per_iteration"] = cfg.motion_ticks() if hasattr(cfg, "motion_ticks") else None
         trial_ids = np.arange(batch)
@@ -463,6 +476,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             ticks = int(np.sum(np.asarray(state.t).astype(np.int64) - t_before))
             t0 = time.perf_counter()
             state, tasks = runner._serve_replans(state, tasks, params, replanner, trial_ids)
+            state, tasks = place(state), place(tasks)
             return state, tasks, dt, time.perf_counter() - t0, ticks, running * n
 
         # Warm-up: the executable's first run and the tick-0 burst, when every
@@ -498,8 +512,10 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             counting = _CountingReplanner(replanner)
             with _timed_serving(runner) as serving:
                 t0 = time.perf_counter()
+                split = {"devices": settings.devices} if hasattr(runner, "devices_for") else {}
                 final = runner.simulate(full_arrs, params, obstacles=obstacles, replanner=counting,
-                                        trial_ids=np.arange(batch), precision=precision, cfg=cfg)
+                                        trial_ids=np.arange(batch), precision=precision,
+                                        cfg=dataclasses.replace(cfg, devices=1) if split else cfg, **split)
                 wall = time.perf_counter() - t0
             end = np.asarray(final["end_tick"]).astype(np.int64)
             status = np.asarray(final["status"])
@@ -993,6 +1009,10 @@ def markdown_run_block(report: dict) -> str:
         f"{report['settings']['seed']}), {report['trials']['legs']} legs x {report['trials']['waypoints']} waypoints; "
         f"steady state {report['settings']['iterations']} iterations after {report['settings']['warmup']}",
     ]
+    split = sorted({(r["batch"], r["devices"]) for r in report.get("simulator") or [] if r.get("devices")})
+    if split:
+        lines.append("- batch split over devices (`runner.devices_for`): " + ", ".join(
+            f"B = {b}: {d}" for b, d in split))
     skips = sorted({r["max_skip"] for r in report.get("simulator") or [] if r.get("max_skip") is not None})
     if skips:
         lines.append(f"- quiet ticks fast-forwarded up to {', '.join(map(str, skips))} at once (`SimConfig.max_skip`; "
@@ -1127,6 +1147,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, metavar="S", help="seed of the trials (default 0)")
     parser.add_argument("--max-skip", type=int, metavar="K",
                         help="SimConfig.max_skip: quiet ticks fast-forwarded at once (default 1: tick by tick)")
+    parser.add_argument("--devices", type=int, metavar="N",
+                        help="split each simulator batch over at most N devices (default: all, as `bivo run`)")
     parser.add_argument("--from-json", metavar="FILE.json",
                         help="measure nothing: print (and with --markdown, write) an earlier report")
 
@@ -1136,7 +1158,7 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
         "sizes": args.sizes, "oracle_trials": args.oracle_trials, "e2e_trials": args.e2e_trials,
         "iterations": args.iterations, "warmup": args.warmup, "full_run_max": args.full_run_max,
         "unique_trials": args.unique_trials, "plan_requests": args.plan_requests, "seed": args.seed,
-        "max_skip": getattr(args, "max_skip", None),
+        "max_skip": getattr(args, "max_skip", None), "devices": getattr(args, "devices", None),
     }
     changes = {k: v for k, v in changes.items() if v is not None}
     changes.update(precision=args.precision, planning=not args.skip_planning, e2e=not args.skip_e2e)

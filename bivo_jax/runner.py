@@ -275,45 +275,50 @@ def simulate(
     progress: bool = False,
     desc: str = "simulating",
     max_waypoints: int = 16,
+    devices: Optional[int] = None,
 ) -> dict[str, np.ndarray]:
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
     precision: "auto" (float64 on CPU, float32 on GPU), "float32" or "float64".
+    devices: the most devices of JAX's default backend to split the batch over (None: all
+    of them; `devices_for` says how many a batch gets). No row depends on it.
     """
     precision = resolve_precision(precision)
     with _x64(precision):
         return _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc,
-                         max_waypoints)
+                         max_waypoints, devices)
 
 
-def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc, max_waypoints):
+def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc, max_waypoints,
+              devices=None):
     dtype = jnp.dtype(precision)
     params.validate()
     if chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be a positive number of iterations")
+    check_devices(devices)
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
     sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
+    where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
+    cfg, state, tasks, where = _split(cfg, state, tasks, where, devices_for(arrs.n_trials, devices))
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=arrs.n_trials, desc=desc, unit="trial", smoothing=0.1)
     results: dict[str, np.ndarray] = {}
-    where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
     finished = 0
-    n_live = arrs.n_trials
+    live = where >= 0
     share = SUSPEND_SHARE or sim.auto_schedule()["suspend_share"]
     overlap = _overlaps(replanner)
     inflight: dict[int, tuple] = {}  # trial position -> (request, its clock, future): planning meanwhile
-    ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk)
+    ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
     while True:
-        # a call ends early once a share of the running trials newly waits for a replan
-        quota = len(inflight) + max(1, -(-n_live // share))
-        state = sim.run_chunk(cfg, sp, tasks, state, chunk, np.int32(quota))
+        state = sim.run_chunk(cfg, sp, tasks, state, chunk, _quotas(cfg.devices, live, where, inflight, share))
         if overlap:
             state, tasks = _serve_overlapped(state, tasks, params, replanner, trial_ids, where, inflight)
         else:
             state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids[np.maximum(where, 0)])
+        state, tasks = sim.place(state, cfg.devices), sim.place(tasks, cfg.devices)
         status = np.asarray(state.status)
         live = (status == st.RUNNING) | (status == st.SUSPENDED)
         now = arrs.n_trials - int(np.sum(live & (where >= 0)))
@@ -331,16 +336,82 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
                 and (ahead is None or not ahead[1].is_alive())):
             _collect(results, state, where, ~live, arrs.n_trials)
             keep = np.nonzero(live)[0]
-            size = _batch_size(n_live) if ahead is None else max(ahead[0], _batch_size(n_live))
+            size, n_dev = _straggler_layout(n_live, devices)
+            if ahead is not None and ahead[0] > size:
+                size, n_dev = ahead[0], ahead[2]
             pad = np.full(size - len(keep), np.nonzero(~live)[0][0])  # finished rows: inert
             state, tasks = _take_rows(state, tasks, np.concatenate([keep, pad]).astype(np.int32))
             where = np.concatenate([where[keep], np.full(len(pad), -1)])
-            cfg = _straggler_cfg(cfg)
-            ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk)
+            live = live[keep]
+            live = np.concatenate([live, np.zeros(len(pad), bool)])
+            cfg = dataclasses.replace(_straggler_cfg(cfg), devices=n_dev)
+            state, tasks = sim.place(state, n_dev), sim.place(tasks, n_dev)
+            ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
     if bar is not None:
         bar.close()
     _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials)
     return results
+
+
+MIN_ROWS_PER_DEVICE = 64  # a batch is split over no more devices than gives each this many rows
+
+
+def check_devices(devices) -> None:
+    """A clear error for a `devices` that is neither None nor a positive whole number."""
+    if devices is None:
+        return
+    if isinstance(devices, bool) or not isinstance(devices, (int, np.integer)) or devices < 1:
+        raise ValueError(f"devices = {devices!r}: must be a positive whole number of devices, or None for all")
+
+
+def devices_for(rows: int, devices: Optional[int] = None) -> int:
+    """How many devices a batch of `rows` is split over: at most `devices` (None: every
+    device of JAX's default backend; more than it has is an error), and at most one per
+    `MIN_ROWS_PER_DEVICE` rows."""
+    check_devices(devices)
+    available = jax.device_count()
+    if devices is not None and devices > available:
+        raise ValueError(f"devices = {devices}: JAX's default backend ({jax.default_backend()}) has {available}")
+    most = available if devices is None else int(devices)
+    return max(1, min(most, int(rows) // MIN_ROWS_PER_DEVICE))
+
+
+def _split(cfg: sim.SimConfig, state: sim.State, tasks: sim.Task, where: np.ndarray, n_dev: int):
+    """The batch padded to a multiple of `n_dev` rows (padding: copies of row 0 marked
+    finished, which do nothing) and placed on `n_dev` devices."""
+    cfg = dataclasses.replace(cfg, devices=n_dev)
+    extra = -len(where) % n_dev
+    if extra:
+        rows = np.concatenate([np.arange(len(where)), np.zeros(extra, np.int64)]).astype(np.int32)
+        state, tasks = _take_rows(state, tasks, rows)
+        state = state.replace(status=jnp.where(jnp.arange(len(rows)) >= len(where), st.OK,
+                                               state.status).astype(state.status.dtype))
+        where = np.concatenate([where, np.full(extra, -1)])
+    return cfg, sim.place(state, n_dev), sim.place(tasks, n_dev), where
+
+
+def _quotas(n_dev: int, live: np.ndarray, where: np.ndarray, inflight: dict, share: int):
+    """The device call's `max_suspended`: it ends early once a share of the trials live at
+    its start newly waits for a replan (the trials planned for in the background already
+    wait); split over devices, each device's own count of each."""
+    if n_dev <= 1:
+        return np.int32(len(inflight) + max(1, -(-int(np.sum(live)) // share)))
+    per = len(where) // n_dev
+    on = np.arange(len(where)) // per
+    waiting = np.zeros(n_dev, np.int64)
+    if inflight:
+        n_valid = int(np.sum(where >= 0))
+        rows = np.searchsorted(where[:n_valid], np.fromiter(inflight, np.int64, len(inflight)))
+        waiting = np.bincount(on[rows], minlength=n_dev)
+    local = np.bincount(on[live], minlength=n_dev)
+    return (waiting + np.maximum(1, -(-local // share))).astype(np.int32)
+
+
+def _straggler_layout(n_live: int, devices: Optional[int]) -> tuple[int, int]:
+    """(rows, devices) of the compacted batch for `n_live` live trials."""
+    size = _batch_size(n_live)
+    n_dev = devices_for(size, devices)
+    return -(-size // n_dev) * n_dev, n_dev
 
 
 @jax.jit
@@ -422,18 +493,23 @@ def _batch_size(n_live: int) -> int:
 
 
 def _precompile_stragglers(cfg: sim.SimConfig, sp: sim.SimParams, tasks: sim.Task, state: sim.State,
-                           chunk: int) -> Optional[tuple[int, threading.Thread]]:
+                           chunk: int, devices: Optional[int] = None) -> Optional[tuple[int, threading.Thread, int]]:
     """Start compiling `sim.run_chunk` for the next compacted batch of this one (see
-    PRECOMPILE_STRAGGLERS): (its size, the compiling thread), or None. The loop compacts
-    to that size once the thread is done; if its compile failed, the call compiles then."""
+    PRECOMPILE_STRAGGLERS): (its size, the compiling thread, its devices), or None. The
+    loop compacts to that size once the thread is done; if its compile failed, the call
+    compiles then."""
     on = PRECOMPILE_STRAGGLERS if PRECOMPILE_STRAGGLERS is not None else sim.auto_schedule()["precompile_stragglers"]
     b = state.t.shape[0]
     lower = getattr(sim.run_chunk, "lower", None)
     if not on or lower is None or b < COMPACT_MIN:
         return None
-    size = _batch_size(b // COMPACT_FACTOR)
-    rows = lambda x: jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype, weak_type=getattr(x, "weak_type", False))
-    args = (_straggler_cfg(cfg), sp, jax.tree.map(rows, tasks), jax.tree.map(rows, state), chunk, np.int32(0))
+    size, n_dev = _straggler_layout(b // COMPACT_FACTOR, devices)
+    sharding = sim.batch_sharding(n_dev)
+    rows = lambda x: jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype, weak_type=getattr(x, "weak_type", False),
+                                          sharding=sharding)
+    limit = np.int32(0) if n_dev == 1 else np.zeros(n_dev, np.int32)
+    args = (dataclasses.replace(_straggler_cfg(cfg), devices=n_dev), sp, jax.tree.map(rows, tasks),
+            jax.tree.map(rows, state), chunk, limit)
 
     x64 = jax.config.jax_enable_x64  # a thread starts with the global value, not this context's
 
@@ -446,7 +522,7 @@ def _precompile_stragglers(cfg: sim.SimConfig, sp: sim.SimParams, tasks: sim.Tas
 
     thread = threading.Thread(target=compile_, name="bivo-precompile", daemon=True)
     thread.start()
-    return size, thread
+    return size, thread, n_dev
 
 
 def _straggler_cfg(cfg: sim.SimConfig) -> sim.SimConfig:

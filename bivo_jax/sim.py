@@ -1229,6 +1229,8 @@ class SimConfig:
     max_skip: int = 1  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick.
     # Rows do not depend on it (tests/test_sim.py). On the CPU the bounds cost more than the ticks they
     # save (docs/benchmarks.md); on accelerators it is not measured yet.
+    devices: int = 1  # devices the batch is split over (`batch_sharding`; the first `devices` of JAX's
+    # default backend): each runs the loop on its own rows with its own slots. Rows do not depend on it.
 
     def divisor(self) -> int:
         return self.slot_divisor or auto_schedule()["slot_divisor"]
@@ -1451,20 +1453,89 @@ def _loop(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_s
     return jax.lax.while_loop(cond, body, (jnp.int32(0), state))
 
 
+BATCH_AXIS = "trials"
+
+
+@functools.lru_cache(maxsize=None)
+def _mesh(devices: int) -> jax.sharding.Mesh:
+    available = jax.devices()
+    if not 1 <= devices <= len(available):
+        raise ValueError(f"SimConfig.devices = {devices!r}: JAX's default backend has {len(available)} device(s)")
+    return jax.sharding.Mesh(np.array(available[:devices]), (BATCH_AXIS,))
+
+
+def batch_sharding(devices: int) -> Optional[jax.sharding.NamedSharding]:
+    """Batch rows split evenly over the first `devices` devices (None for one device)."""
+    if devices <= 1:
+        return None
+    return jax.sharding.NamedSharding(_mesh(devices), jax.sharding.PartitionSpec(BATCH_AXIS))
+
+
+def place(tree, devices: int):
+    """`tree` (batch-major arrays: a State or a Task) split over `devices` devices, as the
+    loop wants it; for one device, gathered onto the first if it lies on several. The
+    batch must be a multiple of `devices`."""
+    sharding = batch_sharding(devices)
+    if sharding is not None:
+        return jax.device_put(tree, sharding)
+    leaf = jax.tree.leaves(tree)[0]
+    on = getattr(leaf, "sharding", None)
+    return tree if on is None or len(on.device_set) <= 1 else jax.device_put(tree, jax.devices()[0])
+
+
+def _shard_limits(max_suspended, devices: int):
+    """Each device's share of the suspended-trial limit: `max_suspended` is None (no limit),
+    one number for the whole batch (split evenly, rounded up) or one per device."""
+    if max_suspended is None:
+        return jnp.full(devices, jnp.iinfo(jnp.int32).max, jnp.int32)
+    m = jnp.asarray(max_suspended, jnp.int32)
+    if m.ndim == 0:
+        return jnp.full(devices, -(-m // devices), jnp.int32)
+    if m.shape != (devices,):
+        raise ValueError(f"max_suspended has shape {m.shape}: give one number, or one per device ({devices})")
+    return m
+
+
+def _run(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended):
+    """`_loop` on one device, or on each device's rows at once (`cfg.devices` > 1): every
+    device's loop has its own slots, stops on its own and never waits for another's
+    trials, so no row depends on the split. Returns (iterations: the most any device ran,
+    state)."""
+    n = cfg.devices
+    if n <= 1:
+        return _loop(cfg, sp, tasks, state, chunk, max_suspended)
+    rows = jax.sharding.PartitionSpec(BATCH_AXIS)
+
+    def local(sp_, tasks_, state_, chunk_, limit):
+        i, out = _loop(cfg, sp_, tasks_, state_, chunk_, limit[0])
+        return i[None], out
+
+    split = jax.shard_map(local, mesh=_mesh(n), in_specs=(jax.sharding.PartitionSpec(), rows, rows,
+                                                            jax.sharding.PartitionSpec(), rows),
+                          out_specs=(rows, rows), check_vma=False)
+    i, state = split(sp, tasks, state, jnp.asarray(chunk, jnp.int32), _shard_limits(max_suspended, n))
+    return jnp.max(i), state
+
+
 @functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
 def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None) -> State:
     """Up to `chunk` iterations (traced: any length, one compile); stops once no trial runs,
     or once `max_suspended` trials (traced; default: no limit) wait for the host.
 
+    With `cfg.devices` > 1 the batch is split over that many devices (`place` it so),
+    each running its own loop; `max_suspended` is then one limit per device, or one for
+    the batch that each device takes an even share of.
+
     A suspended trial's clock stands still, so where a call stops changes no row.
     """
-    return _loop(cfg, sp, tasks, state, chunk, max_suspended)[1]
+    return _run(cfg, sp, tasks, state, chunk, max_suspended)[1]
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
 def run_chunk_counted(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None):
-    """`run_chunk` that also returns the number of iterations it ran (for benchmarks)."""
-    return _loop(cfg, sp, tasks, state, chunk, max_suspended)
+    """`run_chunk` that also returns the number of iterations it ran (for benchmarks;
+    split over devices: the most any device ran)."""
+    return _run(cfg, sp, tasks, state, chunk, max_suspended)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "chunk"))

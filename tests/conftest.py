@@ -8,6 +8,9 @@ import pytest
 # The commands' persistent compilation cache (bivo_jax.xla_cache) stays off in tests:
 # every test compiles what it runs. tests/test_cli.py turns it on in a directory of its own.
 os.environ["BIVO_XLA_CACHE_DIR"] = "off"
+# Two CPU devices at least (bivo_jax.cpu_devices; before JAX starts), so that batches of
+# 128 trials and more are split over devices, as on a machine of two cores or more.
+os.environ.setdefault("BIVO_CPU_DEVICES", str(max(2, len(os.sched_getaffinity(0)))))
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -206,12 +206,12 @@ def test_straggler_compaction_changes_no_row(trials64, rows500, monkeypatch):
 
     ahead = []  # (rows of the batch, size compiled for its stragglers, its thread)
 
-    def precompile(cfg, sp, tasks, state, chunk):
+    def precompile(cfg, sp, tasks, state, chunk, devices=None):
         b = state.t.shape[0]
         if b < runner.COMPACT_MIN:
             return None
         ahead.append((b, runner._batch_size(b // runner.COMPACT_FACTOR), Compiling()))
-        return ahead[-1][1:]
+        return ahead[-1][1:] + (1,)
 
     calls, taken = [], []  # rows collected per batch; (rows taken, the compile ahead done then)
     real_collect, real_take, real_precompile = runner._collect, runner._take_rows, runner._precompile_stragglers
@@ -276,10 +276,11 @@ def _precompiled_call_compiles_nothing(arrs, monkeypatch):
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            size, thread = runner._precompile_stragglers(cfg, sp, tasks, state, 7)
+            size, thread, n_dev = runner._precompile_stragglers(cfg, sp, tasks, state, 7)
             thread.join()
         assert not [w for w in caught if "float64" in str(w.message)]  # traced in this thread's precision
         assert size == 64 // runner.COMPACT_FACTOR and ("bivo-precompile", "jit(run_chunk)") in compiled
+        assert n_dev == 1  # 8 rows: fewer than MIN_ROWS_PER_DEVICE for a second device
         rows = np.arange(0, 64, 64 // size).astype(np.int32)
         small_state, small_tasks = runner._take_rows(state, tasks, rows)
         del compiled[:]
@@ -339,6 +340,59 @@ def test_late_background_answers_change_no_row(trials64, rows500, monkeypatch):
     assert at_once["path_recalculations"].sum() > 0
     for key, v in at_once.items():
         np.testing.assert_array_equal(got[key], v, err_msg=key)
+
+
+def test_rows_do_not_depend_on_the_device_count(trials64, rows500, monkeypatch):
+    """63 trials split over two devices (one padding row), their stragglers on two devices
+    and then on one, their replans answered late in the background: every row is the
+    one-device run's. The state really is split: each call's rows lie on its devices."""
+    import jax
+
+    from bivo_jax import runner
+
+    assert jax.device_count() >= 2  # tests/conftest.py asks for two CPU devices
+    monkeypatch.setattr(runner, "MIN_ROWS_PER_DEVICE", 16)
+    monkeypatch.setattr(runner, "COMPACT_MIN", 16)
+    monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
+    calls = []  # (rows, cfg.devices, devices holding the state) of every device call
+    real_chunk = sim.run_chunk
+
+    def chunk(cfg, sp, tasks, state, *a):
+        calls.append((state.t.shape[0], cfg.devices, len(state.t.sharding.device_set)))
+        return real_chunk(cfg, sp, tasks, state, *a)
+
+    monkeypatch.setattr(sim, "run_chunk", chunk)
+    late = LateReplanner(seed=5)
+    got = simulate(stack_tasks(trials64[:63], 8), P, obstacles=DEFAULT_SCENE.obstacles, replanner=late,
+                   trial_ids=np.arange(63), chunk=500, devices=2)
+    assert late.partial > 0 and not late.pending
+    assert calls[0] == (64, 2, 2)
+    assert any(b < 64 and d == n == 2 for b, d, n in calls) and any(d == n == 1 for _, d, n in calls), sorted(set(calls))
+    for key, v in rows500.items():
+        np.testing.assert_array_equal(got[key], v[:63], err_msg=key)
+
+
+def test_device_quotas_and_counts():
+    """Each device's call ends on its own trials' suspensions (those planned for in the
+    background count where they lie); `devices` is checked with the field's name."""
+    import jax
+
+    from bivo_jax import runner
+
+    where = np.concatenate([np.arange(10) * 3, [-1, -1]])  # 12 rows: 10 trials and two padding rows
+    live = np.array([1, 1, 1, 1, 1, 1, 0, 1, 1, 1, 0, 0], bool)
+    inflight = {0: None, 3: None, 6: None}  # trial positions 0, 3, 6: rows 0, 1, 2, on device 0 of 2
+    np.testing.assert_array_equal(runner._quotas(2, live, where, inflight, 2), [3 + 3, 0 + 2])
+    np.testing.assert_array_equal(runner._quotas(3, live, where, inflight, 4), [3 + 1, 0 + 1, 0 + 1])
+    assert runner._quotas(1, live, where, inflight, 4) == 3 + 3
+    assert runner.devices_for(10_000, 1) == 1
+    assert runner.devices_for(2 * runner.MIN_ROWS_PER_DEVICE - 1) == 1
+    assert runner.devices_for(10_000) == jax.device_count() >= 2
+    for bad in (0, -1, 1.5, "2", True):
+        with pytest.raises(ValueError, match="devices"):
+            runner.devices_for(100, bad)
+    with pytest.raises(ValueError, match="devices = 99"):
+        runner.devices_for(100, 99)
 
 
 def test_slot_tiers_serve_every_due_trial_at_once(trials64):

@@ -1,0 +1,60 @@
+"""One JAX CPU device per core, so that a CPU batch is split over the cores.
+
+JAX's CPU backend has one device by default, and XLA runs most of one device's
+simulator loop on one core. With one device per core, `runner.simulate` splits
+the batch over them (`sim.batch_sharding`), each core running its own loop on
+its own rows; no row depends on the split (SPEC §11).
+
+`bivo_jax` calls `configure()` on import, before it runs any JAX operation. It
+sets JAX's `jax_num_cpu_devices` to `$BIVO_CPU_DEVICES`, else to the cores this
+process may run on. It leaves JAX alone where the count is already chosen
+(`$JAX_NUM_CPU_DEVICES`, or `--xla_force_host_platform_device_count` in
+`$XLA_FLAGS`) or where JAX's backends are already running (JAX was used before
+`bivo_jax` was imported): the CPU then has the devices JAX gave it. GPU and TPU
+backends are not affected.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+ENV = "BIVO_CPU_DEVICES"
+
+
+def cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def wanted() -> Optional[int]:
+    """The CPU device count `configure` would set, or None where it leaves JAX's choice."""
+    if "JAX_NUM_CPU_DEVICES" in os.environ or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return None
+    value = os.environ.get(ENV, "").strip()
+    if not value:
+        return cores()
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"${ENV} = {value!r}: must be a positive whole number of CPU devices")
+    return n
+
+
+def configure() -> Optional[int]:
+    """Give JAX's CPU backend `wanted()` devices if it has not started; returns the count set."""
+    import jax
+
+    n = wanted()
+    if n is None:
+        return None
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # JAX's backends already run: keep the devices they have
+        return None
+    return n
