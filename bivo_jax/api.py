@@ -246,7 +246,7 @@ def run_pick_and_place(config, progress: bool = True):
     batch = config.batch_size or 4096
     frames = [
         run_cell(spec, trial_range=(lo, min(lo + batch, config.n_trials)), progress=progress, workers=config.workers,
-                 cache=cache, scene=config.scene)
+                 cache=cache, scene=config.scene, devices=config.devices)
         for lo in range(0, config.n_trials, batch)
     ]
     return pd.concat(frames, ignore_index=True)
@@ -261,7 +261,7 @@ def cell_params(spec: dict) -> Params:
 
 
 def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False, workers: Optional[int] = None,
-             cache=None, scene: Optional[Scene] = None, precision: str = "auto"):
+             cache=None, scene: Optional[Scene] = None, precision: str = "auto", devices: Optional[int] = None):
     """Simulate trials [lo, hi) of one sweep cell; one row per trial (SPEC §8).
 
     spec: model ("vo", "independent", "hcsm", "sequential"), scenario
@@ -315,7 +315,7 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
         final = simulate(stack_tasks(tasks), p, obstacles=world.obstacles, replanner=replanner,
                          max_waypoints=planner.max_waypoints + 2,  # + start and retreat point
                          trial_ids=ids, cfg=sim.SimConfig(mode=tasks[0].mode, model=sim.MODELS[model]),
-                         precision=precision, progress=progress, desc=f"{model}/{scenario}")
+                         precision=precision, progress=progress, desc=f"{model}/{scenario}", devices=devices)
     finally:
         replanner.close()
     final["planning_time_s"] = np.array([t.planning_time_s + replanner.per_trial_s.get(int(i), 0.0)

@@ -2,7 +2,7 @@
 
     bivo run [--trials N] [--seed S] [--velocity-function {step,quadratic,natlog}]
              [--reset-point {first,last}] [--objects N] [--out DIR]
-             [--config FILE.toml] [--workers N] [--batch-size N] [--no-progress]
+             [--config FILE.toml] [--workers N] [--batch-size N] [--devices N] [--no-progress]
 
 `bivo run` builds a `RunConfig` (config file, then command-line options on
 top), runs `bivo_jax.api.run_pick_and_place`, prints the summary and the final
@@ -52,6 +52,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", metavar="FILE.toml", help="TOML config file")
     run.add_argument("--workers", type=int, metavar="N", help="host planning processes (default: automatic)")
     run.add_argument("--batch-size", type=int, metavar="N", help="trials simulated at once (default: automatic)")
+    run.add_argument("--devices", type=int, metavar="N",
+                     help="split each batch over at most N devices (default: all; on the CPU one per core)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     bench = commands.add_parser(
         "bench",
@@ -80,6 +82,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
             "out": args.out,
             "workers": args.workers,
             "batch_size": args.batch_size,
+            "devices": args.devices,
         },
     )
 

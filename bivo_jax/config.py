@@ -8,7 +8,7 @@ A config file has up to four tables, each optional:
 | `[scene]`   | `bivo_jax.scene.Scene`         | see `Scene.from_mapping`               |
 | `[planner]` | `planners.PlannerSettings`     | passed through as a dict               |
 | `[run]`     | the remaining `RunConfig` keys | n_trials, seed, out, workers,          |
-|             |                                | batch_size, chunk_ticks                |
+|             |                                | batch_size, chunk_ticks, devices       |
 
 Everything is validated here, on the host, before anything compiles: an unknown
 table or key, or a bad value, raises a `ValueError` that names it and the file.
@@ -27,7 +27,7 @@ from bivo_jax.params import Params
 from bivo_jax.scene import DEFAULT_SCENE, Scene
 
 TABLES = ("params", "scene", "planner", "run")
-RUN_KEYS = ("n_trials", "seed", "out", "workers", "batch_size", "chunk_ticks")
+RUN_KEYS = ("n_trials", "seed", "out", "workers", "batch_size", "chunk_ticks", "devices")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +45,8 @@ class RunConfig:
       batch_size: trials simulated at once; None lets the runner choose.
       chunk_ticks: ticks a device call advances before returning to the host;
         None lets the runner choose.
+      devices: the most devices a batch is split over (`runner.devices_for`); None:
+        all of JAX's default backend (on the CPU one per core, `bivo_jax.cpu_devices`).
     """
 
     params: Params = dataclasses.field(default_factory=Params)
@@ -56,6 +58,7 @@ class RunConfig:
     workers: int | None = None
     batch_size: int | None = None
     chunk_ticks: int | None = None
+    devices: int | None = None
 
     def __post_init__(self):
         _check_run_values({k: getattr(self, k) for k in RUN_KEYS}, where="RunConfig")
@@ -85,6 +88,7 @@ def _check_run_values(values: Mapping[str, Any], where: str) -> None:
     integer("workers", 1, optional=True)
     integer("batch_size", 1, optional=True)
     integer("chunk_ticks", 1, optional=True)
+    integer("devices", 1, optional=True)
     if not isinstance(values["out"], (str, Path)) or str(values["out"]) == "":
         raise ValueError(f"{where}: out = {values['out']!r}: must be a directory path")
 
