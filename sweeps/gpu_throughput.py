@@ -14,6 +14,10 @@ iteration). Prints one JSON line per size and configuration.
 
     python -m sweeps.gpu_throughput --sizes 1000 --precision float32 --no-steady --log-calls
     python -m sweeps.gpu_throughput --sizes 100000 --no-steady --slot-tiers "1;1,4,16"
+    python -m sweeps.gpu_throughput --sizes 10000 --precision float64 --no-full --devices 1,2,1,2
+
+`--devices` caps the devices a batch is split over (`runner.devices_for`; default: all,
+as `runner.simulate`); on the CPU, `bivo_jax` makes one device per core.
 """
 
 from __future__ import annotations
@@ -105,7 +109,8 @@ RETREAT_STRAIGHT = RetreatStraight()
 
 
 def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=None, slot_divisor=None,
-            slot_tiers=None, steady: bool = True, log_calls: bool = False, ticks_per_iteration=None) -> dict:
+            slot_tiers=None, steady: bool = True, log_calls: bool = False, ticks_per_iteration=None,
+            devices=None) -> dict:
     import dataclasses
 
     import jax
@@ -133,10 +138,12 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
         out["motion_ticks_per_iteration"] = cfg.motion_ticks()
         sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), cfg)
         out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
+        out["devices"] = runner.devices_for(b, devices)  # the batch split as `runner.simulate` splits it
+        cfg, state, tasks, _ = runner._split(cfg, state, tasks, np.arange(b), out["devices"])
     if steady:
         out.update(_steady(cfg, sp, tasks, state, prec, iters, warm, b))
     if full:
-        out.update(_full(arrs, p, sc, prec, cfg, log_calls))
+        out.update(_full(arrs, p, sc, prec, dataclasses.replace(cfg, devices=1), log_calls, devices))
     return out
 
 
@@ -166,7 +173,7 @@ def _steady(cfg, sp, tasks, state, prec, iters, warm, b) -> dict:
     return out
 
 
-def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
+def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None) -> dict:
     """Every trial to its end with `runner.simulate` (the stand-in replanner): wall time,
     host serving of suspended trials, device calls, loop iterations, statuses."""
     import jax
@@ -205,7 +212,8 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False) -> dict:
     try:
         with bench._timed_serving(runner) as serving, bench.compile_timer() as compiling:
             t0 = time.perf_counter()
-            fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=RETREAT_STRAIGHT, precision=prec, cfg=cfg)
+            fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=RETREAT_STRAIGHT, precision=prec, cfg=cfg,
+                                  devices=devices)
             wall = time.perf_counter() - t0
     finally:
         sim.run_chunk = original
@@ -253,6 +261,8 @@ def main(argv=None):
     ap.add_argument("--straggler-max-skip", default="",
                     help="runner.STRAGGLER_MAX_SKIP values to try, comma-separated: quiet ticks fast-forwarded at "
                          "once in the compacted batches of stragglers (0: the backend's)")
+    ap.add_argument("--devices", default="",
+                    help="the most devices a batch is split over, values to try, comma-separated (default: all)")
     ap.add_argument("--repeat", type=int, default=1,
                     help="run each configuration this many times in the process (after the first, nothing compiles)")
     ap.add_argument("--compile-cache", action="store_true",
@@ -268,16 +278,18 @@ def main(argv=None):
     per_iter = [int(v) for v in args.ticks_per_iteration.split(",") if v] or [None]
     shares = [int(v) for v in args.suspend_share.split(",") if v] or [None]
     straggler = [int(v) or None for v in args.straggler_max_skip.split(",") if v] or [None]
+    split = [int(v) for v in args.devices.split(",") if v] or [None]
     from bivo_jax import runner, xla_cache
 
     if args.compile_cache and xla_cache.enable() is None:
         ap.error(f"--compile-cache: ${xla_cache.ENV} turns the cache off")
 
-    for b, k, d, t, n, share, ss, rep in itertools.product([int(v) for v in args.sizes.split(",")], skips, divisors,
-                                                           tiers, per_iter, shares, straggler, range(args.repeat)):
+    for b, k, d, t, n, share, ss, rep, dev in itertools.product(
+            [int(v) for v in args.sizes.split(",")], skips, divisors, tiers, per_iter, shares, straggler,
+            range(args.repeat), split):
         runner.SUSPEND_SHARE, runner.STRAGGLER_MAX_SKIP = share, ss
         row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t, not args.no_steady,
-                      args.log_calls, n)
+                      args.log_calls, n, dev)
         row["repeat"] = rep
         print(json.dumps(row), flush=True)
 
