@@ -98,6 +98,8 @@ def _run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
         config = config_from_args(args)
+        if config.devices is not None:  # more devices than JAX has: say so before planning anything
+            importlib.import_module("bivo_jax.runner").devices_for(0, config.devices)
     except ValueError as exc:
         return _error(exc)
     p = config.params

@@ -47,7 +47,9 @@ def wanted() -> Optional[int]:
 
 
 def configure() -> Optional[int]:
-    """Give JAX's CPU backend `wanted()` devices if it has not started; returns the count set."""
+    """Give JAX's CPU backend `wanted()` devices if it has not started; returns that count, or None
+    where JAX keeps its own (a running backend keeps its devices; asking it for the count
+    it already has is not an error)."""
     import jax
 
     n = wanted()

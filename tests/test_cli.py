@@ -91,6 +91,8 @@ def test_config_file_and_option_precedence(tmp_path, fake_api, monkeypatch):
         ("[run]\nbogus = 1\n", [], "bogus"),
         ("", ["--objects", "0"], "n_objects"),
         ("", ["--trials", "0"], "n_trials"),
+        ("[run]\ndevices = 0\n", [], "devices"),
+        ("", ["--devices", "999"], "devices = 999"),
     ],
 )
 def test_bad_config_exits_2_with_one_line(tmp_path, fake_api, capsys, text, args, field):
@@ -175,3 +177,35 @@ def test_cache_directory_follows_the_environment(monkeypatch, value, expected):
     assert (None if xla_cache.cache_dir() is None else str(xla_cache.cache_dir())) == expected
     monkeypatch.delenv(xla_cache.ENV)
     assert xla_cache.cache_dir() == Path.home() / ".cache" / "bivo_jax" / "xla"
+
+
+@pytest.mark.parametrize("env, expected", [
+    ({}, "cores"),
+    ({"BIVO_CPU_DEVICES": "3"}, 3),
+    ({"BIVO_CPU_DEVICES": "3", "JAX_NUM_CPU_DEVICES": "1"}, None),  # JAX's own setting wins
+    ({"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}, None),
+])
+def test_cpu_device_count_follows_the_environment(monkeypatch, env, expected):
+    import jax
+
+    from bivo_jax import cpu_devices
+
+    n = jax.device_count()  # JAX runs in this process from here on
+
+    for key in ("BIVO_CPU_DEVICES", "JAX_NUM_CPU_DEVICES", "XLA_FLAGS"):
+        monkeypatch.delenv(key, raising=False)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    assert cpu_devices.wanted() == (cpu_devices.cores() if expected == "cores" else expected)
+    assert cpu_devices.configure() in (None, n) and jax.device_count() == n  # JAX already runs: its devices stay
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-2"])
+def test_bad_cpu_device_count_names_the_variable(monkeypatch, value):
+    from bivo_jax import cpu_devices
+
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setenv("BIVO_CPU_DEVICES", value)
+    with pytest.raises(ValueError, match=r"\$BIVO_CPU_DEVICES"):
+        cpu_devices.wanted()
