@@ -689,7 +689,8 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
             try:
                 with compile_timer() as compiling:
                     final = simulate(stack_tasks(tasks, planner.max_waypoints), params, obstacles=scene.obstacles,
-                                     replanner=replanner, trial_ids=ids, precision=settings.precision)
+                                     replanner=replanner, trial_ids=ids, precision=settings.precision,
+                                     devices=settings.devices)
             finally:
                 if hasattr(replanner, "close"):
                     replanner.close()
