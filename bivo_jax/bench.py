@@ -444,10 +444,8 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         row["state_bytes_per_trial"] = _tree_bytes(state) / batch
         row["task_bytes_per_trial"] = _tree_bytes(tasks) / batch
         # split over devices as `runner.simulate` splits it (padding rows are finished trials)
-        n_dev = runner.devices_for(batch, settings.devices) if hasattr(runner, "devices_for") else 1
-        if n_dev > 1:
-            cfg, state, tasks, _ = runner._split(cfg, state, tasks, np.arange(batch), n_dev)
-        place = (lambda x: sim.place(x, n_dev)) if hasattr(sim, "place") else (lambda x: x)
+        n_dev = runner.devices_for(batch, settings.devices)
+        cfg, state, tasks, _ = runner._split(cfg, state, tasks, np.arange(batch), n_dev)
         row["devices"] = n_dev
         jax.block_until_ready((tasks, state))
         row["prepare_s"] = time.perf_counter() - t0
@@ -476,7 +474,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             ticks = int(np.sum(np.asarray(state.t).astype(np.int64) - t_before))
             t0 = time.perf_counter()
             state, tasks = runner._serve_replans(state, tasks, params, replanner, trial_ids)
-            state, tasks = place(state), place(tasks)
+            state, tasks = sim.place(state, n_dev), sim.place(tasks, n_dev)
             return state, tasks, dt, time.perf_counter() - t0, ticks, running * n
 
         # Warm-up: the executable's first run and the tick-0 burst, when every
@@ -512,10 +510,9 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             counting = _CountingReplanner(replanner)
             with _timed_serving(runner) as serving:
                 t0 = time.perf_counter()
-                split = {"devices": settings.devices} if hasattr(runner, "devices_for") else {}
                 final = runner.simulate(full_arrs, params, obstacles=obstacles, replanner=counting,
-                                        trial_ids=np.arange(batch), precision=precision,
-                                        cfg=dataclasses.replace(cfg, devices=1) if split else cfg, **split)
+                                        trial_ids=np.arange(batch), precision=precision, cfg=cfg,
+                                        devices=settings.devices)  # it splits the batch itself
                 wall = time.perf_counter() - t0
             end = np.asarray(final["end_tick"]).astype(np.int64)
             status = np.asarray(final["status"])

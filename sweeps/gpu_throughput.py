@@ -143,7 +143,7 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
     if steady:
         out.update(_steady(cfg, sp, tasks, state, prec, iters, warm, b))
     if full:
-        out.update(_full(arrs, p, sc, prec, dataclasses.replace(cfg, devices=1), log_calls, devices))
+        out.update(_full(arrs, p, sc, prec, cfg, log_calls, devices))  # simulate splits the batch itself
     return out
 
 
