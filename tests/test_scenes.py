@@ -1,8 +1,10 @@
 """Hand-solved scenes (SPEC §5–§6), each checked event by event on the JAX
 simulator (through its trace) and on the NumPy oracle."""
 
+import functools
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -141,11 +143,17 @@ def _search_and_dense(pts):
     o.bookkeeping(0)
     dense = o.collision_run(0)
     sp, tasks, cfg, state = _prepare(stack_tasks([task], 8), P, (), jnp.float32, None)
-    one = jax_tree_index(state, 0)
-    task0 = jax_tree_index(tasks, 0)
-    one = sim.bookkeeping(one, task0, sp, cfg.mode)
-    found, k1, k2 = sim.collision_run(one, task0, sp, sim.PointArms())
+    found, k1, k2 = _first_search(cfg.mode, jax_tree_index(state, 0), jax_tree_index(tasks, 0), sp)
     return (bool(found), int(k1), int(k2)), dense
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _first_search(mode, one, task, sp):
+    """The search of a trial's first prediction (after its first bookkeeping), compiled
+    once for every scene of one shape: the scenes are arguments, not constants."""
+    from bivo_jax import sim
+
+    return sim.collision_run(sim.bookkeeping(one, task, sp, mode), task, sp, sim.PointArms())
 
 
 def test_block_search_finds_the_same_run_as_the_dense_check():
@@ -215,7 +223,7 @@ def test_slot_search_runs_each_lanes_own_search(monkeypatch, tail_lanes):
             scenes.append(pts)
     tasks_np = [scripted_task([[p[0]], [p[1]]], P.tau) for p in scenes]
     sp, tasks, cfg, state = _prepare(stack_tasks(tasks_np, 8), P, (), jnp.float32, None)
-    pre = jax.vmap(lambda s_, t: sim._predict_setup(sim.bookkeeping(s_, t, sp, cfg.mode)))(state, tasks)
+    pre = jax.jit(jax.vmap(lambda s_, t: sim._predict_setup(sim.bookkeeping(s_, t, sp, cfg.mode))))(state, tasks)
     rows = jnp.arange(len(scenes))
     due = jnp.asarray(np.arange(len(scenes)) % 8 != 7)
     monkeypatch.setattr(sim, "TAIL_DIVISOR", 12)  # 4 tail lanes, or all 48 (the accelerators' floor)
@@ -228,12 +236,12 @@ def test_slot_search_runs_each_lanes_own_search(monkeypatch, tail_lanes):
                                   (sim._search_start(s_, sp), 0))
         return n
 
-    n_trips = np.asarray(jax.vmap(trips)(pre, rows))
+    n_trips = np.asarray(jax.jit(jax.vmap(trips))(pre, rows))
     long = np.asarray(due) & (n_trips > sim.SEARCH_TRIPS)
     assert long.sum() > 2 * (len(scenes) // 12), long.sum()  # several tail rounds
     found, k1, k2 = (np.asarray(v) for v in jax.jit(
         lambda p, r, d: sim._search_slots(cfg, sp, tasks, p, r, d))(pre, rows, due))
-    own = jax.vmap(lambda s_, i: sim.collision_run(s_, sim._slot_task(tasks, i), sp, cfg.arm_model))(pre, rows)
+    own = jax.jit(jax.vmap(lambda s_, i: sim.collision_run(s_, sim._slot_task(tasks, i), sp, cfg.arm_model)))(pre, rows)
     checked = 0
     for j, task in enumerate(tasks_np):
         if not due[j]:
