@@ -231,3 +231,22 @@ def test_profile_serving_times_each_stage_of_a_serving(capsys):
     with pytest.raises(SystemExit):
         profile_serving.main(["--trials", "10", "--requests", "11"])
     assert "--requests = 11" in capsys.readouterr().err
+
+
+def test_profile_compile_compiles_each_stage_as_its_own_program(capsys):
+    """`sweeps.profile_compile` lowers and compiles stages of the loop on their own: the
+    gathered step holds the collision search (a larger program), every part compiles,
+    and an unknown part is refused by name."""
+    import json
+
+    from sweeps import profile_compile
+
+    profile_compile.main(["--batch", "64", "--parts", "gathered,search,motion"])
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    parts = row["parts"]
+    assert list(parts) == ["gathered", "search", "motion"] and row["batch"] == 64
+    for name, r in parts.items():
+        assert r["compile_s"] > 0 and r["lower_s"] > 0 and r["ops"] > 0, name
+    assert parts["gathered"]["ops"] > parts["search"]["ops"]
+    with pytest.raises(SystemExit, match="warp"):
+        profile_compile.main(["--batch", "64", "--parts", "motion,warp"])

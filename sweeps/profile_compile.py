@@ -1,0 +1,133 @@
+"""Where the simulator's compile time goes: each stage of the loop compiled on its own.
+
+    python -m sweeps.profile_compile --batch 1000 [--precision float64] [--repeat 1]
+
+Every `sim.run_chunk` executable (one per batch shape and configuration) is compiled
+before it runs: on the 2-core CPU that is seconds per shape, in `bivo run`, in the
+benchmark's compile column and in the test suite. This lowers and compiles, for the
+default pick-and-place trials (`bench.build_trials`, repeated up to the batch size),
+the whole loop and then each stage of one iteration as a program of its own:
+
+| part        | compiled                                                                   |
+|-------------|----------------------------------------------------------------------------|
+| loop        | `sim._loop`: what `run_chunk` compiles                                     |
+| iteration   | `sim._iteration`: one loop body                                            |
+| gathered    | `sim._gathered`: the due trials gathered into slots, booked and predicted  |
+| slots-book  | the slots' bookkeeping alone, gathered and scattered back (`sim._on_slots`) |
+| gather      | the gather into slots and the scatter back alone (an elementwise stand-in for the work) |
+| bookkeeping | `sim.bookkeeping` (+ `refresh_segments`) vmapped over the slots, no gather |
+| search      | `sim._search_slots` over the slots: the collision search                  |
+| motion      | `sim._tick`: one motion tick of every trial                               |
+
+The parts overlap (the loop holds the iteration, which holds the rest), so their times
+are not a decomposition; they tell which stage to look at. Output: one line per part
+with trace + lowering seconds, XLA compile seconds and the StableHLO op count (the
+program's size; deterministic, unlike the times), then one JSON line with all of it.
+`XLA_FLAGS` applies as usual, so compiler options can be compared by running this
+once per setting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+
+import jax
+import jax.numpy as jnp
+
+PARTS = ("loop", "iteration", "gathered", "slots-book", "gather", "bookkeeping", "search", "motion")
+
+
+def _programs(cfg, sp, tasks, state):
+    """part -> (function, arguments): the stages of `sim._iteration` as programs of their own."""
+    from bivo_jax import sim
+    from bivo_jax import status as st
+
+    b = state.t.shape[0]
+    k = cfg.slots(b)
+    due = state.status == st.RUNNING
+
+    def slots(s):
+        return jax.tree.map(lambda x: x[:k], s)
+
+    def book(s_, t_, i):
+        task = sim._slot_task(t_, i)
+        return sim.refresh_segments(sim.bookkeeping(s_, task, sp, cfg.mode, cfg.model), task)
+
+    def bump(x):  # stands in for the slots' work: every leaf changed, nothing computed
+        return ~x if x.dtype == jnp.bool_ else x + 1
+
+    return {
+        "loop": (lambda t_, s: sim._loop(cfg, sp, t_, s, 100, None), (tasks, state)),
+        "iteration": (lambda t_, s: sim._iteration(cfg, sp, t_, s), (tasks, state)),
+        "gathered": (lambda t_, s, d: sim._gathered(cfg, sp, t_, s, d), (tasks, state, due)),
+        "slots-book": (lambda t_, s, d: sim._on_slots(lambda sub, rows: jax.vmap(lambda a, i: book(a, t_, i))(sub, rows),
+                                                      s, d, k), (tasks, state, due)),
+        "gather": (lambda s, d: sim._on_slots(lambda sub, rows: jax.tree.map(bump, sub), s, d, k), (state, due)),
+        "bookkeeping": (lambda t_, s: jax.vmap(lambda a, i: book(a, t_, i))(slots(s), jnp.arange(k)), (tasks, state)),
+        "search": (lambda t_, s, d: sim._search_slots(cfg, sp, t_, jax.vmap(sim._predict_setup)(slots(s)),
+                                                      jnp.arange(k), d[:k]), (tasks, state, due)),
+        "motion": (lambda t_, s: sim._tick(cfg, sp, t_, s), (tasks, state)),
+    }
+
+
+def _ops(text: str) -> int:
+    return len(re.findall(r"= stablehlo\.|^\s*stablehlo\.", text, re.M))
+
+
+def profile(batch: int, precision: str = "float64", parts=PARTS, repeat: int = 1) -> dict:
+    """{part: {"lower_s", "compile_s", "ops"}} (times: the smallest of `repeat` compiles)."""
+    from bivo_jax import bench, runner
+    from bivo_jax.params import Params
+    from bivo_jax.scene import DEFAULT_SCENE
+
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown:
+        raise SystemExit(f"--parts: unknown part(s) {', '.join(unknown)}; choose from {', '.join(PARTS)}")
+    _, arrs, _ = bench.build_trials(min(batch, 64), seed=0)
+    out = {}
+    with runner._x64(precision):
+        sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, jnp.dtype(precision), None,
+                                                arrs.legs_pts.shape[2] + 2)
+        idx = jnp.arange(batch) % arrs.n_trials
+        tasks, state = (jax.tree.map(lambda x: x[idx], tree) for tree in (tasks, state))
+        programs = _programs(cfg, sp, tasks, state)
+        for part in parts:
+            fn, args = programs[part]
+            best = None
+            for _ in range(max(repeat, 1)):
+                t0 = time.perf_counter()
+                lowered = jax.jit(fn).lower(*args)  # a new jit each time: nothing is reused
+                t1 = time.perf_counter()
+                lowered.compile()
+                t2 = time.perf_counter()
+                if best is None or t2 - t1 < best[1]:
+                    best = (t1 - t0, t2 - t1)
+            out[part] = {"lower_s": round(best[0], 3), "compile_s": round(best[1], 3), "ops": _ops(lowered.as_text())}
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sweeps.profile_compile", description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=1000, help="trials in the batch (default 1000)")
+    parser.add_argument("--precision", default="float64", choices=("float32", "float64"))
+    parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated, of {', '.join(PARTS)}")
+    parser.add_argument("--repeat", type=int, default=1, help="compile each part this many times; report the fastest")
+    args = parser.parse_args(argv)
+    if args.batch < 1:
+        parser.error(f"--batch must be at least 1, got {args.batch}")
+    parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
+    res = profile(args.batch, args.precision, parts, args.repeat)
+    print(f"device {jax.default_backend()}, B = {args.batch}, {args.precision}")
+    print(f"{'part':12s} {'lower s':>8s} {'compile s':>10s} {'ops':>7s}")
+    for part, r in res.items():
+        print(f"{part:12s} {r['lower_s']:8.2f} {r['compile_s']:10.2f} {r['ops']:7d}")
+    print(json.dumps({"batch": args.batch, "precision": args.precision, "backend": jax.default_backend(),
+                      "parts": res}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
