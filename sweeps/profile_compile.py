@@ -80,8 +80,7 @@ def _ops(text: str) -> int:
 def profile(batch: int, precision: str = "float64", parts=PARTS, repeat: int = 1) -> dict:
     """{part: {"lower_s", "compile_s", "ops"}} (times: the smallest of `repeat` compiles)."""
     from bivo_jax import bench, runner
-    from bivo_jax.params import Params
-    from bivo_jax.scene import DEFAULT_SCENE
+    from sweeps.profile_stages import prepared_batch
 
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:
@@ -89,10 +88,7 @@ def profile(batch: int, precision: str = "float64", parts=PARTS, repeat: int = 1
     _, arrs, _ = bench.build_trials(min(batch, 64), seed=0)
     out = {}
     with runner._x64(precision):
-        sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, jnp.dtype(precision), None,
-                                                arrs.legs_pts.shape[2] + 2)
-        idx = jnp.arange(batch) % arrs.n_trials
-        tasks, state = (jax.tree.map(lambda x: x[idx], tree) for tree in (tasks, state))
+        sp, tasks, cfg, state = prepared_batch(arrs, batch, jnp.dtype(precision))
         programs = _programs(cfg, sp, tasks, state)
         for part in parts:
             fn, args = programs[part]

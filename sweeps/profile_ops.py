@@ -84,18 +84,13 @@ def attribute(hlo: str, trace_events: list[dict], iters: int):
 
 
 def profile(batch: int, precision: str, iters: int, warm: int, max_skip: int = 1, unique: int = 2000):
-    from bivo_jax import bench, runner, sim
-    from bivo_jax.params import Params
-    from bivo_jax.scene import DEFAULT_SCENE
+    from bivo_jax import bench, sim
+    from sweeps.profile_stages import prepared_batch
 
     with jax.enable_x64(precision == "float64"):
         _, arrs, _ = bench.build_trials(min(batch, unique))
-        sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, jnp.dtype(precision), None,
-                                                arrs.legs_pts.shape[2] + 2)
+        sp, tasks, cfg, state = prepared_batch(arrs, batch, jnp.dtype(precision))
         cfg = dataclasses.replace(cfg, max_skip=max_skip)
-        idx = jnp.arange(batch) % arrs.n_trials
-        tasks = jax.tree.map(lambda x: x[idx], tasks)
-        state = jax.tree.map(lambda x: x[idx], state)
         compiled = sim.run_chunk.lower(cfg, sp, tasks, state, iters).compile()
         state = jax.block_until_ready(compiled(sp, tasks, state, warm))
         with tempfile.TemporaryDirectory() as tmp:

@@ -54,22 +54,28 @@ def _patched(variant: str):
     return saved
 
 
-def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: int, slots: int = 0,
-            max_skip: int = 1) -> dict:
-    from bivo_jax import runner, sim
+def prepared_batch(arrs, batch: int, dtype):
+    """`runner._prepare` on `arrs` (default parameters and scene), its trials repeated up to
+    `batch` rows: (sp, tasks, cfg, state), as the profiling sweeps run the core."""
+    from bivo_jax import runner
     from bivo_jax.params import Params
     from bivo_jax.scene import DEFAULT_SCENE
+
+    sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, dtype, None,
+                                            arrs.legs_pts.shape[2] + 2)
+    idx = jnp.arange(batch) % arrs.n_trials
+    return sp, jax.tree.map(lambda x: x[idx], tasks), cfg, jax.tree.map(lambda x: x[idx], state)
+
+
+def measure(variant: str, arrs, batch: int, precision: str, iters: int, warm: int, slots: int = 0,
+            max_skip: int = 1) -> dict:
+    from bivo_jax import sim
 
     saved = _patched(variant)
     try:
         jax.clear_caches()
-        dtype = jnp.dtype(precision)
-        sp, tasks, cfg, state = runner._prepare(arrs, Params(), DEFAULT_SCENE.obstacles, dtype, None,
-                                                arrs.legs_pts.shape[2] + 2)
+        sp, tasks, cfg, state = prepared_batch(arrs, batch, jnp.dtype(precision))
         cfg = dataclasses.replace(cfg, predict_slots=slots, max_skip=max_skip)
-        idx = jnp.arange(batch) % arrs.n_trials
-        tasks = jax.tree.map(lambda x: x[idx], tasks)
-        state = jax.tree.map(lambda x: x[idx], state)
         compiled = sim.run_chunk.lower(cfg, sp, tasks, state, iters).compile()
         state = compiled(sp, tasks, state, warm)
         jax.block_until_ready(state)

@@ -134,7 +134,6 @@ def _search_and_dense(pts):
     per-tick run (None if none), at tick 0 of the two-polyline scene `pts`."""
     import jax.numpy as jnp
 
-    from bivo_jax import sim
     from bivo_jax.oracle import Oracle
     from bivo_jax.runner import _prepare
 
