@@ -523,7 +523,7 @@ def _merge(mask, new, old):
 
 
 def _set(arr, a, value, where=True):
-    """arr with row a (a static arm index) set to value where `where`: a select, not a
+    """arr with row a (an arm index, static or traced) set to value where `where`: a select, not a
     scatter (under vmap a scatter into a (B, 2) field is a separate, slow loop on the CPU)."""
     hit = (jnp.arange(arr.shape[0]) == a) & where
     return jnp.where(hit.reshape(hit.shape + (1,) * (arr.ndim - 1)), value, arr).astype(arr.dtype)
@@ -555,7 +555,7 @@ def _choose_slow_arm(st_: State) -> jax.Array:
 # ---- (1) bookkeeping ----------------------------------------------------------------
 
 
-def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int, model: int) -> State:
+def _bookkeep_arm(st_: State, a: jax.Array, task: Task, sp: SimParams, mode: int, model: int) -> State:
     t = st_.t
     running = st_.status == st.RUNNING
     p_steps = task.script_legs.shape[1]
@@ -655,8 +655,9 @@ def _bookkeep_arm(st_: State, a: int, task: Task, sp: SimParams, mode: int, mode
 def bookkeeping(st_: State, task: Task, sp: SimParams, mode: int, model: int = VO) -> State:
     """SPEC §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
     run_it = ~st_.booked & (st_.status == st.RUNNING)
-    new = _bookkeep_arm(st_, 0, task, sp, mode, model)
-    new = _bookkeep_arm(new, 1, task, sp, mode, model)
+    # arm 1, then arm 2, as one loop body with a traced arm index: the state machine is
+    # compiled once instead of twice (a third of the loop's compile), and runs faster too
+    new = jax.lax.fori_loop(0, 2, lambda a, s: _bookkeep_arm(s, a, task, sp, mode, model), st_)
     both_done = jnp.all(new.phase == DONE)
     new = _finish(new, st.OK, new.t, both_done)
     new = _finish(new, st.TIMEOUT, new.t, new.t >= sp.max_ticks)
