@@ -838,8 +838,7 @@ def _search_trips(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, c:
 
 def _slow_down(st_: State, slow, mu, c_fast, where, sp: SimParams) -> State:
     rate = natlog_rate(mu, sp)
-    for a in range(2):
-        st_ = _anchor(st_, a, where & (slow == a), ADJUSTED, mu, rate)
+    st_ = _anchor(st_, slow, where, ADJUSTED, mu, rate)  # slow: a traced arm index
     new_episode = where & (st_.episode_arm != slow)
     return st_.replace(
         slow=jnp.where(where, slow, st_.slow),
@@ -1137,8 +1136,7 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & advanced[fast] & reached
     safe_slow = jnp.clip(slow, 0, 1)
     st_ = st_.replace(estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop))
-    for a in range(2):
-        st_ = _anchor(st_, a, reset & (slow == a))
+    st_ = _anchor(st_, slow, reset)  # slow: a traced arm index (-1: none, and then no reset)
     st_ = st_.replace(
         slow=jnp.where(reset, -1, st_.slow),
         c_fast=jnp.where(reset, jnp.inf, st_.c_fast),
@@ -1433,10 +1431,13 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
         due = due | ((state.status == st.RUNNING) & state.pending)
     state = _gathered(cfg, sp, tasks, state, due)
     state = _tick(cfg, sp, tasks, state)
-    for _ in range(cfg.motion_ticks() - 1):
-        state, _ = _book_quiet(cfg, sp, state)
-        state = _tick(cfg, sp, tasks, state)
-    return state
+
+    def more(_, s):
+        s, _ = _book_quiet(cfg, sp, s)
+        return _tick(cfg, sp, tasks, s)
+
+    # the further ticks as one loop body: the motion is compiled twice, not once per tick
+    return jax.lax.fori_loop(0, cfg.motion_ticks() - 1, more, state) if cfg.motion_ticks() > 1 else state
 
 
 def _loop(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended):

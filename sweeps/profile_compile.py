@@ -30,6 +30,7 @@ once per setting.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import time
@@ -77,7 +78,7 @@ def _ops(text: str) -> int:
     return len(re.findall(r"= stablehlo\.|^\s*stablehlo\.", text, re.M))
 
 
-def profile(batch: int, precision: str = "float64", parts=PARTS, repeat: int = 1) -> dict:
+def profile(batch: int, precision: str = "float64", parts=PARTS, repeat: int = 1, ticks_per_iteration: int = 0) -> dict:
     """{part: {"lower_s", "compile_s", "ops"}} (times: the smallest of `repeat` compiles)."""
     from bivo_jax import bench, runner
     from sweeps.profile_stages import prepared_batch
@@ -89,6 +90,7 @@ def profile(batch: int, precision: str = "float64", parts=PARTS, repeat: int = 1
     out = {}
     with runner._x64(precision):
         sp, tasks, cfg, state = prepared_batch(arrs, batch, jnp.dtype(precision))
+        cfg = dataclasses.replace(cfg, ticks_per_iteration=ticks_per_iteration)
         programs = _programs(cfg, sp, tasks, state)
         for part in parts:
             fn, args = programs[part]
@@ -110,13 +112,18 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=1000, help="trials in the batch (default 1000)")
     parser.add_argument("--precision", default="float64", choices=("float32", "float64"))
     parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated, of {', '.join(PARTS)}")
+    parser.add_argument("--ticks-per-iteration", type=int, default=0,
+                        help="SimConfig.ticks_per_iteration of the loop and iteration parts (default 0: the backend's)")
     parser.add_argument("--repeat", type=int, default=1, help="compile each part this many times; report the fastest")
     args = parser.parse_args(argv)
     if args.batch < 1:
         parser.error(f"--batch must be at least 1, got {args.batch}")
+    if args.ticks_per_iteration < 0:
+        parser.error(f"--ticks-per-iteration must be 0 (the backend's) or more, got {args.ticks_per_iteration}")
     parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
-    res = profile(args.batch, args.precision, parts, args.repeat)
-    print(f"device {jax.default_backend()}, B = {args.batch}, {args.precision}")
+    res = profile(args.batch, args.precision, parts, args.repeat, args.ticks_per_iteration)
+    print(f"device {jax.default_backend()}, B = {args.batch}, {args.precision}, ticks per iteration "
+          f"{args.ticks_per_iteration or 'auto'}")
     print(f"{'part':12s} {'lower s':>8s} {'compile s':>10s} {'ops':>7s}")
     for part, r in res.items():
         print(f"{part:12s} {r['lower_s']:8.2f} {r['compile_s']:10.2f} {r['ops']:7d}")
