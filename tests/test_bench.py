@@ -250,3 +250,15 @@ def test_profile_compile_compiles_each_stage_as_its_own_program(capsys):
     assert parts["gathered"]["ops"] > parts["search"]["ops"]
     with pytest.raises(SystemExit, match="warp"):
         profile_compile.main(["--batch", "64", "--parts", "motion,warp"])
+
+
+def test_an_iterations_further_motion_ticks_compile_as_one_loop_body():
+    """Ticks 2 … n of an iteration are one loop body: the program is the same size for
+    2 and 3 ticks per iteration (unrolled, every tick would add a motion tick's ops)."""
+    from sweeps import profile_compile
+
+    ops = {n: profile_compile.profile(64, "float64", ("iteration",), ticks_per_iteration=n)["iteration"]["ops"]
+           for n in (2, 3)}
+    assert ops[2] == ops[3] > 0
+    with pytest.raises(SystemExit):
+        profile_compile.main(["--batch", "64", "--ticks-per-iteration", "-1"])
