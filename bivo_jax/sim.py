@@ -529,7 +529,7 @@ def _set(arr, a, value, where=True):
     return jnp.where(hit.reshape(hit.shape + (1,) * (arr.ndim - 1)), value, arr).astype(arr.dtype)
 
 
-def _anchor(st_: State, a: int, where, mode=FREE, mu=None, rate=None) -> State:
+def _anchor(st_: State, a: int | jax.Array, where, mode=FREE, mu=None, rate=None) -> State:
     zero = jnp.zeros((), st_.mu.dtype)
     return st_.replace(
         anchor_s=_set(st_.anchor_s, a, st_.s[a], where),
@@ -555,7 +555,7 @@ def _choose_slow_arm(st_: State) -> jax.Array:
 # ---- (1) bookkeeping ----------------------------------------------------------------
 
 
-def _bookkeep_arm(st_: State, a: jax.Array, task: Task, sp: SimParams, mode: int, model: int) -> State:
+def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mode: int, model: int) -> State:
     t = st_.t
     running = st_.status == st.RUNNING
     p_steps = task.script_legs.shape[1]
