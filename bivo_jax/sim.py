@@ -1135,9 +1135,12 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     reached = st_.s[fast] >= st_.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
     reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & advanced[fast] & reached
     safe_slow = jnp.clip(slow, 0, 1)
-    st_ = st_.replace(estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop))
-    st_ = _anchor(st_, slow, reset)  # slow: a traced arm index (-1: none, and then no reset)
+    # The slow arm's return to v0 is not written here: the prediction the reset asks for
+    # (`pending`) re-anchors every arm not at v0 (`_predict_setup`) before the trial moves
+    # again, with the same values, and nothing before it reads the anchor. Writing it here
+    # too would cost five selects over the whole batch on every tick.
     st_ = st_.replace(
+        estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop),
         slow=jnp.where(reset, -1, st_.slow),
         c_fast=jnp.where(reset, jnp.inf, st_.c_fast),
         pending=st_.pending | reset,
