@@ -1098,8 +1098,11 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     moving = st_.phase == MOVE
     # (3) emergency stop on the positions at the start of the tick
     sep = arm_model.separation(st_.pos)
+    # the adjusted trials' rule (the slow arm stops within the safety radius) and the
+    # others' (a proximity release, then a proximity stop) never meet in one trial, so
+    # the two stops are one `_stop` of the arm each rule picks
     adj = st_.slow >= 0
-    st_ = _stop(st_, st_.slow, adj & (sep <= sp.safety_radius) & live)
+    adj_stop = adj & (sep <= sp.safety_radius) & live
     release = ~adj & (st_.prox_arm >= 0) & (sep > sp.detection_range) & live
     st_ = st_.replace(
         estop=jnp.where(release, st_.estop & (jnp.arange(2) != st_.prox_arm), st_.estop),
@@ -1108,7 +1111,7 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     cand = _choose_slow_arm(st_)
     prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & moving[cand]
     prox &= live
-    st_ = _stop(st_, cand, prox)
+    st_ = _stop(st_, jnp.where(adj, st_.slow, cand), adj_stop | prox)
     st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=jnp.where(live, sep, st_.prev_sep))
     # (4) step lengths from the velocity functions, then the fast-arm hold
     can = moving & ~st_.estop & live
