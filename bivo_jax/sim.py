@@ -184,6 +184,10 @@ class State:
     in [seg_lo, seg_hi) of the current path (empty after a path change); a tick
     whose step leaves it waits (seg_due) for the next gathered step to look up
     the segment at seg_want, so the motion itself never gathers from the path table.
+    req_*: a suspended trial's request to the host planner. A deadlock's temporary
+    obstacle (SPEC §6) lives only in its request (req_center): no later replan and
+    nothing in the loop treat it as an obstacle, so "removed by a prediction that finds
+    no run" changes nothing that can be observed, and it has no field of its own.
     """
 
     phase: jax.Array
@@ -222,8 +226,6 @@ class State:
     in_env: jax.Array
     pending: jax.Array
     booked: jax.Array
-    temp_active: jax.Array
-    temp_center: jax.Array
     req_kind: jax.Array
     req_arm: jax.Array
     req_center: jax.Array
@@ -485,8 +487,6 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         in_env=f2,
         pending=jnp.asarray(False),
         booked=jnp.asarray(False),
-        temp_active=jnp.asarray(False),
-        temp_center=jnp.zeros(3, dtype),
         req_kind=i0,
         req_arm=i0,
         req_center=jnp.zeros(3, dtype),
@@ -911,7 +911,6 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
         slow=jnp.where(clear, -1, st_.slow),
         c_fast=jnp.where(clear, jnp.inf, st_.c_fast),
         episode_arm=jnp.where(clear, -1, st_.episode_arm),
-        temp_active=st_.temp_active & ~clear,
     )
 
 
@@ -1157,8 +1156,6 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         deadlock_ticks=jnp.where(deadlock, 0, dl),
         velocity_adjustments=st_.velocity_adjustments - (deadlock & (st_.episode_arm >= 0)),
         episode_arm=jnp.where(deadlock, -1, st_.episode_arm),
-        temp_active=st_.temp_active | deadlock,
-        temp_center=jnp.where(deadlock, st_.pos[stopped], st_.temp_center),
         status=jnp.where(deadlock, st.SUSPENDED, st_.status),
         req_kind=jnp.where(deadlock, REQ_DEADLOCK, st_.req_kind),
         req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
