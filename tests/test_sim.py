@@ -124,6 +124,32 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
     assert checked > 500 and events > 0
 
 
+def test_state_invariants_the_tick_relies_on(trials64):
+    """At 40 points of a run, in every running trial: an e-stopped arm is inside an
+    e-stop episode (what `emergency_stops` counts), and an arm off v0 is the slow arm of
+    the active adjustment or awaits the prediction that re-anchors it (a velocity reset
+    leaves the anchor to that prediction)."""
+    import jax.numpy as jnp
+
+    cfg = sim.SimConfig(max_skip=1)
+    sp, tasks, cfg, state = runner._prepare(stack_tasks(trials64[:32], 8), P, DEFAULT_SCENE.obstacles, jnp.float64,
+                                            cfg, 16)
+    off_v0_seen = estop_seen = 0
+    for _ in range(40):
+        state = sim.run_chunk(cfg, sp, tasks, state, 437)
+        state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(32))
+        running = np.asarray(state.status) == st.RUNNING
+        estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
+        assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
+        off_v0 = np.asarray(state.mode) != sim.FREE
+        is_slow = np.asarray(state.slow)[:, None] == np.arange(2)
+        awaiting = np.asarray(state.pending)[:, None]
+        assert not (off_v0 & ~is_slow & ~awaiting)[running].any(), "an arm off v0 that is neither slow nor re-anchored"
+        off_v0_seen += int(off_v0[running].sum())
+        estop_seen += int(estop[running].sum())
+    assert off_v0_seen > 0 and estop_seen > 0
+
+
 @pytest.mark.parametrize("model,precision", [("vo", "float64"), ("vo", "float32"), ("independent", "float64"),
                                              ("hcsm", "float64"), ("sequential", "float64")])
 def test_fast_forward_changes_no_row(trials64, model, precision):
