@@ -93,6 +93,19 @@ def test_automatic_schedule_is_the_backends_and_explicit_values_win():
     assert sim.SimConfig(predict_slots=7).slots(1000) == 7
 
 
+def _prepared(trials, cfg, dtype):
+    return runner._prepare(stack_tasks(trials, 8), P, DEFAULT_SCENE.obstacles, dtype, cfg, 16)
+
+
+def _through_a_run(sp, cfg, tasks, state, points=40, chunk=437):
+    """(state, tasks) at the ends of `points` device calls of `chunk` iterations, each
+    call's replans served by `retreat_straight`."""
+    for _ in range(points):
+        state = sim.run_chunk(cfg, sp, tasks, state, chunk)
+        state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(state.t.shape[0]))
+        yield state, tasks
+
+
 @pytest.mark.parametrize("model", ["vo", "hcsm", "sequential"])
 def test_skipped_bookkeeping_is_a_no_op(trials64, model):
     """Where `booking_due` is False, the full bookkeeping changes nothing but `booked`:
@@ -100,17 +113,12 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
     import jax
     import jax.numpy as jnp
 
-    from bivo_jax import runner
-
     cfg = sim.SimConfig(model=sim.MODELS[model], max_skip=1)  # tick by tick: the 40 looks are spread over the run
-    sp, tasks, cfg, state = runner._prepare(stack_tasks(trials64[:32], 8), P, DEFAULT_SCENE.obstacles, jnp.float32,
-                                            cfg, 16)
+    sp, tasks, cfg, state = _prepared(trials64[:32], cfg, jnp.float32)
     book = jax.jit(jax.vmap(lambda s, t: sim.bookkeeping(s, t, sp, cfg.mode, cfg.model)))
     due_fn = jax.jit(jax.vmap(lambda s: sim.booking_due(s, sp, cfg.model)))
     checked = events = 0
-    for _ in range(40):
-        state = sim.run_chunk(cfg, sp, tasks, state, 437)
-        state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(32))
+    for state, tasks in _through_a_run(sp, cfg, tasks, state):
         due = np.asarray(due_fn(state))
         quiet = ~due & (np.asarray(state.status) == st.RUNNING) & ~np.asarray(state.booked)
         booked = book(state, tasks)
@@ -131,13 +139,9 @@ def test_state_invariants_the_tick_relies_on(trials64):
     leaves the anchor to that prediction)."""
     import jax.numpy as jnp
 
-    cfg = sim.SimConfig(max_skip=1)
-    sp, tasks, cfg, state = runner._prepare(stack_tasks(trials64[:32], 8), P, DEFAULT_SCENE.obstacles, jnp.float64,
-                                            cfg, 16)
+    sp, tasks, cfg, state = _prepared(trials64[:32], sim.SimConfig(max_skip=1), jnp.float64)
     off_v0_seen = estop_seen = 0
-    for _ in range(40):
-        state = sim.run_chunk(cfg, sp, tasks, state, 437)
-        state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(32))
+    for state, _ in _through_a_run(sp, cfg, tasks, state):
         running = np.asarray(state.status) == st.RUNNING
         estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
         assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
