@@ -9,6 +9,8 @@
 | `planning`  | plans/s per planner x scene x workers x shortcut x cache (cold, warm)      |
 | `e2e`       | one pick-and-place cell, split into planning (legs, then deadlock          |
 |             | replans), simulation and reporting                                         |
+| `profile`   | where one loop iteration's time goes (JAX profiler, one device, the        |
+|             | largest B up to 10^4): by part of the iteration and by function            |
 
 Methodology (docs/benchmarks.md repeats it for readers of the numbers):
 
@@ -37,7 +39,7 @@ Methodology (docs/benchmarks.md repeats it for readers of the numbers):
   device `peak_bytes_in_use`); sizes run in increasing order.
 
 Public API: `BenchSettings`, `run_benchmark(settings) -> dict` (the report),
-the parts `bench_simulator`, `bench_oracle`, `bench_planning`, `bench_e2e`,
+the parts `bench_simulator`, `bench_oracle`, `bench_planning`, `bench_e2e`, `bench_profile`,
 `evaluate_targets`, `format_report`, `write_markdown`, and `main(argv)` /
 `add_arguments` + `run_from_args` for the CLI. Nothing here is jitted; JAX and
 OMPL are imported inside the functions so that `bivo --help` stays light.
@@ -105,6 +107,8 @@ class BenchSettings:
       max_skip: `sim.SimConfig.max_skip` of the simulator part.
       devices: the most devices a simulator batch is split over (`runner.devices_for`;
       None: all of the default backend's, as `runner.simulate` does).
+      profile: run the profile part (where an iteration's time goes, `bench_profile`);
+      profile_iterations, profile_warmup: its traced iterations and those before them.
     """
 
     sizes: tuple[int, ...] = DEFAULT_SIZES
@@ -126,6 +130,9 @@ class BenchSettings:
     e2e_workers: Optional[int] = None
     max_skip: int = 1  # sim.SimConfig.max_skip (1: tick by tick, the default)
     devices: Optional[int] = None
+    profile: bool = True
+    profile_iterations: int = 50
+    profile_warmup: int = 300
 
     def __post_init__(self):
         sizes = tuple(sorted({int(b) for b in self.sizes}))
@@ -134,7 +141,7 @@ class BenchSettings:
         object.__setattr__(self, "sizes", sizes)
         for name, lo in [("iterations", 1), ("warmup", 0), ("chunk", 1), ("full_run_max", 0), ("unique_trials", 1),
                          ("oracle_trials", 0), ("plan_requests", 1), ("e2e_trials", 1), ("e2e_batch", 1),
-                         ("max_skip", 0)]:
+                         ("max_skip", 0), ("profile_iterations", 1), ("profile_warmup", 0)]:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} = {v!r}: must be an integer >= {lo}")
@@ -150,7 +157,8 @@ class BenchSettings:
     def quick(cls, **changes) -> "BenchSettings":
         """Tiny sizes for tests and smoke runs: seconds, not minutes (plus compiles)."""
         base = dict(sizes=QUICK_SIZES, iterations=200, warmup=64, chunk=100, full_run_max=16, unique_trials=16,
-                    oracle_trials=2, plan_requests=2, plan_workers=(1,), e2e_trials=50, e2e_batch=50)
+                    oracle_trials=2, plan_requests=2, plan_workers=(1,), e2e_trials=50, e2e_batch=50,
+                    profile_iterations=10, profile_warmup=20)
         base.update(changes)
         return cls(**base)
 
@@ -733,6 +741,44 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     }
 
 
+# ---- 5. where an iteration's time goes ------------------------------------------------------
+
+PROFILE_MAX_BATCH = 10_000  # the profile runs at the largest size up to this (the CPU target's size)
+PROFILE_TOP = 12  # functions listed
+
+
+def bench_profile(arrs, settings: BenchSettings) -> dict:
+    """Where one loop iteration's time goes: the JAX profiler's trace of
+    `settings.profile_iterations` iterations of `sim.run_chunk` on one device (after
+    `profile_warmup`), at the largest size up to `PROFILE_MAX_BATCH`, every XLA op's time
+    given to the `bivo_jax` function it was traced from (`sweeps.profile_ops`) and to the
+    part of the iteration it belongs to (`sweeps.profile_ops.STAGES`). ms are per iteration,
+    summed over the attributed ops; the sum is below the iteration's wall time (the gaps
+    between ops are nobody's)."""
+    from sweeps import profile_ops
+
+    from .runner import resolve_precision
+
+    batch = max([b for b in settings.sizes if b <= PROFILE_MAX_BATCH] or [min(settings.sizes)])
+    precision = resolve_precision(settings.precision)
+    total, by_fn, by_line, by_op = profile_ops.profile(batch, precision, settings.profile_iterations,
+                                                       settings.profile_warmup, settings.max_skip, arrs=arrs)
+    stages = profile_ops.by_stage(by_op, batch)
+    return {
+        "batch": batch,
+        "precision": precision,
+        "devices": 1,
+        "iterations": settings.profile_iterations,
+        "warmup": settings.profile_warmup,
+        "ms_per_iteration": total,
+        "stages": [{"stage": k, "ms": v, "share": v / total if total > 0 else None,
+                    "what": profile_ops.STAGES[k]} for k, v in stages.items()],
+        "functions": [{"function": fn, "ms": ms, "share": ms / total if total > 0 else None}
+                      for fn, ms in by_fn.most_common(PROFILE_TOP)],
+        "lines": [{"line": line, "function": fn, "ms": ms} for (fn, line), ms in by_line.most_common(PROFILE_TOP)],
+    }
+
+
 # ---- the whole run ------------------------------------------------------------------------
 
 
@@ -777,6 +823,14 @@ def run_benchmark(settings: BenchSettings) -> dict:
     report["simulator"] = rows
     report["agreement"] = _agreement(rows, oracle)
 
+    report["profile"] = None
+    if settings.profile:
+        _log("profile: where an iteration's time goes")
+        try:
+            report["profile"] = bench_profile(arrs, settings)
+        except Exception as exc:  # a backend whose profiler writes no trace: keep the rest
+            _log(f"profile failed: {type(exc).__name__}: {exc}")
+            report["profile"] = {"error": f"{type(exc).__name__}: {exc}"}
     if settings.planning:
         _log("planning")
         report["planning"] = bench_planning(settings)
@@ -867,7 +921,7 @@ def evaluate_targets(report: dict) -> list[dict]:
             f"{report['machine']['cpu_count']} cores" + ("" if at else "; B = 10^4 not run"))
         v = at[0].get("oracle_ratio") if at else None
         add("CPU: simulator / oracle at 10^4 trials", v, f">= {TARGET_CPU_ORACLE_RATIO:.0f}x",
-            None if v is None else v >= TARGET_CPU_ORACLE_RATIO)
+            None if v is None else v >= TARGET_CPU_ORACLE_RATIO, _profile_note(report.get("profile")))
     else:
         big = [r for r in rows if r["batch"] >= 100_000 and r.get("trial_ticks_per_s")]
         v = max((r["trial_ticks_per_s"] for r in big), default=None)
@@ -893,6 +947,15 @@ def evaluate_targets(report: dict) -> list[dict]:
     return out
 
 
+def _profile_note(prof: Optional[dict]) -> str:
+    """Where the time goes, in one line, for a target's note ('' without a profile)."""
+    if not prof or "error" in prof:
+        return ""
+    parts = ", ".join(f"{p['stage']} {_pct(p['share'])}" for p in prof["stages"])
+    dearest = ", ".join(f["function"] for f in prof["functions"][:3])
+    return f"profile at B = {prof['batch']}: {parts}; dearest functions {dearest}"
+
+
 # ---- output ---------------------------------------------------------------------------------
 
 
@@ -909,6 +972,10 @@ def _g(x, digits: int = 3) -> str:
         mantissa, exponent = text.split("e")
         return f"{mantissa}e{int(exponent)}"
     return text
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f} %"
 
 
 def _mib(x) -> str:
@@ -943,6 +1010,16 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
     out.append(("Simulator", _table(
         ["B", "precision", "compile s", "trial-ticks/s", "ticks/iter", "trials/s", "× oracle", "state B/trial",
          "task B/trial", "host peak RSS", "device peak", "full run s"], sim_rows, markdown)))
+    prof = report.get("profile")
+    if prof and "error" not in prof:
+        title = (f"Where an iteration's time goes (B = {prof['batch']}, {prof['precision']}, one device, "
+                 f"{prof['iterations']} iterations traced by the JAX profiler: {_g(prof['ms_per_iteration'])} ms "
+                 f"per iteration in ops)")
+        rows_ = [[f"part: {p['stage']}", _g(p["ms"]), _pct(p["share"])] for p in prof["stages"]]
+        rows_ += [[f"`{f['function']}`" if markdown else f["function"], _g(f["ms"]), _pct(f["share"])]
+                  for f in prof["functions"]]
+        out.append((title, _table(["part / function (innermost bivo_jax frame)", "ms per iteration", "share"],
+                                  rows_, markdown)))
     o = report.get("oracle")
     if o:
         out.append(("NumPy oracle", _table(
@@ -1133,6 +1210,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"write/replace this run's section in FILE.md (default {DEFAULT_DOC})")
     parser.add_argument("--skip-planning", action="store_true", help="no planning part")
     parser.add_argument("--skip-e2e", action="store_true", help="no end-to-end part")
+    parser.add_argument("--skip-profile", action="store_true",
+                        help="no profile part (where an iteration's time goes, by the JAX profiler)")
     parser.add_argument("--oracle-trials", type=int, metavar="K", help="trials the NumPy oracle runs (default 20)")
     parser.add_argument("--e2e-trials", type=int, metavar="N", help="trials of the end-to-end cell (default 10000)")
     parser.add_argument("--iterations", type=int, metavar="N", help="steady-state iterations per size (default 2000)")
@@ -1159,7 +1238,8 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
         "max_skip": getattr(args, "max_skip", None), "devices": getattr(args, "devices", None),
     }
     changes = {k: v for k, v in changes.items() if v is not None}
-    changes.update(precision=args.precision, planning=not args.skip_planning, e2e=not args.skip_e2e)
+    changes.update(precision=args.precision, planning=not args.skip_planning, e2e=not args.skip_e2e,
+                   profile=not getattr(args, "skip_profile", False))
     return BenchSettings.quick(**changes) if args.quick else BenchSettings(**changes)
 
 

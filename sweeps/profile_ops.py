@@ -8,7 +8,8 @@ Runs `sim.run_chunk` on the default pick-and-place trials (`bench.build_trials`,
 repeated up to the batch size) for `--warm` iterations, then `--iters` more under
 `jax.profiler.trace`. The compiled module's HLO text names, for every op, the
 stack frame it came from (its FileLocations / StackFrames tables); the trace
-gives every op's duration. Output: ms per loop iteration by function (the
+gives every op's duration. Output: ms per loop iteration by part of the iteration
+(`STAGES`: ops over the whole batch, over the slots, loop control), by function (the
 innermost `bivo_jax` frame) and by source line, largest first, then (`--ops N`)
 the N dearest XLA ops themselves (mostly fusions) with their output shapes.
 Ops from fusions that XLA merged across functions are attributed to the fusion's root.
@@ -63,6 +64,27 @@ def source_map(hlo: str) -> dict[str, list[tuple[str, str, int]]]:
     return {m.group(1): stack(int(m.group(2))) for m in re.finditer(r"%([\w.\-]+) = .*?stack_frame_id=(\d+)", hlo)}
 
 
+# The parts of a loop iteration that `stage` tells apart.
+STAGES = {
+    "whole batch": "ops over every trial: the motion ticks (steps 3-8) and the check for due bookkeeping",
+    "slots": "ops over the slots: bookkeeping and predictions of the due trials, their gather and scatter",
+    "loop": "loop control and scalars",
+}
+
+
+def stage(function: str, shape: str, batch: int) -> str:
+    """The part of an iteration (`STAGES`) an op belongs to, from its function and output shape:
+    the slots' gather and scatter (`sim._on_slots`) are slot work whatever their shape; other
+    ops whose output has the batch as its first axis run over every trial; the rest with an
+    array shape run over the slots."""
+    if function.startswith("_on_slots") or function.startswith("_gathered"):
+        return "slots"
+    lead = re.match(r"\w+\[(\d+)", shape)
+    if lead is None:
+        return "loop"
+    return "whole batch" if int(lead.group(1)) == batch else "slots"
+
+
 def attribute(hlo: str, trace_events: list[dict], iters: int):
     """(ms per iteration attributed, by function, by function:line, by op) from a trace's
     events; by op: (op name, output shape, function:line) -> ms per iteration."""
@@ -83,12 +105,23 @@ def attribute(hlo: str, trace_events: list[dict], iters: int):
     return total, by_fn, by_line, by_op
 
 
-def profile(batch: int, precision: str, iters: int, warm: int, max_skip: int = 1, unique: int = 2000):
+def by_stage(by_op, batch: int) -> collections.Counter:
+    """ms per iteration per part of the iteration (`STAGES`), from `attribute`'s by-op counts."""
+    out = collections.Counter({name: 0.0 for name in STAGES})
+    for (_, shape, where), ms in by_op.items():
+        out[stage(where.split(" ", 1)[-1], shape, batch)] += ms
+    return out
+
+
+def profile(batch: int, precision: str, iters: int, warm: int, max_skip: int = 1, unique: int = 2000, arrs=None):
+    """`attribute` of `iters` iterations of `sim.run_chunk` on one device, after `warm`, on the
+    default trials (`arrs`: these trials instead), repeated up to `batch` rows."""
     from bivo_jax import bench, sim
     from sweeps.profile_stages import prepared_batch
 
     with jax.enable_x64(precision == "float64"):
-        _, arrs, _ = bench.build_trials(min(batch, unique))
+        if arrs is None:
+            _, arrs, _ = bench.build_trials(min(batch, unique))
         sp, tasks, cfg, state = prepared_batch(arrs, batch, jnp.dtype(precision))
         cfg = dataclasses.replace(cfg, max_skip=max_skip)
         compiled = sim.run_chunk.lower(cfg, sp, tasks, state, iters).compile()
@@ -117,6 +150,9 @@ def main(argv=None) -> int:
     total, by_fn, by_line, by_op = profile(args.batch, args.precision, args.iters, args.warm, args.max_skip)
     print(f"device {jax.devices()[0].device_kind}, B = {args.batch}, {args.precision}: "
           f"{total:.3f} ms per iteration in attributed ops")
+    print("by part of the iteration:")
+    for name, ms in by_stage(by_op, args.batch).items():
+        print(f"  {ms:8.3f} ms  {name}: {STAGES[name]}")
     print("by function:")
     for fn, ms in by_fn.most_common(args.top):
         print(f"  {ms:8.3f} ms  {fn}")

@@ -72,11 +72,26 @@ def test_report_has_every_part_with_positive_finite_numbers(quick_report):
     names = [t["target"] for t in report["targets"]]
     assert any("state per trial" in n for n in names)
 
+    # the profile: the largest size up to 10^4, every attributed ms in exactly one part
+    prof = report["profile"]
+    assert prof["batch"] == 8 and prof["devices"] == 1 and prof["iterations"] == 10
+    assert positive(prof["ms_per_iteration"])
+    parts = {p["stage"]: p for p in prof["stages"]}
+    assert set(parts) == {"whole batch", "slots", "loop"}
+    assert sum(p["ms"] for p in parts.values()) == pytest.approx(prof["ms_per_iteration"])
+    assert positive(parts["whole batch"]["ms"]) and positive(parts["slots"]["ms"])
+    fns = [f["ms"] for f in prof["functions"]]
+    assert fns == sorted(fns, reverse=True) and all(positive(ms) for ms in fns)
+    assert sum(fns) <= prof["ms_per_iteration"] * (1 + 1e-9)
+    assert any(f["function"] == "advance" for f in prof["functions"])  # the motion is always traced
+    assert "profile at B = 8" in next(t["note"] for t in report["targets"] if "oracle" in t["target"])
+
 
 def test_markdown_block_is_replaced_not_duplicated_and_keeps_other_text(quick_report):
     report, doc = quick_report
     text = doc.read_text()
     assert "Hand-written text." in text and ("## CPU (" in text or "## GPU (" in text)
+    assert "Where an iteration's time goes (B = 8" in text and "| part: slots |" in text
     again = bench.upsert_markdown(text, report)
     assert again == text  # same machine and precision: replaced in place
     other = json.loads(json.dumps(report))
@@ -161,6 +176,25 @@ def test_profile_ops_attributes_op_time_to_source_lines():
     assert {op for op, _, _ in by_op} == ours and all(ms == pytest.approx(0.5) for ms in by_op.values())
     assert all(re.fullmatch(r"f32\[[\d,]*\]\S*", shape) for _, shape, _ in by_op)
     assert all(re.fullmatch(r"sim\.py:\d+ _norm", where) for _, _, where in by_op)
+
+
+def test_profile_stage_of_an_op_from_its_function_and_shape():
+    """`sweeps.profile_ops.stage`: the slots' gather and scatter are slot work at any shape;
+    otherwise the first axis tells the whole batch from the slots; tuples and scalars are loop."""
+    from sweeps.profile_ops import STAGES, by_stage, stage
+
+    b = 10000
+    assert stage("_on_slots.<locals>.<lambda>", "f64[10000]{0}", b) == "slots"
+    assert stage("_on_slots", "s32[313,1]{1,0}", b) == "slots"
+    assert stage("advance", "f64[10000,2,3]{2,1,0}", b) == "whole batch"
+    assert stage("_set", "s32[313,2]{1,0}", b) == "slots"
+    assert stage("_norm", "f64[100000,2]{1,0}", b) == "slots"  # a first axis other than the batch
+    assert stage("bookkeeping", "(s64[], f64[10000]{0})", b) == "loop"
+    assert stage("_loop.<locals>.cond", "pred[]", b) == "loop"
+    ops = {("a", "f64[10000]{0}", "sim.py:1 advance"): 1.0, ("b", "f64[313]{0}", "sim.py:2 _set"): 0.25,
+           ("c", "f64[10000]{0}", "sim.py:3 _on_slots.<locals>.<lambda>"): 0.5, ("d", "pred[]", "sim.py:4 _loop"): 0.125}
+    assert dict(by_stage(ops, b)) == {"whole batch": 1.0, "slots": 0.75, "loop": 0.125}
+    assert list(by_stage({}, b)) == list(STAGES)
 
 
 def test_gpu_throughput_full_run_accounts_for_every_tick():
