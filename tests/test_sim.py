@@ -137,20 +137,23 @@ def test_state_invariants_the_tick_relies_on(trials64):
     e-stop episode (what `emergency_stops` counts), and an arm off v0 is the slow arm of
     the active adjustment or awaits the prediction that re-anchors it (a velocity reset
     leaves the anchor to that prediction)."""
+    import jax
     import jax.numpy as jnp
 
-    sp, tasks, cfg, state = _prepared(trials64[:32], sim.SimConfig(max_skip=1), jnp.float64)
     off_v0_seen = estop_seen = 0
-    for state, _ in _through_a_run(sp, cfg, tasks, state):
-        running = np.asarray(state.status) == st.RUNNING
-        estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
-        assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
-        off_v0 = np.asarray(state.mode) != sim.FREE
-        is_slow = np.asarray(state.slow)[:, None] == np.arange(2)
-        awaiting = np.asarray(state.pending)[:, None]
-        assert not (off_v0 & ~is_slow & ~awaiting)[running].any(), "an arm off v0 that is neither slow nor re-anchored"
-        off_v0_seen += int(off_v0[running].sum())
-        estop_seen += int(estop[running].sum())
+    with jax.enable_x64(True):  # the CPU's default precision, as `runner.simulate` runs it
+        sp, tasks, cfg, state = _prepared(trials64[:32], sim.SimConfig(max_skip=1), jnp.float64)
+        assert state.s.dtype == jnp.float64
+        for state, _ in _through_a_run(sp, cfg, tasks, state):
+            running = np.asarray(state.status) == st.RUNNING
+            estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
+            assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
+            off_v0 = np.asarray(state.mode) != sim.FREE
+            is_slow = np.asarray(state.slow)[:, None] == np.arange(2)
+            awaiting = np.asarray(state.pending)[:, None]
+            assert not (off_v0 & ~is_slow & ~awaiting)[running].any(), "an arm off v0 that is neither slow nor re-anchored"
+            off_v0_seen += int(off_v0[running].sum())
+            estop_seen += int(estop[running].sum())
     assert off_v0_seen > 0 and estop_seen > 0
 
 
