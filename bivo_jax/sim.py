@@ -557,7 +557,8 @@ def _choose_slow_arm(st_: State) -> jax.Array:
 
 def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mode: int, model: int) -> State:
     t = st_.t
-    running = st_.status == st.RUNNING
+    # every write below is masked by an event of a running trial not yet booked this tick
+    running = (st_.status == st.RUNNING) & ~st_.booked
     p_steps = task.script_legs.shape[1]
     n_obj = task.objects.shape[0]
     # leg end
@@ -656,13 +657,14 @@ def bookkeeping(st_: State, task: Task, sp: SimParams, mode: int, model: int = V
     """SPEC §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
     run_it = ~st_.booked & (st_.status == st.RUNNING)
     # arm 1, then arm 2, as one loop body with a traced arm index: the state machine is
-    # compiled once instead of twice (a third of the loop's compile), and runs faster too
+    # compiled once instead of twice (a third of the loop's compile), and runs faster too.
+    # Every write is masked by `run_it` where it is made (`_bookkeep_arm`'s events), so a
+    # trial already booked or not running comes out unchanged without a select of every field.
     new = jax.lax.fori_loop(0, 2, lambda a, s: _bookkeep_arm(s, a, task, sp, mode, model), st_)
     both_done = jnp.all(new.phase == DONE)
-    new = _finish(new, st.OK, new.t, both_done)
-    new = _finish(new, st.TIMEOUT, new.t, new.t >= sp.max_ticks)
-    new = new.replace(booked=jnp.asarray(True))
-    return _merge(run_it, new, st_)
+    new = _finish(new, st.OK, new.t, both_done & run_it)
+    new = _finish(new, st.TIMEOUT, new.t, (new.t >= sp.max_ticks) & run_it)
+    return new.replace(booked=st_.booked | run_it)
 
 
 # ---- (2) collision prediction (SPEC §5) ---------------------------------------------

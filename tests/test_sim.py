@@ -108,8 +108,9 @@ def _through_a_run(sp, cfg, tasks, state, points=40, chunk=437):
 
 @pytest.mark.parametrize("model", ["vo", "hcsm", "sequential"])
 def test_skipped_bookkeeping_is_a_no_op(trials64, model):
-    """Where `booking_due` is False, the full bookkeeping changes nothing but `booked`:
-    checked on every trial at 40 points of a run, through leg ends, pauses, locks and turns."""
+    """Where `booking_due` is False, the full bookkeeping changes nothing but `booked`, and
+    in a trial not running or already booked it changes nothing at all: checked on every
+    trial at 40 points of a run, through leg ends, pauses, locks and turns."""
     import jax
     import jax.numpy as jnp
 
@@ -127,6 +128,20 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
                 continue
             same = np.asarray(before == after).reshape(32, -1).all(axis=1)
             assert same[quiet].all(), f"{model}: bookkeeping changed {name} where booking_due is False"
+        # a trial not running, or already booked this tick, comes out whole: every write is
+        # masked where it is made (no select of the whole state afterwards)
+        passive = (np.asarray(state.status) != st.RUNNING) | np.asarray(state.booked)
+        for name, s0, s1 in zip(state.__dataclass_fields__, jax.tree.leaves(state), jax.tree.leaves(booked)):
+            same = np.asarray(s0 == s1).reshape(32, -1).all(axis=1)
+            assert same[passive].all(), f"{model}: bookkeeping changed {name} of a trial not running or booked"
+        # and every trial made so: all booked, or all suspended
+        all_booked = state.replace(booked=jnp.ones_like(state.booked))
+        for how, forced in [("booked", all_booked),
+                            ("booked at the tick limit", all_booked.replace(t=jnp.full_like(state.t, sp.max_ticks))),
+                            ("suspended", state.replace(status=jnp.full_like(state.status, st.SUSPENDED)))]:
+            for name, f0, f1 in zip(state.__dataclass_fields__, jax.tree.leaves(forced),
+                                    jax.tree.leaves(book(forced, tasks))):
+                assert np.array_equal(np.asarray(f0), np.asarray(f1)), f"{model}: bookkeeping of {how} trials changed {name}"
         checked += int(quiet.sum())
         events += int(due.sum())
     assert checked > 500 and events > 0
