@@ -34,7 +34,11 @@ Methodology (docs/benchmarks.md repeats it for readers of the numbers):
   replanner; the executable compiled above is reused from JAX's cache), and
   trials/s = B / its wall time; otherwise trial-ticks/s / (mean ticks of a
   finished trial, from the largest full run, else from the oracle trials),
-  marked `estimated`.
+  marked `estimated`. The full run is then repeated with everything compiled:
+  its wall time, trial-ticks/s and ratio to the oracle (`warm_*`) are what a
+  sweep's later cells see, where trials wait for prediction slots at the bowl
+  (the steady state is measured before the arms meet there), and whether its
+  rows equal the first run's.
 * Peak memory is the process-wide maximum so far (host RSS from `getrusage`,
   device `peak_bytes_in_use`); sizes run in increasing order.
 
@@ -515,15 +519,23 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         row["full_run"] = None
         if batch <= settings.full_run_max:
             full_arrs = base if batch <= n_unique else arrs.take(np.arange(batch) % n_unique)
-            counting = _CountingReplanner(replanner)
-            with _timed_serving(runner) as serving:
-                t0 = time.perf_counter()
-                final = runner.simulate(full_arrs, params, obstacles=obstacles, replanner=counting,
-                                        trial_ids=np.arange(batch), precision=precision, cfg=cfg,
-                                        devices=settings.devices)  # it splits the batch itself
-                wall = time.perf_counter() - t0
+            def full_run():
+                counting = _CountingReplanner(replanner)
+                with _timed_serving(runner) as serving:
+                    t0 = time.perf_counter()
+                    final = runner.simulate(full_arrs, params, obstacles=obstacles, replanner=counting,
+                                            trial_ids=np.arange(batch), precision=precision, cfg=cfg,
+                                            devices=settings.devices)  # it splits the batch itself
+                    wall = time.perf_counter() - t0
+                return final, wall, serving, counting
+
+            final, wall, serving, counting = full_run()
             end = np.asarray(final["end_tick"]).astype(np.int64)
             status = np.asarray(final["status"])
+            # again, every executable compiled: what a sweep's later cells cost
+            again, warm_wall, _, _ = full_run()
+            same = (np.array_equal(np.asarray(again["end_tick"]), end)
+                    and np.array_equal(np.asarray(again["status"]), status))
             k = max(settings.oracle_trials, 0)
             row["full_run"] = {
                 "wall_s": wall,
@@ -533,6 +545,9 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
                 "trial_ticks": int(end.sum()),
                 "trials_per_s": batch / wall if wall > 0 else None,
                 "trial_ticks_per_s": float(end.sum()) / wall if wall > 0 else None,
+                "warm_wall_s": warm_wall,
+                "warm_trial_ticks_per_s": float(end.sum()) / warm_wall if warm_wall > 0 else None,
+                "warm_same_rows": bool(same),
                 "mean_ticks_per_trial": float(end.mean()),
                 "max_ticks_per_trial": int(end.max()),
                 "ok": int(np.sum(status == st.OK)),
@@ -884,6 +899,9 @@ def _fill_trials_per_s(rows: list[dict], oracle: Optional[dict]) -> None:
             r["trials_per_s"], r["trials_per_s_source"] = None, "unknown"
         ot = oracle.get("trial_ticks_per_s") if oracle else None
         r["oracle_ratio"] = r["trial_ticks_per_s"] / ot if ot and r.get("trial_ticks_per_s") else None
+        fr = r.get("full_run")
+        if fr and fr.get("warm_trial_ticks_per_s"):
+            fr["warm_oracle_ratio"] = fr["warm_trial_ticks_per_s"] / ot if ot else None
 
 
 def _agreement(rows: list[dict], oracle: Optional[dict]) -> Optional[dict]:
@@ -1058,6 +1076,9 @@ def format_report(report: dict) -> str:
     parts = [head]
     for title, table in report_tables(report):
         parts += ["", title, table]
+        if title == "Simulator":
+            parts += [f"full run at B = {r['batch']}: {_full_run_note(r['full_run'])}"
+                      for r in report.get("simulator") or [] if r.get("full_run")]
     a = report.get("agreement")
     if a:
         parts += ["", f"oracle vs simulator (B = {a['batch']}, {a['precision']}): {a['same_status_and_end_tick']}"
@@ -1110,7 +1131,15 @@ def _full_run_note(f: dict) -> str:
     return (f"`runner.simulate` from tick 0 to the last trial in {_g(f['wall_s'])} s"
             + (f" ({calls} device calls, host serving {_g(f['serve_s'])} s" if calls else " (")
             + f", {f['replans_served']} replans served); longest trial {f['max_ticks_per_trial']} ticks, "
-            f"mean {f['mean_ticks_per_trial']:.0f}; {f['ok']} of the trials ok")
+            f"mean {f['mean_ticks_per_trial']:.0f}; {f['ok']} of the trials ok"
+            + (_warm_note(f) if f.get("warm_wall_s") is not None else ""))
+
+
+def _warm_note(f: dict) -> str:
+    ratio = f.get("warm_oracle_ratio")
+    return (f". Run again, compiled: {_g(f['warm_wall_s'])} s, {_g(f['warm_trial_ticks_per_s'])} trial-ticks/s"
+            + (f", {_g(ratio)}x the oracle" if ratio else "")
+            + ("" if f.get("warm_same_rows") else "; ITS ROWS DIFFER from the first run's"))
 
 
 def _load(values) -> str:

@@ -54,6 +54,12 @@ def test_report_has_every_part_with_positive_finite_numbers(quick_report):
     # quick mode runs B = 4 to its end: measured trials/s, every trial finished
     full = rows[0]["full_run"]
     assert full is not None and positive(full["trials_per_s"]) and full["mean_ticks_per_trial"] > 0
+    # and again with everything compiled: the same rows, its own time and ratio to the oracle
+    assert full["warm_same_rows"] is True
+    assert positive(full["warm_wall_s"]) and full["warm_trial_ticks_per_s"] == pytest.approx(
+        full["trial_ticks"] / full["warm_wall_s"])
+    assert full["warm_oracle_ratio"] == pytest.approx(full["warm_trial_ticks_per_s"]
+                                                      / report["oracle"]["trial_ticks_per_s"])
 
     o = report["oracle"]
     assert o["trials"] == 2 and positive(o["trial_ticks_per_s"]) and positive(o["wall_s"])
@@ -92,6 +98,7 @@ def test_markdown_block_is_replaced_not_duplicated_and_keeps_other_text(quick_re
     text = doc.read_text()
     assert "Hand-written text." in text and ("## CPU (" in text or "## GPU (" in text)
     assert "Where an iteration's time goes (B = 8" in text and "| part: slots |" in text
+    assert "Full run at B = 4: " in text and "Run again, compiled: " in text and "x the oracle" in text
     again = bench.upsert_markdown(text, report)
     assert again == text  # same machine and precision: replaced in place
     other = json.loads(json.dumps(report))
