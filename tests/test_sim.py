@@ -119,6 +119,7 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
     book = jax.jit(jax.vmap(lambda s, t: sim.bookkeeping(s, t, sp, cfg.mode, cfg.model)))
     due_fn = jax.jit(jax.vmap(lambda s: sim.booking_due(s, sp, cfg.model)))
     checked = events = 0
+
     def same_rows(a, b):  # field name -> per trial: is the field unchanged?
         return {name: np.asarray(x == y).reshape(32, -1).all(axis=1)
                 for name, x, y in zip(a.__dataclass_fields__, jax.tree.leaves(a), jax.tree.leaves(b))}
@@ -126,12 +127,12 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
     for state, tasks in _through_a_run(sp, cfg, tasks, state):
         due = np.asarray(due_fn(state))
         quiet = ~due & (np.asarray(state.status) == st.RUNNING) & ~np.asarray(state.booked)
+        # a trial not running, or already booked this tick, comes out whole: every write
+        # is masked where it is made (no select of the whole state afterwards)
+        passive = (np.asarray(state.status) != st.RUNNING) | np.asarray(state.booked)
         for name, same in same_rows(state, book(state, tasks)).items():
             if name != "booked":
                 assert same[quiet].all(), f"{model}: bookkeeping changed {name} where booking_due is False"
-            # a trial not running, or already booked this tick, comes out whole: every write
-            # is masked where it is made (no select of the whole state afterwards)
-            passive = (np.asarray(state.status) != st.RUNNING) | np.asarray(state.booked)
             assert same[passive].all(), f"{model}: bookkeeping changed {name} of a trial not running or booked"
         # and every trial made so: all booked, booked at the tick limit, or all suspended
         all_booked = state.replace(booked=jnp.ones_like(state.booked))
