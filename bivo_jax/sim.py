@@ -10,7 +10,7 @@ trial batch appears once, in `_iteration` (STYLE §2):
 | `advance`      | (3)–(8)       | e-stop, velocity functions, hold, move, metrics,    |
 |                |               | reset check, deadlock timer; then t += 1            |
 
-Predictions are rare (a few dozen per trial against ~10⁴ ticks) but each
+Predictions are rarer than ticks (hundreds per trial against ~10⁴ ticks) and each
 walks a horizon of thousands of ticks, so computing one for every trial on
 every tick (which `vmap` of a `cond` would do) is out of the question. Leg
 ends and pause ends are rarer still, and bookkeeping touches most of the
@@ -18,7 +18,14 @@ state. So each iteration first marks booked every trial whose bookkeeping is
 a no-op (`booking_due` is a cheap test), then gathers at most `slots(B)`
 trials whose bookkeeping or prediction is due, books and predicts those, and
 scatters them back; a due trial that found no slot simply does not advance
-this iteration. Then every booked trial with no prediction due moves one tick,
+this iteration. Most predictions, though, are of one kind that needs no search:
+a slow-down that stopped the slow arm has the fast arm at its collision point
+the next tick, and the prediction its reset asks for finds the arms within δc
+and closing in, a run from k = 0, tick after tick until they stop closing in
+(~90 % of a pick-and-place trial's ~600 predictions). Those are settled from
+the two ticks k = 0, 1 in slots of their own (`_quick_predictions`, B /
+`quick_divisor` of them), cheap enough to give them many more than the
+prediction slots. Then every booked trial with no prediction due moves one tick,
 and, where `SimConfig.motion_ticks()` > 1, more ticks while its bookkeeping stays a
 no-op. Every trial has its own clock `t`, so waiting changes nothing in its
 result (SPEC §11): the same mechanism suspends a trial while the host plans a
@@ -916,6 +923,82 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
     )
 
 
+# A prediction whose collision run starts at once: the arms are within δc and not departing,
+# so the run's first tick is k = 0 and, with `reset_point` first, the response needs nothing
+# else of the search (SPEC §5–§6). It is the common case, not a corner: once a slow-down has
+# stopped the slow arm (mu = 0), the fast arm reaches its collision point the next tick, the
+# reset asks for a new prediction, and that one starts at k = 0 again, tick after tick, until
+# the arms stop closing in (a pick-and-place trial makes ~600 predictions, ~90 % of them so).
+# `_quick_predictions` makes these where the trial is, over the whole batch, from the two
+# ticks k = 0, 1 that decide them, and leaves every other prediction to the slots. It takes
+# only the trials whose decision is not in doubt: within δc by more than QUICK_MARGIN and
+# closing in by more than QUICK_MARGIN per tick beyond GROWTH_TOL (the search computes the
+# same two ticks in another order, and float32 rounds each to a few nm).
+QUICK_MARGIN = 1e-6  # m
+
+
+def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
+    """(whether the collision run of a prediction made now surely starts at k = 0 and calls
+    for a path slow-down, the slow arm it picks), from the cached segments (point arms).
+
+    Exactly the trials for which `collision_run` returns k_first = 0 with `found`, and
+    `_predict_apply` takes its path case with k_c = k_first: the fast arm is not DONE (no
+    replan around it) and `reset_point` is first or an arm stands still. Taken only where
+    every moving arm's cached segment holds its arc lengths at k = 0 and k = 1, so each
+    position is the one `_future_distance` computes from the path table."""
+    moving = st_.phase == MOVE
+    seg = (st_.seg_a, st_.seg_b, st_.seg_c0, st_.seg_c1)
+    s1 = jnp.minimum(st_.s + sp.s0, st_.path_len)
+    held = (st_.seg_lo <= st_.s) & (st_.s < st_.seg_hi) & (st_.seg_lo <= s1) & (s1 < st_.seg_hi)
+    p0 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, st_.s), st_.pos)
+    p1 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, s1), st_.pos)
+    r, dr = p0[0] - p0[1], (p1[0] - p0[0]) - (p1[1] - p0[1])
+    d0, d1 = _norm(r), _norm(p1[0] - p1[1])
+    w = dr * (2 * r + dr)  # the sums over the axis of 3 written out (see `_norm`)
+    growth = (w[0] + w[1] + w[2]) / jnp.maximum(d0 + d1, 1e-30)
+    slow = _choose_slow_arm(st_)
+    both = moving[0] & moving[1]
+    on = held | ~moving
+    ok = ((moving[0] | moving[1]) & on[0] & on[1] & (d0 <= sp.detection_range - QUICK_MARGIN)
+          & (growth < GROWTH_TOL - QUICK_MARGIN) & (jnp.where(slow == 0, st_.phase[1], st_.phase[0]) != DONE) & ~(both & sp.reset_last))
+    return ok, slow
+
+
+def _predict_now(st_: State, sp: SimParams, marks: jax.Array, where, slow) -> State:
+    """`predict` where `_quick_run_start` holds: `_predict_setup`, then `_predict_apply`'s path
+    case with k_c = 0 (the same expressions), where `where`."""
+    new = _predict_setup(st_)
+    fast = 1 - slow
+    moving = new.phase == MOVE
+    rem = new.path_len - new.s
+    k_c = jnp.zeros((), rem.dtype)
+    mu = jnp.minimum(k_c * sp.s0, rem[slow])
+    c_fast = jnp.where(moving[fast], jnp.minimum(new.s[fast] + k_c * sp.s0, new.path_len[fast]), jnp.inf)
+    new = new.replace(collisions_detected=new.collisions_detected + 1)
+    new = _slow_down(new, slow, mu, c_fast, True, sp)
+    if marks.shape[0]:
+        # `_predict_apply`'s collision point, on the slow arm's cached segment (it holds s)
+        cp = on_segment(tuple(x[slow] for x in (new.seg_a, new.seg_b, new.seg_c0, new.seg_c1)), new.s[slow] + mu)
+        m = jnp.argmin(_dist(marks, cp[None, :])).astype(jnp.int32)
+        new = new.replace(marks_hit=new.marks_hit | (1 << m))
+    return _merge(where, new, st_)
+
+
+def _quick_predictions(cfg: "SimConfig", sp: SimParams, tasks: Task, state: State, due: jax.Array) -> State:
+    """Make the due predictions that `_quick_run_start` settles, of running trials that are
+    booked with no bookkeeping or segment lookup due (their tick then moves), in
+    `quick_slots(B)` slots of their own; the rest wait for the prediction slots."""
+    if cfg.model != VO or not isinstance(cfg.arm_model, PointArms) or not cfg.quick_slots(due.shape[0]):
+        return state
+    cand = state.pending & state.booked & ~due & ~state.seg_due & (state.status == st.RUNNING)
+
+    def quick(sub, rows):
+        ok, slow = jax.vmap(_quick_run_start, in_axes=(0, None))(sub, sp)
+        return jax.vmap(_predict_now, in_axes=(0, None, 0, 0, 0))(sub, sp, tasks.marks[rows], ok, slow)
+
+    return _on_slots(quick, state, cand, cfg.quick_slots(due.shape[0]))
+
+
 # ---- (3)–(8) one tick's motion ------------------------------------------------------
 
 
@@ -1201,11 +1284,12 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
 # The loop's schedule where SimConfig leaves it automatic, per JAX backend: prediction slots
 # per iteration (B / slot_divisor), motion ticks per iteration, and the share of suspended
 # trials that ends a device call (`runner.simulate`). None of them changes a row (SPEC §11);
-# each is the fastest full run measured on that backend (docs/benchmarks.md, "Schedules").
+# each is the fastest full run measured on that backend (docs/benchmarks.md, "Schedules"), except the
+# accelerators' quick_divisor, which is not measured yet (B / 8, as their prediction slots).
 AUTO_SCHEDULE = {
-    "cpu": dict(slot_divisor=32, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1, tail_lanes=1,
+    "cpu": dict(slot_divisor=64, quick_divisor=16, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1, tail_lanes=1,
                 precompile_stragglers=False),
-    "accelerator": dict(slot_divisor=8, ticks_per_iteration=4, suspend_share=64, straggler_max_skip=FAST_FORWARD,
+    "accelerator": dict(slot_divisor=8, quick_divisor=8, ticks_per_iteration=4, suspend_share=64, straggler_max_skip=FAST_FORWARD,
                         tail_lanes=1024, precompile_stragglers=True),
 }
 
@@ -1224,6 +1308,8 @@ class SimConfig:
     model: int = VO  # VO, INDEPENDENT, HCSM or SEQUENTIAL
     predict_slots: int = 0  # trials booked/predicted per iteration; 0: automatic (ceil(B / slot_divisor), at least 1)
     slot_divisor: int = 0  # the automatic slot count's share of the batch; 0: the backend's (`AUTO_SCHEDULE`)
+    quick_divisor: int = 0  # slots for predictions whose run starts at once: B / quick_divisor; 0: the
+    # backend's (`AUTO_SCHEDULE`); -1: none (every prediction in the prediction slots; the rows are the same)
     # multiples of slots(B) an iteration may use when more trials are due (`_gathered`): each
     # iteration takes the smallest that serves every due trial, else the largest (capped at B)
     slot_tiers: tuple = (1,)
@@ -1235,6 +1321,11 @@ class SimConfig:
     # save (docs/benchmarks.md); on accelerators it is not measured yet.
     devices: int = 1  # devices the batch is split over (`batch_sharding`; the first `devices` of JAX's
     # default backend): each runs the loop on its own rows with its own slots. Rows do not depend on it.
+
+    def quick_slots(self, b: int) -> int:
+        """Slots per iteration for the predictions whose run starts at once (`_quick_predictions`)."""
+        d = self.quick_divisor or auto_schedule()["quick_divisor"]
+        return min(b, max(1, -(-b // d))) if d > 0 else 0
 
     def divisor(self) -> int:
         return self.slot_divisor or auto_schedule()["slot_divisor"]
@@ -1421,16 +1512,19 @@ def _gathered(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, due: jax
 def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     """One loop iteration for the whole batch: up to `ticks_per_iteration` ticks per trial.
 
-    The first tick: the trials whose bookkeeping is due or whose prediction is
-    due are gathered into at most `slots(B)` slots, booked and predicted there;
+    The first tick: the predictions `_quick_run_start` settles are made in
+    `quick_slots(B)` slots of their own; then the trials whose bookkeeping is due
+    or whose prediction is still due are gathered into at most `slots(B)` slots,
+    booked and predicted there;
     every other running trial's bookkeeping is a no-op and is only marked done.
     Then every trial that is booked and has no prediction due moves. Further
     ticks (ticks_per_iteration > 1) run the motion only, for the trials whose
-    bookkeeping stays a no-op; the others wait for the next iteration, on their
-    own clocks.
+    bookkeeping stays a no-op (and quick predictions where due); the others wait
+    for the next iteration, on their own clocks.
     """
     b = state.t.shape[0]
     state, due = _book_quiet(cfg, sp, state)
+    state = _quick_predictions(cfg, sp, tasks, state, due)
     due = due | ((state.status == st.RUNNING) & state.seg_due)
     if cfg.model == VO:
         due = due | ((state.status == st.RUNNING) & state.pending)
@@ -1438,8 +1532,8 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     state = _tick(cfg, sp, tasks, state)
 
     def more(_, s):
-        s, _ = _book_quiet(cfg, sp, s)
-        return _tick(cfg, sp, tasks, s)
+        s, due_ = _book_quiet(cfg, sp, s)
+        return _tick(cfg, sp, tasks, _quick_predictions(cfg, sp, tasks, s, due_))
 
     # the further ticks as one loop body: the motion is compiled twice, not once per tick
     return jax.lax.fori_loop(0, cfg.motion_ticks() - 1, more, state) if cfg.motion_ticks() > 1 else state

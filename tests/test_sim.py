@@ -66,6 +66,10 @@ def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
     tiers = run(trials64, ids, cfg=sim.SimConfig(predict_slots=1, slot_tiers=(1, 3, 50)))
     for key, v in whole.items():
         np.testing.assert_array_equal(tiers[key], v, err_msg=f"{key} with slot tiers 1, 3, 50")
+    for quick, what in ((-1, "without quick predictions"), (64, "with one quick-prediction slot")):
+        other = run(trials64, ids, cfg=sim.SimConfig(quick_divisor=quick))
+        for key, v in whole.items():
+            np.testing.assert_array_equal(other[key], v, err_msg=f"{key} {what}")
     two_ticks = run(trials64, ids, cfg=sim.SimConfig(ticks_per_iteration=3))
     for key, v in whole.items():
         np.testing.assert_array_equal(two_ticks[key], v, err_msg=f"{key} with 3 ticks per iteration")
@@ -91,6 +95,8 @@ def test_automatic_schedule_is_the_backends_and_explicit_values_win():
     mine = sim.SimConfig(slot_divisor=5, ticks_per_iteration=2)
     assert (mine.divisor(), mine.motion_ticks(), mine.slots(1000)) == (5, 2, 200)
     assert sim.SimConfig(predict_slots=7).slots(1000) == 7
+    assert cfg.quick_slots(1000) == -(-1000 // cpu["quick_divisor"]) and cfg.quick_slots(3) == 1
+    assert sim.SimConfig(quick_divisor=-1).quick_slots(1000) == 0 and sim.SimConfig(quick_divisor=10).quick_slots(95) == 10
 
 
 def _prepared(trials, cfg, dtype):
@@ -654,3 +660,28 @@ def test_serving_buckets_hold_every_count_in_few_sizes():
     allowed = {runner.BUCKET_MIN * runner.BUCKET_GROWTH ** k for k in range(12)}
     assert set(sizes.tolist()) <= allowed and len(set(sizes.tolist())) == 7
     assert np.all(sizes < np.maximum(counts * runner.BUCKET_GROWTH, runner.BUCKET_MIN + 1))
+
+
+def test_quick_predictions_are_the_predictions_they_replace(trials64):
+    """Wherever `_quick_run_start` holds, the search finds a run from k = 0 and `predict`
+    gives the state `_predict_now` gives, field by field; it holds often along a run."""
+    import jax
+
+    cfg = sim.SimConfig()
+    sp, tasks, cfg, state = _prepared(trials64, cfg, np.float64)
+    seen = 0
+    for state, tasks in _through_a_run(sp, cfg, tasks, state, points=25, chunk=701):
+        ok, slow = jax.vmap(sim._quick_run_start, in_axes=(0, None))(state, sp)
+        ok = np.asarray(ok) & (np.asarray(state.status) == st.RUNNING)
+        if not ok.any():
+            continue
+        seen += int(ok.sum())
+        found, k_first, _ = jax.vmap(lambda x, t: sim.collision_run(sim._predict_setup(x), t, sp, cfg.arm_model))(
+            state, tasks)
+        assert np.all(np.asarray(found)[ok]) and np.all(np.asarray(k_first)[ok] == 0)
+        full = jax.vmap(lambda x, t: sim.predict(x, t, sp, cfg.arm_model))(state, tasks)
+        quick = jax.vmap(sim._predict_now, in_axes=(0, None, 0, 0, 0))(state, sp, tasks.marks, ok, slow)
+        for name, a in vars(full).items():
+            np.testing.assert_array_equal(np.asarray(a)[ok], np.asarray(getattr(quick, name))[ok], err_msg=name)
+    assert seen >= 10  # the case is common, so the check above is not vacuous
+
