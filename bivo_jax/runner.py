@@ -270,7 +270,7 @@ def simulate(
     replanner: Optional[HostReplanner] = None,
     trial_ids: Optional[np.ndarray] = None,
     cfg: Optional[sim.SimConfig] = None,
-    chunk: int = 4096,
+    chunk: Optional[int] = None,
     precision="auto",
     progress: bool = False,
     desc: str = "simulating",
@@ -280,6 +280,9 @@ def simulate(
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
     precision: "auto" (float64 on CPU, float32 on GPU), "float32" or "float64".
+    chunk: the most loop iterations of one device call (None: the backend's, `sim.AUTO_SCHEDULE`).
+      A trial that suspends itself for a replan waits for the end of its call, so on the CPU,
+      where a call's end costs little, calls are short. No row depends on it.
     devices: the most devices of JAX's default backend to split the batch over (None: all
     of them; `devices_for` says how many a batch gets). No row depends on it.
     """
@@ -293,7 +296,8 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
               devices=None):
     dtype = jnp.dtype(precision)
     params.validate()
-    if chunk < 1:
+    chunk = sim.auto_schedule()["chunk"] if chunk is None else chunk
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be a positive number of iterations")
     check_devices(devices)
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)

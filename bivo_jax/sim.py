@@ -1285,11 +1285,12 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
 # per iteration (B / slot_divisor), motion ticks per iteration, and the share of suspended
 # trials that ends a device call (`runner.simulate`). None of them changes a row (SPEC §11);
 # each is the fastest full run measured on that backend (docs/benchmarks.md, "Schedules"), except the
-# accelerators' quick_divisor, which is not measured yet (B / 8, as their prediction slots).
+# accelerators' quick_divisor, which is not measured yet (B / 8, as their prediction slots). `chunk`: the
+# most iterations of one device call (`runner.simulate`), 4096 before the CPU's was measured.
 AUTO_SCHEDULE = {
-    "cpu": dict(slot_divisor=64, quick_divisor=16, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1, tail_lanes=1,
+    "cpu": dict(slot_divisor=64, quick_divisor=16, chunk=512, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1, tail_lanes=1,
                 precompile_stragglers=False),
-    "accelerator": dict(slot_divisor=8, quick_divisor=8, ticks_per_iteration=4, suspend_share=64, straggler_max_skip=FAST_FORWARD,
+    "accelerator": dict(slot_divisor=8, quick_divisor=8, chunk=4096, ticks_per_iteration=4, suspend_share=64, straggler_max_skip=FAST_FORWARD,
                         tail_lanes=1024, precompile_stragglers=True),
 }
 

@@ -685,3 +685,21 @@ def test_quick_predictions_are_the_predictions_they_replace(trials64):
             np.testing.assert_array_equal(np.asarray(a)[ok], np.asarray(getattr(quick, name))[ok], err_msg=name)
     assert seen >= 10  # the case is common, so the check above is not vacuous
 
+
+def test_device_calls_take_the_backends_chunk_unless_given(trials64, monkeypatch):
+    chunks = []
+    real_chunk = sim.run_chunk
+    monkeypatch.setattr(sim, "run_chunk", lambda cfg, sp, tasks, state, chunk, *a: (
+        chunks.append(int(chunk)), real_chunk(cfg, sp, tasks, state, chunk, *a))[1])
+    ids = np.arange(2)
+    default = run(trials64[:2], ids)
+    assert set(chunks) == {sim.auto_schedule("cpu")["chunk"]} and len(chunks) > 1
+    chunks.clear()
+    given = run(trials64[:2], ids, chunk=3000)
+    assert set(chunks) == {3000}
+    for key, v in default.items():
+        np.testing.assert_array_equal(given[key], v, err_msg=key)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="chunk"):
+            run(trials64[:2], ids, chunk=bad)
+
