@@ -929,8 +929,8 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
 # stopped the slow arm (mu = 0), the fast arm reaches its collision point the next tick, the
 # reset asks for a new prediction, and that one starts at k = 0 again, tick after tick, until
 # the arms stop closing in (a pick-and-place trial makes ~600 predictions, ~90 % of them so).
-# `_quick_predictions` makes these where the trial is, over the whole batch, from the two
-# ticks k = 0, 1 that decide them, and leaves every other prediction to the slots. It takes
+# `_quick_predictions` makes these in slots of their own, from the two ticks k = 0, 1 that
+# decide them, without the search, and leaves every other prediction to the prediction slots. It takes
 # only the trials whose decision is not in doubt: within δc by more than QUICK_MARGIN and
 # closing in by more than QUICK_MARGIN per tick beyond GROWTH_TOL (the search computes the
 # same two ticks in another order, and float32 rounds each to a few nm).
@@ -941,7 +941,7 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     """(whether the collision run of a prediction made now surely starts at k = 0 and calls
     for a path slow-down, the slow arm it picks), from the cached segments (point arms).
 
-    Exactly the trials for which `collision_run` returns k_first = 0 with `found`, and
+    Only trials for which `collision_run` returns k_first = 0 with `found`, and
     `_predict_apply` takes its path case with k_c = k_first: the fast arm is not DONE (no
     replan around it) and `reset_point` is first or an arm stands still. Taken only where
     every moving arm's cached segment holds its arc lengths at k = 0 and k = 1, so each
@@ -959,8 +959,9 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     slow = _choose_slow_arm(st_)
     both = moving[0] & moving[1]
     on = held | ~moving
+    fast_phase = jnp.where(slow == 0, st_.phase[1], st_.phase[0])  # a select, not a gather
     ok = ((moving[0] | moving[1]) & on[0] & on[1] & (d0 <= sp.detection_range - QUICK_MARGIN)
-          & (growth < GROWTH_TOL - QUICK_MARGIN) & (jnp.where(slow == 0, st_.phase[1], st_.phase[0]) != DONE) & ~(both & sp.reset_last))
+          & (growth < GROWTH_TOL - QUICK_MARGIN) & (fast_phase != DONE) & ~(both & sp.reset_last))
     return ok, slow
 
 
@@ -1282,16 +1283,17 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
 
 
 # The loop's schedule where SimConfig leaves it automatic, per JAX backend: prediction slots
-# per iteration (B / slot_divisor), motion ticks per iteration, and the share of suspended
-# trials that ends a device call (`runner.simulate`). None of them changes a row (SPEC §11);
-# each is the fastest full run measured on that backend (docs/benchmarks.md, "Schedules"), except the
-# accelerators' quick_divisor, which is not measured yet (B / 8, as their prediction slots). `chunk`: the
-# most iterations of one device call (`runner.simulate`), 4096 before the CPU's was measured.
+# per iteration (B / slot_divisor), quick-prediction slots (B / quick_divisor), motion ticks
+# per iteration, the share of suspended trials that ends a device call and the most iterations of
+# one call (`chunk`; `runner.simulate`). None of them changes a row (SPEC §11); each is the fastest
+# full run measured on that backend (docs/benchmarks.md, "Schedules" and the optimisation log),
+# except the accelerators' quick_divisor (B / 8, as their prediction slots) and chunk (4096, the
+# length every call had before the CPU's was measured), not measured on a GPU yet.
 AUTO_SCHEDULE = {
-    "cpu": dict(slot_divisor=64, quick_divisor=16, chunk=512, ticks_per_iteration=1, suspend_share=16, straggler_max_skip=1, tail_lanes=1,
-                precompile_stragglers=False),
-    "accelerator": dict(slot_divisor=8, quick_divisor=8, chunk=4096, ticks_per_iteration=4, suspend_share=64, straggler_max_skip=FAST_FORWARD,
-                        tail_lanes=1024, precompile_stragglers=True),
+    "cpu": dict(slot_divisor=64, quick_divisor=16, chunk=512, ticks_per_iteration=1, suspend_share=16,
+                straggler_max_skip=1, tail_lanes=1, precompile_stragglers=False),
+    "accelerator": dict(slot_divisor=8, quick_divisor=8, chunk=4096, ticks_per_iteration=4, suspend_share=64,
+                        straggler_max_skip=FAST_FORWARD, tail_lanes=1024, precompile_stragglers=True),
 }
 
 

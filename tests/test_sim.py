@@ -96,7 +96,8 @@ def test_automatic_schedule_is_the_backends_and_explicit_values_win():
     assert (mine.divisor(), mine.motion_ticks(), mine.slots(1000)) == (5, 2, 200)
     assert sim.SimConfig(predict_slots=7).slots(1000) == 7
     assert cfg.quick_slots(1000) == -(-1000 // cpu["quick_divisor"]) and cfg.quick_slots(3) == 1
-    assert sim.SimConfig(quick_divisor=-1).quick_slots(1000) == 0 and sim.SimConfig(quick_divisor=10).quick_slots(95) == 10
+    assert sim.SimConfig(quick_divisor=-1).quick_slots(1000) == 0
+    assert sim.SimConfig(quick_divisor=10).quick_slots(95) == 10
 
 
 def _prepared(trials, cfg, dtype):
