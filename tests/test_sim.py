@@ -70,6 +70,9 @@ def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
         other = run(trials64, ids, cfg=sim.SimConfig(quick_divisor=quick))
         for key, v in whole.items():
             np.testing.assert_array_equal(other[key], v, err_msg=f"{key} {what}")
+    single = run(trials64, ids, precision="float32")  # the accelerators' precision, with and without quick slots
+    for key, v in run(trials64, ids, precision="float32", cfg=sim.SimConfig(quick_divisor=-1)).items():
+        np.testing.assert_array_equal(single[key], v, err_msg=f"{key} in float32 without quick predictions")
     two_ticks = run(trials64, ids, cfg=sim.SimConfig(ticks_per_iteration=3))
     for key, v in whole.items():
         np.testing.assert_array_equal(two_ticks[key], v, err_msg=f"{key} with 3 ticks per iteration")
@@ -663,13 +666,20 @@ def test_serving_buckets_hold_every_count_in_few_sizes():
     assert np.all(sizes < np.maximum(counts * runner.BUCKET_GROWTH, runner.BUCKET_MIN + 1))
 
 
-def test_quick_predictions_are_the_predictions_they_replace(trials64):
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_quick_predictions_are_the_predictions_they_replace(trials64, dtype):
     """Wherever `_quick_run_start` holds, the search finds a run from k = 0 and `predict`
-    gives the state `_predict_now` gives, field by field; it holds often along a run."""
+    gives the state `_predict_now` gives, field by field; it holds often along a run. In
+    float32 too (the accelerators' precision), where the margins matter."""
+    cfg = sim.SimConfig()
+    with runner._x64(dtype):
+        _quick_predictions_match(trials64, cfg, np.dtype(dtype))
+
+
+def _quick_predictions_match(trials64, cfg, dtype):
     import jax
 
-    cfg = sim.SimConfig()
-    sp, tasks, cfg, state = _prepared(trials64, cfg, np.float64)
+    sp, tasks, cfg, state = _prepared(trials64, cfg, dtype)
     seen = 0
     for state, tasks in _through_a_run(sp, cfg, tasks, state, points=25, chunk=701):
         ok, slow = jax.vmap(sim._quick_run_start, in_axes=(0, None))(state, sp)
