@@ -875,6 +875,18 @@ def _predict_setup(st_: State) -> State:
     return st_
 
 
+def _path_slow_down(st_: State, sp: SimParams, slow, k_c, where) -> tuple[State, jax.Array]:
+    """A run's response (SPEC §6): slow arm `slow` to its collision point k_c ticks ahead (mu,
+    at most its remaining path), the fast arm's collision point, where `where`; and mu."""
+    moving = st_.phase == MOVE
+    fast = 1 - slow
+    rem = st_.path_len - st_.s
+    ahead = k_c.astype(rem.dtype) * sp.s0
+    mu = jnp.minimum(ahead, rem[slow])
+    c_fast = jnp.where(moving[fast], jnp.minimum(st_.s[fast] + ahead, st_.path_len[fast]), jnp.inf)
+    return _slow_down(st_, slow, mu, c_fast, where, sp), mu
+
+
 def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_first, k_last, task: Task) -> State:
     """A prediction's outcome, given its search's collision run (SPEC §5–§6)."""
     moving = st_.phase == MOVE
@@ -904,9 +916,7 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
     found = found & ~detoured
     path_case = found & ~done_case
     st_ = st_.replace(collisions_detected=st_.collisions_detected + found)
-    mu = jnp.minimum(k_c.astype(rem.dtype) * sp.s0, rem[slow])
-    c_fast = jnp.where(moving[fast], jnp.minimum(st_.s[fast] + k_c.astype(rem.dtype) * sp.s0, st_.path_len[fast]), jnp.inf)
-    st_ = _slow_down(st_, slow, mu, c_fast, path_case, sp)
+    st_, mu = _path_slow_down(st_, sp, slow, k_c, path_case)
     if task.marks.shape[0]:
         # which crossing this response is about: the mark nearest the slow arm's collision point
         cp = arm_point(task, st_.path[slow], st_.s[slow] + mu)
@@ -967,16 +977,10 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
 
 def _predict_now(st_: State, sp: SimParams, marks: jax.Array, where, slow) -> State:
     """`predict` where `_quick_run_start` holds: `_predict_setup`, then `_predict_apply`'s path
-    case with k_c = 0 (the same expressions), where `where`."""
+    case with k_c = 0 (`_path_slow_down`, as there), where `where`."""
     new = _predict_setup(st_)
-    fast = 1 - slow
-    moving = new.phase == MOVE
-    rem = new.path_len - new.s
-    k_c = jnp.zeros((), rem.dtype)
-    mu = jnp.minimum(k_c * sp.s0, rem[slow])
-    c_fast = jnp.where(moving[fast], jnp.minimum(new.s[fast] + k_c * sp.s0, new.path_len[fast]), jnp.inf)
     new = new.replace(collisions_detected=new.collisions_detected + 1)
-    new = _slow_down(new, slow, mu, c_fast, True, sp)
+    new, mu = _path_slow_down(new, sp, slow, jnp.int32(0), True)
     if marks.shape[0]:
         # `_predict_apply`'s collision point, on the slow arm's cached segment (it holds s)
         cp = on_segment(tuple(x[slow] for x in (new.seg_a, new.seg_b, new.seg_c0, new.seg_c1)), new.s[slow] + mu)
@@ -989,7 +993,8 @@ def _quick_predictions(cfg: "SimConfig", sp: SimParams, tasks: Task, state: Stat
     """Make the due predictions that `_quick_run_start` settles, of running trials that are
     booked with no bookkeeping or segment lookup due (their tick then moves), in
     `quick_slots(B)` slots of their own; the rest wait for the prediction slots."""
-    if cfg.model != VO or not isinstance(cfg.arm_model, PointArms) or not cfg.quick_slots(due.shape[0]):
+    k = cfg.quick_slots(due.shape[0])
+    if cfg.model != VO or not isinstance(cfg.arm_model, PointArms) or not k:
         return state
     cand = state.pending & state.booked & ~due & ~state.seg_due & (state.status == st.RUNNING)
 
@@ -997,7 +1002,7 @@ def _quick_predictions(cfg: "SimConfig", sp: SimParams, tasks: Task, state: Stat
         ok, slow = jax.vmap(_quick_run_start, in_axes=(0, None))(sub, sp)
         return jax.vmap(_predict_now, in_axes=(0, None, 0, 0, 0))(sub, sp, tasks.marks[rows], ok, slow)
 
-    return _on_slots(quick, state, cand, cfg.quick_slots(due.shape[0]))
+    return _on_slots(quick, state, cand, k)
 
 
 # ---- (3)–(8) one tick's motion ------------------------------------------------------
