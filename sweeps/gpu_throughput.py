@@ -110,7 +110,7 @@ RETREAT_STRAIGHT = RetreatStraight()
 
 def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=None, slot_divisor=None,
             slot_tiers=None, steady: bool = True, log_calls: bool = False, ticks_per_iteration=None,
-            devices=None) -> dict:
+            devices=None, quick_divisor=None, chunk=None) -> dict:
     import dataclasses
 
     import jax
@@ -134,8 +134,12 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
             cfg = dataclasses.replace(cfg, slot_tiers=slot_tiers)
         if ticks_per_iteration is not None:
             cfg = dataclasses.replace(cfg, ticks_per_iteration=ticks_per_iteration)
+        if quick_divisor is not None:
+            cfg = dataclasses.replace(cfg, quick_divisor=quick_divisor)
         out["max_skip"], out["slot_divisor"], out["slot_tiers"] = cfg.max_skip, cfg.divisor(), list(cfg.slot_tiers)
         out["motion_ticks_per_iteration"] = cfg.motion_ticks()
+        out["quick_slots"] = cfg.quick_slots(b)
+        out["chunk"] = chunk or sim.auto_schedule()["chunk"]
         sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), cfg)
         out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
         out["devices"] = runner.devices_for(b, devices)  # the batch split as `runner.simulate` splits it
@@ -143,7 +147,7 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
     if steady:
         out.update(_steady(cfg, sp, tasks, state, prec, iters, warm, b))
     if full:
-        out.update(_full(arrs, p, sc, prec, cfg, log_calls, devices))  # simulate splits the batch itself
+        out.update(_full(arrs, p, sc, prec, cfg, log_calls, devices, chunk))  # simulate splits the batch itself
     return out
 
 
@@ -173,7 +177,7 @@ def _steady(cfg, sp, tasks, state, prec, iters, warm, b) -> dict:
     return out
 
 
-def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None) -> dict:
+def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None, chunk=None) -> dict:
     """Every trial to its end with `runner.simulate` (the stand-in replanner): wall time,
     host serving of suspended trials, device calls, loop iterations, statuses."""
     import jax
@@ -213,7 +217,7 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None) -> dict:
         with bench._timed_serving(runner) as serving, bench.compile_timer() as compiling:
             t0 = time.perf_counter()
             fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=RETREAT_STRAIGHT, precision=prec, cfg=cfg,
-                                  devices=devices)
+                                  devices=devices, chunk=chunk)
             wall = time.perf_counter() - t0
     finally:
         sim.run_chunk = original
@@ -255,6 +259,11 @@ def main(argv=None):
                     help="SimConfig.slot_tiers to try, ';'-separated lists of multiples, e.g. '1;1,4,16'")
     ap.add_argument("--ticks-per-iteration", default="",
                     help="SimConfig.ticks_per_iteration values to try, comma-separated")
+    ap.add_argument("--quick-divisor", default="",
+                    help="SimConfig.quick_divisor values to try, comma-separated (-1: no quick slots)")
+    ap.add_argument("--chunk", default="",
+                    help="iterations per device call of the full run, values to try, comma-separated "
+                         "(default: the backend's)")
     ap.add_argument("--suspend-share", default="",
                     help="runner.SUSPEND_SHARE values to try, comma-separated: a device call stops once 1/N of "
                          "the live trials wait for a replan")
@@ -279,17 +288,19 @@ def main(argv=None):
     shares = [int(v) for v in args.suspend_share.split(",") if v] or [None]
     straggler = [int(v) or None for v in args.straggler_max_skip.split(",") if v] or [None]
     split = [int(v) for v in args.devices.split(",") if v] or [None]
+    quick = [int(v) for v in args.quick_divisor.split(",") if v] or [None]
+    chunks = [int(v) for v in args.chunk.split(",") if v] or [None]
     from bivo_jax import runner, xla_cache
 
     if args.compile_cache and xla_cache.enable() is None:
         ap.error(f"--compile-cache: ${xla_cache.ENV} turns the cache off")
 
-    for b, k, d, t, n, share, ss, rep, dev in itertools.product(
-            [int(v) for v in args.sizes.split(",")], skips, divisors, tiers, per_iter, shares, straggler,
-            range(args.repeat), split):
+    for b, k, d, t, n, share, ss, q, c, rep, dev in itertools.product(
+            [int(v) for v in args.sizes.split(",")], skips, divisors, tiers, per_iter, shares, straggler, quick,
+            chunks, range(args.repeat), split):
         runner.SUSPEND_SHARE, runner.STRAGGLER_MAX_SKIP = share, ss
         row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t, not args.no_steady,
-                      args.log_calls, n, dev)
+                      args.log_calls, n, dev, q, c)
         row["repeat"] = rep
         print(json.dumps(row), flush=True)
 
