@@ -226,6 +226,9 @@ class HostReplanner:
             self._pool = None
 
 
+DEFAULT_BATCH = 4096  # `bivo run`'s most trials simulated at once, unless `batch_size` says
+
+
 def run_pick_and_place(config, progress: bool = True):
     """`bivo run`: plan, simulate and tabulate `config.n_trials` pick-and-place trials.
 
@@ -242,12 +245,15 @@ def run_pick_and_place(config, progress: bool = True):
         "params": config.params.validate().to_dict(),
         "planner": dict(config.planner),
     }
+    from .runner import batch_ranges
+
     cache = PlanCache()
-    batch = config.batch_size or 4096
+    # batches of one size (the last padded), so that every batch runs one compiled program
+    ranges, rows = batch_ranges(config.n_trials, config.batch_size or DEFAULT_BATCH)
     frames = [
-        run_cell(spec, trial_range=(lo, min(lo + batch, config.n_trials)), progress=progress, workers=config.workers,
-                 cache=cache, scene=config.scene, devices=config.devices)
-        for lo in range(0, config.n_trials, batch)
+        run_cell(spec, trial_range=r, progress=progress, workers=config.workers, cache=cache, scene=config.scene,
+                 devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks)
+        for r in ranges
     ]
     return pd.concat(frames, ignore_index=True)
 
@@ -261,7 +267,8 @@ def cell_params(spec: dict) -> Params:
 
 
 def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False, workers: Optional[int] = None,
-             cache=None, scene: Optional[Scene] = None, precision: str = "auto", devices: Optional[int] = None):
+             cache=None, scene: Optional[Scene] = None, precision: str = "auto", devices: Optional[int] = None,
+             rows: Optional[int] = None, chunk_ticks: Optional[int] = None):
     """Simulate trials [lo, hi) of one sweep cell; one row per trial (SPEC §8).
 
     spec: model ("vo", "independent", "hcsm", "sequential"), scenario
@@ -269,7 +276,9 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     seed, params (Params fields), planner (PlannerSettings fields). Rows
     depend on (spec, trial index) only, however the range is split (SPEC §11).
     All models of one seed run on the same planned legs, so model differences
-    are paired.
+    are paired. rows: the simulated batch's rows (`runner.simulate`), at least hi - lo.
+    chunk_ticks: the ticks a device call advances a trial at most (rounded up to whole
+    loop iterations; None: the backend's). No row depends on rows or chunk_ticks.
     """
     import pandas as pd
     from planners import PlannerSettings
@@ -310,12 +319,15 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
         tasks = sc.build_deadlock(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
     import os
 
+    cfg = sim.SimConfig(mode=tasks[0].mode, model=sim.MODELS[model])
+    chunk = None if chunk_ticks is None else max(1, -(-int(chunk_ticks) // cfg.motion_ticks()))
     replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or os.cpu_count() or 1)
     try:
         final = simulate(stack_tasks(tasks), p, obstacles=world.obstacles, replanner=replanner,
                          max_waypoints=planner.max_waypoints + 2,  # + start and retreat point
-                         trial_ids=ids, cfg=sim.SimConfig(mode=tasks[0].mode, model=sim.MODELS[model]),
-                         precision=precision, progress=progress, desc=f"{model}/{scenario}", devices=devices)
+                         trial_ids=ids, cfg=cfg, chunk=chunk,
+                         precision=precision, progress=progress, desc=f"{model}/{scenario}", devices=devices,
+                         rows=rows)
     finally:
         replanner.close()
     final["planning_time_s"] = np.array([t.planning_time_s + replanner.per_trial_s.get(int(i), 0.0)

@@ -685,7 +685,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     from . import results
     from .api import HostReplanner, build_pick_and_place
     from .params import Params
-    from .runner import simulate
+    from .runner import batch_ranges, simulate
     from .scene import DEFAULT_SCENE
     from .tasks import stack_tasks
 
@@ -697,8 +697,9 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bivo-bench-e2e-") as tmp:
         cache = PlanCache(Path(tmp) / "cache")
-        for lo in range(0, n_trials, settings.e2e_batch):
-            ids = np.arange(lo, min(n_trials, lo + settings.e2e_batch))
+        ranges, rows = batch_ranges(n_trials, settings.e2e_batch)  # as `bivo run` batches them
+        for lo, hi in ranges:
+            ids = np.arange(lo, hi)
             t0 = time.perf_counter()
             tasks = build_pick_and_place(scene, params, seed=settings.seed, trials=ids, planner=planner,
                                          workers=settings.e2e_workers, cache=cache, progress=False)
@@ -710,7 +711,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
                 with compile_timer() as compiling:
                     final = simulate(stack_tasks(tasks, planner.max_waypoints), params, obstacles=scene.obstacles,
                                      replanner=replanner, trial_ids=ids, precision=settings.precision,
-                                     devices=settings.devices)
+                                     devices=settings.devices, rows=rows)
             finally:
                 if hasattr(replanner, "close"):
                     replanner.close()

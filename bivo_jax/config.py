@@ -42,9 +42,11 @@ class RunConfig:
       seed: sweep seed; every random draw derives from (seed, trial index).
       out: output directory.
       workers: host planning processes; None lets the runner choose.
-      batch_size: trials simulated at once; None lets the runner choose.
-      chunk_ticks: ticks a device call advances before returning to the host;
-        None lets the runner choose.
+      batch_size: the most trials simulated at once (the trials go in the fewest
+        batches of at most this many, of one padded size); None: 4096.
+      chunk_ticks: the most ticks a device call advances a trial before returning to
+        the host (in whole loop iterations of `sim.SimConfig.motion_ticks()` ticks each);
+        None: the backend's (`sim.AUTO_SCHEDULE` chunk).
       devices: the most devices a batch is split over (`runner.devices_for`); None:
         all of JAX's default backend (on the CPU one per core, `bivo_jax.cpu_devices`).
     """

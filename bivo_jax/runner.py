@@ -276,6 +276,7 @@ def simulate(
     desc: str = "simulating",
     max_waypoints: int = 16,
     devices: Optional[int] = None,
+    rows: Optional[int] = None,
 ) -> dict[str, np.ndarray]:
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
@@ -285,25 +286,33 @@ def simulate(
       where a call's end costs little, calls are short. No row depends on it.
     devices: the most devices of JAX's default backend to split the batch over (None: all
     of them; `devices_for` says how many a batch gets). No row depends on it.
+    rows: the batch's rows, at least the trials (None: as many as the trials); the rest are
+      inert. Batches of different sizes given one `rows` run one compiled program (a
+      compile takes seconds on the CPU). No row of the results depends on it.
     """
     precision = resolve_precision(precision)
     with _x64(precision):
         return _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc,
-                         max_waypoints, devices)
+                         max_waypoints, devices, rows)
 
 
 def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc, max_waypoints,
-              devices=None):
+              devices=None, rows=None):
     dtype = jnp.dtype(precision)
     params.validate()
     chunk = sim.auto_schedule()["chunk"] if chunk is None else chunk
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be a positive number of iterations")
     check_devices(devices)
+    if rows is not None and (isinstance(rows, bool) or not isinstance(rows, (int, np.integer))
+                             or rows < arrs.n_trials):
+        raise ValueError(f"rows = {rows!r}: must be a whole number of batch rows, at least the "
+                         f"{arrs.n_trials} trials")
+    rows = arrs.n_trials if rows is None else int(rows)
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
     sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
     where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
-    cfg, state, tasks, where = _split(cfg, state, tasks, where, devices_for(arrs.n_trials, devices))
+    cfg, state, tasks, where = _split(cfg, state, tasks, where, devices_for(rows, devices), rows)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -357,6 +366,20 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     return results
 
 
+def batch_ranges(n_trials: int, most: int) -> tuple[list[tuple[int, int]], int]:
+    """Trials [0, n_trials) in the fewest batches of at most `most` trials, of sizes as equal
+    as can be: ([lo, hi) of each batch, the rows of the largest). Given to `simulate` as
+    `rows`, that size lets every batch run the same compiled program."""
+    for name, v in (("n_trials", n_trials), ("batch_size", most)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < (0 if name == "n_trials" else 1):
+            raise ValueError(f"{name} = {v!r}: must be a whole number" + (" >= 0" if name == "n_trials" else " >= 1"))
+    if n_trials == 0:
+        return [], 0
+    k = -(-int(n_trials) // int(most))
+    bounds = [i * int(n_trials) // k for i in range(k + 1)]  # sizes differ by at most one
+    return list(zip(bounds[:-1], bounds[1:])), -(-int(n_trials) // k)
+
+
 MIN_ROWS_PER_DEVICE = 64  # a batch is split over no more devices than gives each this many rows
 
 
@@ -380,15 +403,17 @@ def devices_for(rows: int, devices: Optional[int] = None) -> int:
     return max(1, min(most, int(rows) // MIN_ROWS_PER_DEVICE))
 
 
-def _split(cfg: sim.SimConfig, state: sim.State, tasks: sim.Task, where: np.ndarray, n_dev: int):
-    """The batch padded to a multiple of `n_dev` rows (padding: copies of row 0 marked
-    finished, which do nothing) and placed on `n_dev` devices."""
+def _split(cfg: sim.SimConfig, state: sim.State, tasks: sim.Task, where: np.ndarray, n_dev: int,
+           rows: int = 0):
+    """The batch padded to at least `rows` rows and to a multiple of `n_dev` (padding: copies
+    of row 0 marked finished, which do nothing) and placed on `n_dev` devices."""
     cfg = dataclasses.replace(cfg, devices=n_dev)
-    extra = -len(where) % n_dev
+    target = max(len(where), int(rows))
+    extra = target - len(where) + (-target % n_dev)
     if extra:
-        rows = np.concatenate([np.arange(len(where)), np.zeros(extra, np.int64)]).astype(np.int32)
-        state, tasks = _take_rows(state, tasks, rows)
-        state = state.replace(status=jnp.where(jnp.arange(len(rows)) >= len(where), st.OK,
+        idx = np.concatenate([np.arange(len(where)), np.zeros(extra, np.int64)]).astype(np.int32)
+        state, tasks = _take_rows(state, tasks, idx)
+        state = state.replace(status=jnp.where(jnp.arange(len(idx)) >= len(where), st.OK,
                                                state.status).astype(state.status.dtype))
         where = np.concatenate([where, np.full(extra, -1)])
     return cfg, sim.place(state, n_dev), sim.place(tasks, n_dev), where

@@ -209,3 +209,45 @@ def test_bad_cpu_device_count_names_the_variable(monkeypatch, value):
     monkeypatch.setenv("BIVO_CPU_DEVICES", value)
     with pytest.raises(ValueError, match=r"\$BIVO_CPU_DEVICES"):
         cpu_devices.wanted()
+
+
+def test_run_simulates_batches_of_one_size(monkeypatch):
+    """`bivo run` splits its trials into the fewest batches of at most batch_size, and pads
+    them all to the largest one's rows (one compiled program for the whole run)."""
+    from bivo_jax import api
+
+    calls, chunks = [], []
+
+    def fake_cell(spec, *, trial_range, rows, chunk_ticks, **kw):
+        calls.append((trial_range, rows))
+        chunks.append(chunk_ticks)
+        lo, hi = trial_range
+        return pd.DataFrame({"trial": np.arange(lo, hi)})
+
+    monkeypatch.setattr(api, "run_cell", fake_cell)
+    df = api.run_pick_and_place(RunConfig(n_trials=10, batch_size=4, chunk_ticks=777), progress=False)
+    assert calls == [((0, 3), 4), ((3, 6), 4), ((6, 10), 4)] and chunks == [777] * 3
+    assert df["trial"].tolist() == list(range(10))
+    calls.clear()
+    api.run_pick_and_place(RunConfig(n_trials=9000), progress=False)
+    assert calls == [((0, 3000), 3000), ((3000, 6000), 3000), ((6000, 9000), 3000)]
+
+
+@pytest.mark.parametrize("ticks, per_iteration, expected", [(None, 1, None), (777, 1, 777), (777, 4, 195), (1, 4, 1)])
+def test_chunk_ticks_become_the_device_calls_iterations(monkeypatch, ticks, per_iteration, expected):
+    from bivo_jax import api, runner, sim
+
+    class Stop(Exception):
+        pass
+
+    seen = {}
+
+    def fake_simulate(*args, chunk=None, rows=None, **kw):
+        seen.update(chunk=chunk, rows=rows)
+        raise Stop
+
+    monkeypatch.setattr(runner, "simulate", fake_simulate)
+    monkeypatch.setattr(sim.SimConfig, "motion_ticks", lambda self: per_iteration)
+    with pytest.raises(Stop):
+        api.run_cell({"scenario": "double_intersection"}, trial_range=(0, 3), rows=5, chunk_ticks=ticks)
+    assert seen == {"chunk": expected, "rows": 5}

@@ -697,6 +697,37 @@ def _quick_predictions_match(trials64, cfg, dtype):
     assert seen >= 10  # the case is common, so the check above is not vacuous
 
 
+def test_batches_padded_to_one_size_share_one_program_and_their_rows(trials64):
+    from bivo_jax.bench import compile_timer
+
+    ids = np.arange(11)
+    whole = run(trials64[:11], ids)
+    first = run(trials64[:5], ids[:5], rows=7)  # compiles the 7-row program (if nothing did before)
+    with compile_timer() as compiling:
+        second = run(trials64[5:11], ids[5:11], rows=7)
+    assert not [f for f in compiling["by_fun"] if "run_chunk" in f], compiling["by_fun"]
+    for key, v in whole.items():
+        np.testing.assert_array_equal(np.concatenate([first[key], second[key]]), v, err_msg=key)
+    for bad in (4, 2.5, True):
+        with pytest.raises(ValueError, match="rows"):
+            run(trials64[:5], ids[:5], rows=bad)
+
+
+def test_batch_ranges_are_the_fewest_and_as_equal_as_can_be():
+    for n, most in ((10_000, 4096), (8192, 4096), (1, 4096), (4097, 4096), (7, 3), (12, 12)):
+        ranges, rows = runner.batch_ranges(n, most)
+        sizes = [hi - lo for lo, hi in ranges]
+        assert ranges[0][0] == 0 and ranges[-1][1] == n
+        assert all(a[1] == b[0] for a, b in zip(ranges, ranges[1:]))
+        assert len(ranges) == -(-n // most) and rows == max(sizes) <= most
+        assert max(sizes) - min(sizes) <= 1
+    assert runner.batch_ranges(10_000, 4096) == ([(0, 3333), (3333, 6666), (6666, 10_000)], 3334)
+    assert runner.batch_ranges(0, 5) == ([], 0)
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="batch_size"):
+            runner.batch_ranges(10, bad)
+
+
 def test_device_calls_take_the_backends_chunk_unless_given(trials64, monkeypatch):
     chunks = []
     real_chunk = sim.run_chunk
