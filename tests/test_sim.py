@@ -697,11 +697,11 @@ def _quick_predictions_match(trials64, cfg, dtype):
     assert seen >= 10  # the case is common, so the check above is not vacuous
 
 
-def test_batches_padded_to_one_size_share_one_program_and_their_rows(trials64):
+def test_batches_padded_to_one_size_share_one_program_and_their_rows(trials64, rows500):
     from bivo_jax.bench import compile_timer
 
     ids = np.arange(11)
-    whole = run(trials64[:11], ids)
+    whole = {key: v[:11] for key, v in rows500.items()}  # the rows of one batch of 64
     first = run(trials64[:5], ids[:5], rows=7)  # compiles the 7-row program (if nothing did before)
     with compile_timer() as compiling:
         second = run(trials64[5:11], ids[5:11], rows=7)
