@@ -248,7 +248,7 @@ def run_pick_and_place(config, progress: bool = True):
     from .runner import batch_ranges
 
     cache = PlanCache()
-    # batches of one size (the last padded), so that every batch runs one compiled program
+    # batches of one size (the smaller ones padded), so that every batch runs one compiled program
     ranges, rows = batch_ranges(config.n_trials, config.batch_size or DEFAULT_BATCH)
     frames = [
         run_cell(spec, trial_range=r, progress=progress, workers=config.workers, cache=cache, scene=config.scene,
