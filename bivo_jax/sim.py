@@ -1325,7 +1325,7 @@ class SimConfig:
     replan_done_arm: bool = True
     ticks_per_iteration: int = 0  # motion steps a trial may take per loop iteration; 0: the backend's
     max_skip: int = 1  # ticks a quiet trial may advance in one motion step (`quiet_ticks`); 1: tick by tick.
-    # Rows do not depend on it (tests/test_sim.py). On the CPU the bounds cost more than the ticks they
+    # Rows do not depend on it (tests/test_shortcuts.py). On the CPU the bounds cost more than the ticks they
     # save (docs/benchmarks.md); on accelerators it is not measured yet.
     devices: int = 1  # devices the batch is split over (`batch_sharding`; the first `devices` of JAX's
     # default backend): each runs the loop on its own rows with its own slots. Rows do not depend on it.

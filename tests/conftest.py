@@ -13,6 +13,23 @@ os.environ["BIVO_XLA_CACHE_DIR"] = "off"
 os.environ.setdefault("BIVO_CPU_DEVICES", str(max(2, len(os.sched_getaffinity(0)))))
 
 
+# The longest test files first (`--durations` on 2 cores: test_sim.py ~430 s,
+# test_oracle_agreement.py ~225 s, test_bench.py ~120 s, test_shortcuts.py ~160 s; the rest
+# ~120 s together), in the order that pytest-xdist's `--dist loadfile` hands them to two
+# workers in turns (the first and third to one, the second and fourth to the other), the
+# short ones after them: the run then ends about when the longest file does. Only the
+# order of the files changes; each file's tests keep theirs.
+LONGEST_FIRST = ("test_sim.py", "test_oracle_agreement.py", "test_bench.py", "test_shortcuts.py")
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item):
+        name = item.path.name
+        return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: the order within a file and among the short files stays
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_code():
     """Drop JAX's compiled executables after each test module. One pytest process
@@ -20,3 +37,11 @@ def _release_compiled_code():
     mappings pile up in the process for no benefit (modules rarely share shapes)."""
     yield
     jax.clear_caches()
+
+
+@pytest.fixture(scope="module")
+def trials64():
+    """64 pick-and-place trials of straight legs (`simkit.straight_pick_and_place`)."""
+    from simkit import straight_pick_and_place
+
+    return [straight_pick_and_place(i) for i in range(64)]

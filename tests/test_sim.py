@@ -3,41 +3,13 @@ lengths, no recompilation, errors as statuses, symmetry."""
 
 import numpy as np
 import pytest
+from simkit import P, retreat_straight, run, straight_pick_and_place
 
 from bivo_jax import runner, sim
 from bivo_jax import status as st
-from bivo_jax.params import Params
 from bivo_jax.runner import simulate
-from bivo_jax.scene import DEFAULT_SCENE, sample_objects, trial_rng
-from bivo_jax.tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, scripted_task, stack_tasks
-
-P = Params()
-
-
-def straight_pick_and_place(trial, seed=0, p=P, scene=DEFAULT_SCENE):
-    """A pick-and-place trial whose legs are straight segments (all free in the default scene)."""
-    obj = sample_objects(scene, p.n_objects, trial_rng(seed, trial))
-    legs = [np.stack([a, b]) for a, b in pick_and_place_endpoints(np.asarray(scene.homes), np.asarray(scene.bowl), obj)]
-    return TrialTask(PICK_AND_PLACE, np.asarray(scene.homes), legs, np.ones(len(legs), bool), objects=obj,
-                     obstacles=scene.obstacles)
-
-
-def retreat_straight(req):
-    """A deterministic stand-in replanner: back off 8 cm from the stopped arm, lift, then go."""
-    away = req.start - req.center
-    away = away / (np.linalg.norm(away) or 1.0)
-    up = np.array([0.0, 0.0, 0.08])
-    return np.stack([req.start, req.start + 0.08 * away, req.start + 0.08 * away + up, req.goal + up, req.goal])
-
-
-def run(tasks, ids, **kw):
-    return simulate(stack_tasks(tasks, 8), P, obstacles=DEFAULT_SCENE.obstacles, replanner=retreat_straight,
-                    trial_ids=ids, **kw)
-
-
-@pytest.fixture(scope="module")
-def trials64():
-    return [straight_pick_and_place(i) for i in range(64)]
+from bivo_jax.scene import DEFAULT_SCENE
+from bivo_jax.tasks import scripted_task, stack_tasks
 
 
 @pytest.fixture(scope="module")
@@ -101,109 +73,6 @@ def test_automatic_schedule_is_the_backends_and_explicit_values_win():
     assert cfg.quick_slots(1000) == -(-1000 // cpu["quick_divisor"]) and cfg.quick_slots(3) == 1
     assert sim.SimConfig(quick_divisor=-1).quick_slots(1000) == 0
     assert sim.SimConfig(quick_divisor=10).quick_slots(95) == 10
-
-
-def _prepared(trials, cfg, dtype):
-    return runner._prepare(stack_tasks(trials, 8), P, DEFAULT_SCENE.obstacles, dtype, cfg, 16)
-
-
-def _through_a_run(sp, cfg, tasks, state, points=40, chunk=437):
-    """(state, tasks) at the ends of `points` device calls of `chunk` iterations, each
-    call's replans served by `retreat_straight`."""
-    for _ in range(points):
-        state = sim.run_chunk(cfg, sp, tasks, state, chunk)
-        state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(state.t.shape[0]))
-        yield state, tasks
-
-
-@pytest.mark.parametrize("model", ["vo", "hcsm", "sequential"])
-def test_skipped_bookkeeping_is_a_no_op(trials64, model):
-    """Where `booking_due` is False, the full bookkeeping changes nothing but `booked`, and
-    in a trial not running or already booked it changes nothing at all: checked on every
-    trial at 40 points of a run, through leg ends, pauses, locks and turns."""
-    import jax
-    import jax.numpy as jnp
-
-    cfg = sim.SimConfig(model=sim.MODELS[model], max_skip=1)  # tick by tick: the 40 looks are spread over the run
-    sp, tasks, cfg, state = _prepared(trials64[:32], cfg, jnp.float32)
-    book = jax.jit(jax.vmap(lambda s, t: sim.bookkeeping(s, t, sp, cfg.mode, cfg.model)))
-    due_fn = jax.jit(jax.vmap(lambda s: sim.booking_due(s, sp, cfg.model)))
-    checked = events = 0
-
-    def same_rows(a, b):  # field name -> per trial: is the field unchanged?
-        return {name: np.asarray(x == y).reshape(32, -1).all(axis=1)
-                for name, x, y in zip(a.__dataclass_fields__, jax.tree.leaves(a), jax.tree.leaves(b))}
-
-    for state, tasks in _through_a_run(sp, cfg, tasks, state):
-        due = np.asarray(due_fn(state))
-        quiet = ~due & (np.asarray(state.status) == st.RUNNING) & ~np.asarray(state.booked)
-        # a trial not running, or already booked this tick, comes out whole: every write
-        # is masked where it is made (no select of the whole state afterwards)
-        passive = (np.asarray(state.status) != st.RUNNING) | np.asarray(state.booked)
-        for name, same in same_rows(state, book(state, tasks)).items():
-            if name != "booked":
-                assert same[quiet].all(), f"{model}: bookkeeping changed {name} where booking_due is False"
-            assert same[passive].all(), f"{model}: bookkeeping changed {name} of a trial not running or booked"
-        # and every trial made so: all booked, booked at the tick limit, or all suspended
-        all_booked = state.replace(booked=jnp.ones_like(state.booked))
-        for how, forced in [("booked", all_booked),
-                            ("booked at the tick limit", all_booked.replace(t=jnp.full_like(state.t, sp.max_ticks))),
-                            ("suspended", state.replace(status=jnp.full_like(state.status, st.SUSPENDED)))]:
-            for name, same in same_rows(forced, book(forced, tasks)).items():
-                assert same.all(), f"{model}: bookkeeping of {how} trials changed {name}"
-        checked += int(quiet.sum())
-        events += int(due.sum())
-    assert checked > 500 and events > 0
-
-
-def test_state_invariants_the_tick_relies_on(trials64):
-    """At 40 points of a run, in every running trial: an e-stopped arm is inside an
-    e-stop episode (what `emergency_stops` counts), and an arm off v0 is the slow arm of
-    the active adjustment or awaits the prediction that re-anchors it (a velocity reset
-    leaves the anchor to that prediction)."""
-    import jax
-    import jax.numpy as jnp
-
-    off_v0_seen = estop_seen = 0
-    with jax.enable_x64(True):  # the CPU's default precision, as `runner.simulate` runs it
-        sp, tasks, cfg, state = _prepared(trials64[:32], sim.SimConfig(max_skip=1), jnp.float64)
-        assert state.s.dtype == jnp.float64
-        for state, _ in _through_a_run(sp, cfg, tasks, state):
-            running = np.asarray(state.status) == st.RUNNING
-            estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
-            assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
-            off_v0 = np.asarray(state.mode) != sim.FREE
-            is_slow = np.asarray(state.slow)[:, None] == np.arange(2)
-            awaiting = np.asarray(state.pending)[:, None]
-            assert not (off_v0 & ~is_slow & ~awaiting)[running].any(), "an arm off v0 that is neither slow nor re-anchored"
-            off_v0_seen += int(off_v0[running].sum())
-            estop_seen += int(estop[running].sum())
-    assert off_v0_seen > 0 and estop_seen > 0
-
-
-@pytest.mark.parametrize("model,precision", [("vo", "float64"), ("vo", "float32"), ("independent", "float64"),
-                                             ("hcsm", "float64"), ("sequential", "float64")])
-def test_fast_forward_changes_no_row(trials64, model, precision):
-    """Quiet ticks advanced at once (`sim.quiet_ticks`) give the rows of tick-by-tick
-    stepping exactly, the separation minimum included; and the loop does skip."""
-    import jax.numpy as jnp
-
-    from bivo_jax import runner
-
-    ids = np.arange(24)
-    cfg = lambda k: sim.SimConfig(model=sim.MODELS[model], max_skip=k)
-    stepped = run(trials64[:24], ids, cfg=cfg(1), precision=precision)
-    skipped = run(trials64[:24], ids, cfg=cfg(512), precision=precision)
-    for key, v in stepped.items():
-        np.testing.assert_array_equal(skipped[key], v, err_msg=f"{model}, {precision}: {key}")
-    assert np.all(stepped["status"] != st.RUNNING)
-    clocks = {}
-    with runner._x64(precision):
-        for k in (1, 512):
-            sp, tasks, c, state = runner._prepare(stack_tasks(trials64[:24], 8), P, DEFAULT_SCENE.obstacles,
-                                                  jnp.dtype(precision), cfg(k), 16)
-            clocks[k] = np.asarray(sim.run_chunk(c, sp, tasks, state, 1500).t).sum()
-    assert clocks[512] > 1.2 * clocks[1]
 
 
 def test_second_call_does_not_recompile(trials64):
@@ -301,8 +170,6 @@ def test_stragglers_batch_compiled_ahead_in_the_background(trials64, monkeypatch
     """`runner._precompile_stragglers` compiles `run_chunk` for the next compacted batch in
     another thread, with the very signature the loop then calls it with: the call on the
     compacted rows compiles nothing in the calling thread."""
-    import threading
-
     import jax
 
     from bivo_jax import runner
@@ -664,37 +531,6 @@ def test_serving_buckets_hold_every_count_in_few_sizes():
     allowed = {runner.BUCKET_MIN * runner.BUCKET_GROWTH ** k for k in range(12)}
     assert set(sizes.tolist()) <= allowed and len(set(sizes.tolist())) == 7
     assert np.all(sizes < np.maximum(counts * runner.BUCKET_GROWTH, runner.BUCKET_MIN + 1))
-
-
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
-def test_quick_predictions_are_the_predictions_they_replace(trials64, dtype):
-    """Wherever `_quick_run_start` holds, the search finds a run from k = 0 and `predict`
-    gives the state `_predict_now` gives, field by field; it holds often along a run. In
-    float32 too (the accelerators' precision), where the margins matter."""
-    cfg = sim.SimConfig()
-    with runner._x64(dtype):
-        _quick_predictions_match(trials64, cfg, np.dtype(dtype))
-
-
-def _quick_predictions_match(trials64, cfg, dtype):
-    import jax
-
-    sp, tasks, cfg, state = _prepared(trials64, cfg, dtype)
-    seen = 0
-    for state, tasks in _through_a_run(sp, cfg, tasks, state, points=25, chunk=701):
-        ok, slow = jax.vmap(sim._quick_run_start, in_axes=(0, None))(state, sp)
-        ok = np.asarray(ok) & (np.asarray(state.status) == st.RUNNING)
-        if not ok.any():
-            continue
-        seen += int(ok.sum())
-        found, k_first, _ = jax.vmap(lambda x, t: sim.collision_run(sim._predict_setup(x), t, sp, cfg.arm_model))(
-            state, tasks)
-        assert np.all(np.asarray(found)[ok]) and np.all(np.asarray(k_first)[ok] == 0)
-        full = jax.vmap(lambda x, t: sim.predict(x, t, sp, cfg.arm_model))(state, tasks)
-        quick = jax.vmap(sim._predict_now, in_axes=(0, None, 0, 0, 0))(state, sp, tasks.marks, ok, slow)
-        for name, a in vars(full).items():
-            np.testing.assert_array_equal(np.asarray(a)[ok], np.asarray(getattr(quick, name))[ok], err_msg=name)
-    assert seen >= 10  # the case is common, so the check above is not vacuous
 
 
 def test_batches_padded_to_one_size_share_one_program_and_their_rows(trials64, rows500):
