@@ -108,6 +108,10 @@ class BenchSettings:
       plan_workers: worker counts tried.
       e2e: run the end-to-end part; e2e_trials, e2e_batch: its trials and batch size;
       e2e_workers: planning processes (None: automatic).
+      e2e_max_iterations: the RRT* iteration budget of the cell's plans, legs and escapes
+      (`PlannerSettings.max_iterations`; None: its default). An escape around the deadlock
+      box never meets the cost threshold and spends the whole budget, so this sets the
+      escapes' cost, on which the planning share turns; it changes the cell's paths and rows.
       max_skip: `sim.SimConfig.max_skip` of the simulator part.
       devices: the most devices a simulator batch is split over (`runner.devices_for`;
       None: all of the default backend's, as `runner.simulate` does).
@@ -132,6 +136,7 @@ class BenchSettings:
     e2e_trials: int = 10_000
     e2e_batch: int = 4096
     e2e_workers: Optional[int] = None
+    e2e_max_iterations: Optional[int] = None
     max_skip: int = 1  # sim.SimConfig.max_skip (1: tick by tick, the default)
     devices: Optional[int] = None
     profile: bool = True
@@ -149,6 +154,10 @@ class BenchSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} = {v!r}: must be an integer >= {lo}")
+        v = self.e2e_max_iterations
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100_000_000):
+            raise ValueError(f"e2e_max_iterations = {v!r}: must be an integer in [1, 100000000], or None for "
+                             f"the planner's default")
         if self.devices is not None and (isinstance(self.devices, bool) or not isinstance(self.devices, int)
                                          or self.devices < 1):
             raise ValueError(f"devices = {self.devices!r}: must be an integer >= 1, or None for all")
@@ -689,7 +698,9 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     from .scene import DEFAULT_SCENE
     from .tasks import stack_tasks
 
-    params, scene, planner = Params(), DEFAULT_SCENE, PlannerSettings()
+    planner = PlannerSettings() if settings.e2e_max_iterations is None else \
+        PlannerSettings(max_iterations=settings.e2e_max_iterations)
+    params, scene = Params(), DEFAULT_SCENE
     t = {"planning_s": 0.0, "simulate_s": 0.0, "replanning_s": 0.0, "replan_plan_s": 0.0, "reporting_s": 0.0,
          "compile_s": 0.0}
     replans = 0
@@ -742,6 +753,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     return {
         "trials": n_trials,
         "batch": settings.e2e_batch,
+        "planner_max_iterations": planner.max_iterations,
         "total_s": total,
         "planning_s": t["planning_s"],
         "replanning_s": t["replanning_s"],
@@ -957,6 +969,7 @@ def evaluate_targets(report: dict) -> list[dict]:
         None if v is None else v <= TARGET_PLANNING_FRACTION,
         "; ".join(filter(None, [
             f"{e2e['trials']} trials (target is stated for 10^4)" if e2e["trials"] != 10_000 else "",
+            _budget_note(e2e),
             f"legs + replans waited for; the replans' planners ran {e2e['replan_plan_s']:.0f} s "
             f"alongside the simulation" if e2e.get("replan_plan_s", 0) > e2e["replanning_s"] else ""]))
         if e2e else "e2e not run")
@@ -1055,7 +1068,8 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
         out.append(("End to end", _table(
             ["trials", "total s", "planning s", "replans waited s (replans; their planner s)", "simulation s",
              "reporting s", "planning share", "final statuses"],
-            [[_g(e["trials"]), _g(e["total_s"]), _g(e["planning_s"]),
+            [[_g(e["trials"]) + (f" ({_budget_note(e)})" if _budget_note(e) else ""), _g(e["total_s"]),
+              _g(e["planning_s"]),
               f"{_g(e['replanning_s'])} ({e['replans']}; {_g(e.get('replan_plan_s'))})",
               _g(e["simulation_s"]) + (f" (compiles {_g(e['simulation_compile_s'])})"
                                        if e.get("simulation_compile_s") is not None else ""),
@@ -1068,6 +1082,14 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
             [[t["target"], _g(t["value"]), t["threshold"], "–" if t["met"] is None else ("yes" if t["met"] else "no"),
               t["note"]] for t in report["targets"]], markdown)))
     return out
+
+
+def _budget_note(e2e: dict) -> str:
+    """'RRT* budget N iterations, not the default' when the cell's plans ran on another budget."""
+    from planners import PlannerSettings
+
+    n, default = e2e.get("planner_max_iterations"), PlannerSettings().max_iterations
+    return f"RRT* budget {n} iterations, not the default {default}" if n not in (None, default) else ""
 
 
 def format_report(report: dict) -> str:
@@ -1244,6 +1266,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="no profile part (where an iteration's time goes, by the JAX profiler)")
     parser.add_argument("--oracle-trials", type=int, metavar="K", help="trials the NumPy oracle runs (default 20)")
     parser.add_argument("--e2e-trials", type=int, metavar="N", help="trials of the end-to-end cell (default 10000)")
+    parser.add_argument("--e2e-max-iterations", type=int, metavar="N",
+                        help="RRT* iteration budget of the end-to-end cell's plans (default 1000, the planner's "
+                             "default); escapes spend all of it, so it sets their cost, and changes the rows")
     parser.add_argument("--iterations", type=int, metavar="N", help="steady-state iterations per size (default 2000)")
     parser.add_argument("--warmup", type=int, metavar="N", help="warm-up iterations per size (default 256)")
     parser.add_argument("--full-run-max", type=int, metavar="B",
@@ -1266,6 +1291,7 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
         "iterations": args.iterations, "warmup": args.warmup, "full_run_max": args.full_run_max,
         "unique_trials": args.unique_trials, "plan_requests": args.plan_requests, "seed": args.seed,
         "max_skip": getattr(args, "max_skip", None), "devices": getattr(args, "devices", None),
+        "e2e_max_iterations": getattr(args, "e2e_max_iterations", None),
     }
     changes = {k: v for k, v in changes.items() if v is not None}
     changes.update(precision=args.precision, planning=not args.skip_planning, e2e=not args.skip_e2e,

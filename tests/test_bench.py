@@ -140,11 +140,35 @@ def test_bad_sizes_exit_with_status_2(capsys):
     assert exc.value.code == 2
     with pytest.raises(SystemExit):
         cli.main(["bench", "--sizes", "0"])
+    assert cli.main(["bench", "--e2e-max-iterations", "0"]) == 2
+    assert "e2e_max_iterations = 0" in capsys.readouterr().err
 
 
-def test_e2e_part_splits_the_cell(tmp_path):
-    settings = bench.BenchSettings.quick(e2e_trials=3, e2e_batch=3)
+def test_e2e_part_splits_the_cell(tmp_path, monkeypatch):
+    """The cell's parts add up, and `e2e_max_iterations` is the budget of every plan in it,
+    legs and escapes alike (both planners are given it), and the report says so."""
+    from bivo_jax import api
+
+    budgets = []
+    build, replanner = api.build_pick_and_place, api.HostReplanner
+
+    def recording_build(*args, planner, **kw):
+        budgets.append(("legs", planner.max_iterations))
+        return build(*args, planner=planner, **kw)
+
+    class RecordingReplanner(replanner):
+        def __init__(self, scene, params, seed, planner, *args, **kw):
+            budgets.append(("escapes", planner.max_iterations))
+            super().__init__(scene, params, seed, planner, *args, **kw)
+
+    monkeypatch.setattr(api, "build_pick_and_place", recording_build)
+    monkeypatch.setattr(api, "HostReplanner", RecordingReplanner)
+    settings = bench.BenchSettings.quick(e2e_trials=3, e2e_batch=3, e2e_max_iterations=37)
     e = bench.bench_e2e(3, settings)
+    assert sorted(set(budgets)) == [("escapes", 37), ("legs", 37)]
+    assert e["planner_max_iterations"] == 37
+    assert "RRT* budget 37 iterations" in bench._budget_note(e)
+    assert bench._budget_note({**e, "planner_max_iterations": 1000}) == ""  # the default says nothing
     assert e["trials"] == 3
     for key in ("total_s", "simulation_s", "reporting_s"):
         assert positive(e[key]), key
