@@ -154,10 +154,8 @@ class BenchSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} = {v!r}: must be an integer >= {lo}")
-        v = self.e2e_max_iterations
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100_000_000):
-            raise ValueError(f"e2e_max_iterations = {v!r}: must be an integer in [1, 100000000], or None for "
-                             f"the planner's default")
+        if self.e2e_max_iterations is not None:
+            self.e2e_planner()  # PlannerSettings' own check, under this field's name
         if self.devices is not None and (isinstance(self.devices, bool) or not isinstance(self.devices, int)
                                          or self.devices < 1):
             raise ValueError(f"devices = {self.devices!r}: must be an integer >= 1, or None for all")
@@ -165,6 +163,18 @@ class BenchSettings:
             raise ValueError(f"precision = {self.precision!r}: must be auto, float32 or float64")
         if not self.plan_workers or any(int(w) < 1 for w in self.plan_workers):
             raise ValueError(f"plan_workers = {self.plan_workers!r}: must be integers >= 1")
+
+    def e2e_planner(self):
+        """The `PlannerSettings` of the end-to-end cell: the defaults, with `e2e_max_iterations`."""
+        from planners import PlannerSettings
+
+        if self.e2e_max_iterations is None:
+            return PlannerSettings()
+        try:
+            return PlannerSettings(max_iterations=self.e2e_max_iterations)
+        except ValueError as exc:
+            raise ValueError(f"e2e_max_iterations = {self.e2e_max_iterations!r}: not a planner budget ({exc}); "
+                             f"None keeps the planner's default") from None
 
     @classmethod
     def quick(cls, **changes) -> "BenchSettings":
@@ -689,7 +699,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     """
     import numpy as np
     import pandas as pd
-    from planners import PlanCache, PlannerSettings
+    from planners import PlanCache
 
     from . import results
     from .api import HostReplanner, build_pick_and_place
@@ -698,9 +708,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     from .scene import DEFAULT_SCENE
     from .tasks import stack_tasks
 
-    planner = PlannerSettings() if settings.e2e_max_iterations is None else \
-        PlannerSettings(max_iterations=settings.e2e_max_iterations)
-    params, scene = Params(), DEFAULT_SCENE
+    params, scene, planner = Params(), DEFAULT_SCENE, settings.e2e_planner()
     t = {"planning_s": 0.0, "simulate_s": 0.0, "replanning_s": 0.0, "replan_plan_s": 0.0, "reporting_s": 0.0,
          "compile_s": 0.0}
     replans = 0

@@ -168,7 +168,8 @@ def test_e2e_part_splits_the_cell(tmp_path, monkeypatch):
     assert sorted(set(budgets)) == [("escapes", 37), ("legs", 37)]
     assert e["planner_max_iterations"] == 37
     assert "RRT* budget 37 iterations" in bench._budget_note(e)
-    assert bench._budget_note({**e, "planner_max_iterations": 1000}) == ""  # the default says nothing
+    default = bench.BenchSettings().e2e_planner().max_iterations
+    assert bench._budget_note({**e, "planner_max_iterations": default}) == ""  # the default says nothing
     assert e["trials"] == 3
     for key in ("total_s", "simulation_s", "reporting_s"):
         assert positive(e[key]), key
