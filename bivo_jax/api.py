@@ -226,7 +226,21 @@ class HostReplanner:
             self._pool = None
 
 
-DEFAULT_BATCH = 4096  # `bivo run`'s most trials simulated at once, unless `batch_size` says
+# `bivo run`'s most trials simulated at once, unless `batch_size` says, per JAX backend. On the CPU
+# an iteration's cost grows with the batch. On an accelerator it hardly does up to ~10^5 trials
+# (0.76 ms an iteration at 10^5, 3.8 ms at 10^6: the H100's steady states, docs/benchmarks.md), and a
+# full run takes about the same ~10^4 iterations at every size, so batches of 4096 would leave it
+# idle: 10^6 trials would be 245 runs of ~10^4 launch-bound iterations instead of 8. 131 072 trials
+# need about 4 GB of device memory (24 GB at 10^6).
+DEFAULT_BATCH = {"cpu": 4096, "accelerator": 131_072}
+
+
+def default_batch(backend: Optional[str] = None) -> int:
+    """`bivo run`'s batch size where `batch_size` is None, for `backend` (default: JAX's)."""
+    import jax
+
+    backend = backend or jax.default_backend()
+    return DEFAULT_BATCH["cpu" if backend == "cpu" else "accelerator"]
 
 
 def run_pick_and_place(config, progress: bool = True):
@@ -249,7 +263,7 @@ def run_pick_and_place(config, progress: bool = True):
 
     cache = PlanCache()
     # batches of one size (the smaller ones padded), so that every batch runs one compiled program
-    ranges, rows = batch_ranges(config.n_trials, config.batch_size or DEFAULT_BATCH)
+    ranges, rows = batch_ranges(config.n_trials, config.batch_size or default_batch())
     frames = [
         run_cell(spec, trial_range=r, progress=progress, workers=config.workers, cache=cache, scene=config.scene,
                  devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks)

@@ -716,7 +716,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bivo-bench-e2e-") as tmp:
         cache = PlanCache(Path(tmp) / "cache")
-        ranges, rows = batch_ranges(n_trials, settings.e2e_batch)  # as `bivo run` batches them
+        ranges, rows = batch_ranges(n_trials, settings.e2e_batch)  # as `bivo run` batches them on the CPU
         for lo, hi in ranges:
             ids = np.arange(lo, hi)
             t0 = time.perf_counter()

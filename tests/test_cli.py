@@ -233,6 +233,29 @@ def test_run_simulates_batches_of_one_size(monkeypatch):
     assert calls == [((0, 3000), 3000), ((3000, 6000), 3000), ((6000, 9000), 3000)]
 
 
+def test_run_default_batch_is_the_backends(monkeypatch):
+    """Without batch_size, `bivo run` batches 4096 trials on the CPU and 131 072 on an
+    accelerator, where a batch of 4096 would leave the device launch-bound."""
+    import jax
+
+    from bivo_jax import api
+
+    assert api.default_batch("cpu") == 4096 and api.default_batch("gpu") == api.default_batch("tpu") == 131_072
+    calls = []
+
+    def fake_cell(spec, *, trial_range, rows, **kw):
+        calls.append((trial_range, rows))
+        return pd.DataFrame({"trial": np.arange(*trial_range)})
+
+    monkeypatch.setattr(api, "run_cell", fake_cell)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    api.run_pick_and_place(RunConfig(n_trials=200_000), progress=False)
+    assert calls == [((0, 100_000), 100_000), ((100_000, 200_000), 100_000)]
+    calls.clear()
+    api.run_pick_and_place(RunConfig(n_trials=200_000, batch_size=4096), progress=False)
+    assert len(calls) == 49 and {rows for _, rows in calls} == {4082}
+
+
 @pytest.mark.parametrize("ticks, per_iteration, expected", [(None, 1, None), (777, 1, 777), (777, 4, 195), (1, 4, 1)])
 def test_chunk_ticks_become_the_device_calls_iterations(monkeypatch, ticks, per_iteration, expected):
     from bivo_jax import api, runner, sim
