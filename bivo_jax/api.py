@@ -226,21 +226,25 @@ class HostReplanner:
             self._pool = None
 
 
-# `bivo run`'s most trials simulated at once, unless `batch_size` says, per JAX backend. On the CPU
-# an iteration's cost grows with the batch. On an accelerator it hardly does up to ~10^5 trials
-# (0.76 ms an iteration at 10^5, 3.8 ms at 10^6: the H100's steady states, docs/benchmarks.md), and a
-# full run takes about the same ~10^4 iterations at every size, so batches of 4096 would leave it
-# idle: 10^6 trials would be 245 runs of ~10^4 launch-bound iterations instead of 8. 131 072 trials
-# need about 4 GB of device memory (24 GB at 10^6).
+# `bivo run`'s most trials simulated at once, unless `batch_size` says, per JAX backend (on an
+# accelerator, per device the batch is split over). On the CPU an iteration's cost grows with the
+# batch. On an accelerator it hardly does up to ~10^5 trials (0.76 ms an iteration at 10^5, 3.8 ms at
+# 10^6: the H100's steady states, docs/benchmarks.md), and a full run takes about the same ~10^4
+# iterations at every size, so batches of 4096 would leave it idle: 10^6 trials would be 245 runs of
+# ~10^4 launch-bound iterations instead of 8. 131 072 trials need about 4 GB of device memory.
 DEFAULT_BATCH = {"cpu": 4096, "accelerator": 131_072}
 
 
-def default_batch(backend: Optional[str] = None) -> int:
-    """`bivo run`'s batch size where `batch_size` is None, for `backend` (default: JAX's)."""
+def default_batch(backend: Optional[str] = None, devices: Optional[int] = None) -> int:
+    """`bivo run`'s batch size where `batch_size` is None: on `backend` (default: JAX's
+    default backend), split over at most `devices` of its devices (None: all)."""
     import jax
 
     backend = backend or jax.default_backend()
-    return DEFAULT_BATCH["cpu" if backend == "cpu" else "accelerator"]
+    if backend == "cpu":
+        return DEFAULT_BATCH["cpu"]
+    n = jax.device_count(backend)
+    return DEFAULT_BATCH["accelerator"] * max(1, min(n, devices or n))
 
 
 def run_pick_and_place(config, progress: bool = True):
@@ -263,7 +267,7 @@ def run_pick_and_place(config, progress: bool = True):
 
     cache = PlanCache()
     # batches of one size (the smaller ones padded), so that every batch runs one compiled program
-    ranges, rows = batch_ranges(config.n_trials, config.batch_size or default_batch())
+    ranges, rows = batch_ranges(config.n_trials, config.batch_size or default_batch(devices=config.devices))
     frames = [
         run_cell(spec, trial_range=r, progress=progress, workers=config.workers, cache=cache, scene=config.scene,
                  devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks)

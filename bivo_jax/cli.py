@@ -51,7 +51,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", metavar="DIR", help="output directory (default runs/latest)")
     run.add_argument("--config", metavar="FILE.toml", help="TOML config file")
     run.add_argument("--workers", type=int, metavar="N", help="host planning processes (default: automatic)")
-    run.add_argument("--batch-size", type=int, metavar="N", help="the most trials simulated at once (default: 4096 on the CPU, 131072 on a GPU)")
+    run.add_argument("--batch-size", type=int, metavar="N",
+                     help="the most trials simulated at once (default: 4096 on the CPU, 131072 per GPU used)")
     run.add_argument("--devices", type=int, metavar="N",
                      help="split each batch over at most N devices (default: all; on the CPU one per core)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -44,7 +44,7 @@ class RunConfig:
       workers: host planning processes; None lets the runner choose.
       batch_size: the most trials simulated at once (the trials go in the fewest
         batches of at most this many, of one padded size); None: the backend's
-        (`api.default_batch`: 4096 on the CPU, 131 072 on accelerators).
+        (`api.default_batch`: 4096 on the CPU, 131 072 per device used on accelerators).
       chunk_ticks: the most ticks a device call advances a trial before returning to
         the host (in whole loop iterations of `sim.SimConfig.motion_ticks()` ticks each);
         None: the backend's (`sim.AUTO_SCHEDULE` chunk).

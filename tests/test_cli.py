@@ -234,13 +234,17 @@ def test_run_simulates_batches_of_one_size(monkeypatch):
 
 
 def test_run_default_batch_is_the_backends(monkeypatch):
-    """Without batch_size, `bivo run` batches 4096 trials on the CPU and 131 072 on an
-    accelerator, where a batch of 4096 would leave the device launch-bound."""
+    """Without batch_size, `bivo run` batches 4096 trials on the CPU and 131 072 per device
+    on an accelerator, where a batch of 4096 would leave the device launch-bound."""
     import jax
 
     from bivo_jax import api
 
-    assert api.default_batch("cpu") == 4096 and api.default_batch("gpu") == api.default_batch("tpu") == 131_072
+    assert api.default_batch("cpu") == api.default_batch("cpu", devices=1) == 4096
+    monkeypatch.setattr(jax, "device_count", lambda backend=None: 4)  # an accelerator: per device it uses
+    assert api.default_batch("gpu") == 4 * 131_072 and api.default_batch("gpu", devices=2) == 2 * 131_072
+    monkeypatch.setattr(jax, "device_count", lambda backend=None: 1)
+    assert api.default_batch("gpu") == api.default_batch("tpu") == 131_072
     calls = []
 
     def fake_cell(spec, *, trial_range, rows, **kw):
