@@ -240,8 +240,9 @@ def default_batch(backend: Optional[str] = None, devices: Optional[int] = None) 
     default backend), split over at most `devices` of its devices (None: all)."""
     import jax
 
-    backend = backend or jax.default_backend()
-    if backend == "cpu":
+    from .sim import backend_kind
+
+    if backend_kind(backend) == "cpu":
         return DEFAULT_BATCH["cpu"]
     n = jax.device_count(backend)
     return DEFAULT_BATCH["accelerator"] * max(1, min(n, devices or n))

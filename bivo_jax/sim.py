@@ -1302,10 +1302,15 @@ AUTO_SCHEDULE = {
 }
 
 
+def backend_kind(backend: Optional[str] = None) -> str:
+    """"cpu" or "accelerator": the kind of `backend` (default: JAX's default backend) that the
+    backend-dependent defaults (`AUTO_SCHEDULE`, `api.DEFAULT_BATCH`) are keyed by."""
+    return "cpu" if (backend or jax.default_backend()) == "cpu" else "accelerator"
+
+
 def auto_schedule(backend: Optional[str] = None) -> dict:
     """The automatic schedule of `backend` (default: JAX's default backend)."""
-    backend = backend or jax.default_backend()
-    return AUTO_SCHEDULE["cpu" if backend == "cpu" else "accelerator"]
+    return AUTO_SCHEDULE[backend_kind(backend)]
 
 
 @dataclasses.dataclass(frozen=True)
