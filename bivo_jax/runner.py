@@ -46,7 +46,7 @@ def resolve_precision(precision) -> str:
     if precision not in PRECISIONS:
         raise ValueError(f"precision = {precision!r}: must be one of {', '.join(PRECISIONS)}")
     if precision == "auto":
-        return "float64" if jax.default_backend() == "cpu" else "float32"
+        return "float64" if sim.backend_kind() == "cpu" else "float32"
     return precision
 
 

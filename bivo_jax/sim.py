@@ -1304,7 +1304,8 @@ AUTO_SCHEDULE = {
 
 def backend_kind(backend: Optional[str] = None) -> str:
     """"cpu" or "accelerator": the kind of `backend` (default: JAX's default backend) that the
-    backend-dependent defaults (`AUTO_SCHEDULE`, `api.DEFAULT_BATCH`) are keyed by."""
+    backend-dependent defaults (`AUTO_SCHEDULE`, `api.DEFAULT_BATCH`, `runner`'s automatic
+    precision) are keyed by."""
     return "cpu" if (backend or jax.default_backend()) == "cpu" else "accelerator"
 
 

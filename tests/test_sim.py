@@ -60,6 +60,21 @@ def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
         np.testing.assert_array_equal(scheduled[key], v, err_msg=f"{key} with the accelerators' schedule")
 
 
+def test_automatic_precision_is_the_backends_and_explicit_values_win(monkeypatch):
+    """'auto' is float64 on the CPU and float32 on any accelerator; a named precision (or
+    a NumPy dtype) is kept, and an unknown one is refused naming the field."""
+    import jax
+
+    assert runner.resolve_precision("auto") == "float64"  # tests run on the CPU
+    assert runner.resolve_precision(np.float32) == "float32" and runner.resolve_precision("float64") == "float64"
+    for accelerator in ("gpu", "tpu"):
+        monkeypatch.setattr(jax, "default_backend", lambda: accelerator)
+        assert runner.resolve_precision("auto") == "float32"
+        assert runner.resolve_precision("float64") == "float64"
+    with pytest.raises(ValueError, match="precision = 'float16'"):
+        runner.resolve_precision("float16")
+
+
 def test_automatic_schedule_is_the_backends_and_explicit_values_win():
     cpu, acc = sim.auto_schedule("cpu"), sim.auto_schedule("gpu")
     assert sim.auto_schedule("tpu") == acc != cpu
