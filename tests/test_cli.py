@@ -200,6 +200,65 @@ def test_cpu_device_count_follows_the_environment(monkeypatch, env, expected):
     assert cpu_devices.configure() in (None, n) and jax.device_count() == n  # JAX already runs: its devices stay
 
 
+def test_vector_width_flag_only_on_avx512_and_never_over_the_users(monkeypatch, tmp_path):
+    from bivo_jax import cpu_devices
+
+    with_avx512, without = tmp_path / "a", tmp_path / "b"
+    with_avx512.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 avx512f avx512bw\n")
+    without.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 avx512_vnni\n")
+    assert cpu_devices.host_has_avx512(str(with_avx512)) and not cpu_devices.host_has_avx512(str(without))
+    assert not cpu_devices.host_has_avx512(str(tmp_path / "missing"))
+    monkeypatch.setattr(cpu_devices, "host_has_avx512", lambda: True)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+    assert cpu_devices.vector_width_flag() == "--xla_cpu_prefer_vector_width=512"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
+    assert cpu_devices.vector_width_flag() is None  # the user's width stays
+    monkeypatch.setattr(cpu_devices, "host_has_avx512", lambda: False)
+    monkeypatch.delenv("XLA_FLAGS")
+    assert cpu_devices.vector_width_flag() is None
+
+
+WIDTH_SCRIPT = """
+import json, os
+import numpy as np
+from bivo_jax import runner
+from bivo_jax.params import Params
+from sweeps.gpu_throughput import retreat_straight, vector_trials
+
+arrs, scene = vector_trials(203, Params().n_objects, seed=11)
+fin = runner.simulate(arrs, Params(), obstacles=scene.obstacles, replanner=retreat_straight, precision="float64")
+print(json.dumps({"flags": os.environ.get("XLA_FLAGS", ""),
+                  "rows": {k: np.asarray(v).tolist() for k, v in fin.items()}}))
+"""
+
+
+def test_vector_width_changes_no_row():
+    """The simulator's float64 rows are bit for bit the same with XLA's 256-bit vectors and
+    with the 512-bit ones `bivo_jax` asks for on an AVX-512 host (203 trials: vector tails)."""
+    import json
+    import os
+
+    from bivo_jax import cpu_devices
+
+    if not cpu_devices.host_has_avx512():
+        pytest.skip("the host lacks AVX-512: bivo_jax keeps XLA's vector width")
+
+    def run(xla_flags):
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        if xla_flags:
+            env["XLA_FLAGS"] = xla_flags
+        proc = subprocess.run([sys.executable, "-c", WIDTH_SCRIPT], capture_output=True, text=True, env=env,
+                              cwd=Path(__file__).resolve().parents[1])
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+    wide, narrow = run(None), run("--xla_cpu_prefer_vector_width=256")
+    assert wide["flags"] == cpu_devices.VECTOR_WIDTH_FLAG and narrow["flags"] == "--xla_cpu_prefer_vector_width=256"
+    rows = wide["rows"]
+    assert set(rows["status"]) <= {1, 2, 3, 4, 5} and sum(rows["path_recalculations"]) > 0  # ended, with escapes
+    assert wide["rows"] == narrow["rows"]
+
+
 @pytest.mark.parametrize("value", ["0", "two", "-2"])
 def test_bad_cpu_device_count_names_the_variable(monkeypatch, value):
     from bivo_jax import cpu_devices
