@@ -284,6 +284,7 @@ def environment() -> dict[str, Any]:
             "jax": jax.__version__,
             "jaxlib": jaxlib_version,
             "numpy": np.__version__,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),  # incl. what bivo_jax.cpu_devices added
         },
         "code": {
             "git_commit": (_git("rev-parse", "--short", "HEAD") or "").strip() or None,
@@ -1129,7 +1130,8 @@ def markdown_run_block(report: dict) -> str:
         f"- machine: {m['platform']}, {m['cpu_count']} CPU cores, device {m['device_kind']} "
         f"({m['backend']}, {m['device_count']} device(s)); load average (1, 5, 15 min) at start {_load(m.get('load_average_start'))}, "
         f"at end {_load(m.get('load_average_end'))}",
-        f"- software: Python {s['python']}, jax {s['jax']}, jaxlib {s['jaxlib']}, numpy {s['numpy']}",
+        f"- software: Python {s['python']}, jax {s['jax']}, jaxlib {s['jaxlib']}, numpy {s['numpy']}"
+        + (f"; XLA_FLAGS `{s['xla_flags']}`" if s.get("xla_flags") else ""),
         f"- code: commit {c['git_commit']}" + (f", uncommitted changes in {', '.join(c['git_dirty'])}" if c['git_dirty']
                                                else "") + f"; sim.py {c['sim_py_sha256']}, runner.py {c['runner_py_sha256']}",
         f"- trials: {report['trials']['distinct']} distinct default pick-and-place trials (seed "

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import pytest
 
@@ -38,6 +39,7 @@ def test_report_has_every_part_with_positive_finite_numbers(quick_report):
     assert report["e2e"] is None
     assert report["machine"]["device_kind"] and report["machine"]["cpu_count"] >= 1
     assert report["software"]["jax"]
+    assert report["software"]["xla_flags"] == os.environ.get("XLA_FLAGS", "")  # the width bivo_jax asked for, too
     assert "bench" in report["command"]
 
     rows = report["simulator"]
@@ -99,6 +101,10 @@ def test_markdown_block_is_replaced_not_duplicated_and_keeps_other_text(quick_re
     assert "Hand-written text." in text and ("## CPU (" in text or "## GPU (" in text)
     assert "Where an iteration's time goes (B = 8" in text and "| part: slots |" in text
     assert "Full run at B = 4: " in text and "Run again, compiled: " in text and "x the oracle" in text
+    flags = report["software"]["xla_flags"]
+    assert (f"; XLA_FLAGS `{flags}`" in text) == bool(flags)
+    no_flags = bench.markdown_run_block(dict(report, software=dict(report["software"], xla_flags="")))
+    assert "XLA_FLAGS" not in no_flags and "- software: Python " in no_flags
     again = bench.upsert_markdown(text, report)
     assert again == text  # same machine and precision: replaced in place
     other = json.loads(json.dumps(report))
