@@ -128,6 +128,16 @@ def test_bad_choice_is_an_argparse_error(capsys):
     assert "cubic" in capsys.readouterr().err
 
 
+def run_script(script: str, env: dict, *args: str) -> dict:
+    """Run `script` in a fresh Python process from the repository root; its last stdout line, as JSON."""
+    import json
+
+    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, env=env,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 CACHE_SCRIPT = """
 import json, sys
 import jax
@@ -150,17 +160,13 @@ def test_compiled_simulator_comes_from_the_cache_in_a_second_process(tmp_path):
     """`xla_cache.enable()` (what `bivo run` and `bivo sweep` call): a second process
     loads the simulator's executables from the directory the first wrote, and its rows
     are the first's."""
-    import json
     import os
 
     directory = tmp_path / "xla"
     env = dict(os.environ, BIVO_XLA_CACHE_DIR=str(directory))
 
     def run():
-        proc = subprocess.run([sys.executable, "-c", CACHE_SCRIPT, str(directory)], capture_output=True, text=True,
-                              env=env, cwd=Path(__file__).resolve().parents[1])
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        return json.loads(proc.stdout.strip().splitlines()[-1])
+        return run_script(CACHE_SCRIPT, env, str(directory))
 
     first = run()
     assert first["hits"] == 0 and any(directory.iterdir())
@@ -235,7 +241,6 @@ print(json.dumps({"flags": os.environ.get("XLA_FLAGS", ""),
 def test_vector_width_changes_no_row():
     """The simulator's float64 rows are bit for bit the same with XLA's 256-bit vectors and
     with the 512-bit ones `bivo_jax` asks for on an AVX-512 host (203 trials: vector tails)."""
-    import json
     import os
 
     from bivo_jax import cpu_devices
@@ -247,10 +252,7 @@ def test_vector_width_changes_no_row():
         env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
         if xla_flags:
             env["XLA_FLAGS"] = xla_flags
-        proc = subprocess.run([sys.executable, "-c", WIDTH_SCRIPT], capture_output=True, text=True, env=env,
-                              cwd=Path(__file__).resolve().parents[1])
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        return json.loads(proc.stdout.strip().splitlines()[-1])
+        return run_script(WIDTH_SCRIPT, env)
 
     wide, narrow = run(None), run("--xla_cpu_prefer_vector_width=256")
     assert wide["flags"] == cpu_devices.VECTOR_WIDTH_FLAG and narrow["flags"] == "--xla_cpu_prefer_vector_width=256"
