@@ -112,6 +112,8 @@ class BenchSettings:
       (`PlannerSettings.max_iterations`; None: its default). An escape around the deadlock
       box never meets the cost threshold and spends the whole budget, so this sets the
       escapes' cost, on which the planning share turns; it changes the cell's paths and rows.
+      e2e_rewiring: RRT*'s neighbourhood in the cell's plans (`PlannerSettings.rewiring`,
+      "k_nearest" or "radius"; None: its default); it changes the cell's paths and rows.
       max_skip: `sim.SimConfig.max_skip` of the simulator part.
       devices: the most devices a simulator batch is split over (`runner.devices_for`;
       None: all of the default backend's, as `runner.simulate` does).
@@ -137,6 +139,7 @@ class BenchSettings:
     e2e_batch: int = 4096
     e2e_workers: Optional[int] = None
     e2e_max_iterations: Optional[int] = None
+    e2e_rewiring: Optional[str] = None
     max_skip: int = 1  # sim.SimConfig.max_skip (1: tick by tick, the default)
     devices: Optional[int] = None
     profile: bool = True
@@ -154,7 +157,7 @@ class BenchSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name} = {v!r}: must be an integer >= {lo}")
-        if self.e2e_max_iterations is not None:
+        if self.e2e_max_iterations is not None or self.e2e_rewiring is not None:
             self.e2e_planner()  # PlannerSettings' own check, under this field's name
         if self.devices is not None and (isinstance(self.devices, bool) or not isinstance(self.devices, int)
                                          or self.devices < 1):
@@ -165,16 +168,22 @@ class BenchSettings:
             raise ValueError(f"plan_workers = {self.plan_workers!r}: must be integers >= 1")
 
     def e2e_planner(self):
-        """The `PlannerSettings` of the end-to-end cell: the defaults, with `e2e_max_iterations`."""
+        """The `PlannerSettings` of the end-to-end cell: the defaults, with `e2e_max_iterations`
+        and `e2e_rewiring` where given."""
         from planners import PlannerSettings
 
-        if self.e2e_max_iterations is None:
-            return PlannerSettings()
-        try:
-            return PlannerSettings(max_iterations=self.e2e_max_iterations)
-        except ValueError as exc:
-            raise ValueError(f"e2e_max_iterations = {self.e2e_max_iterations!r}: not a planner budget ({exc}); "
-                             f"None keeps the planner's default") from None
+        planner = PlannerSettings()
+        for name, field, what in [("e2e_max_iterations", "max_iterations", "a planner budget"),
+                                  ("e2e_rewiring", "rewiring", "a rewiring neighbourhood")]:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            try:
+                planner = planner.replace(**{field: value})
+            except ValueError as exc:
+                raise ValueError(f"{name} = {value!r}: not {what} ({exc}); "
+                                 f"None keeps the planner's default") from None
+        return planner
 
     @classmethod
     def quick(cls, **changes) -> "BenchSettings":
@@ -763,6 +772,7 @@ def bench_e2e(n_trials: int, settings: BenchSettings) -> dict:
         "trials": n_trials,
         "batch": settings.e2e_batch,
         "planner_max_iterations": planner.max_iterations,
+        "planner_rewiring": planner.rewiring,
         "total_s": total,
         "planning_s": t["planning_s"],
         "replanning_s": t["replanning_s"],
@@ -1094,11 +1104,18 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
 
 
 def _budget_note(e2e: dict) -> str:
-    """'RRT* budget N iterations, not the default' when the cell's plans ran on another budget."""
+    """'RRT* budget N iterations, not the default M' and 'RRT* rewiring radius, not the default
+    k_nearest' for what the cell's plans ran with otherwise than the planner's defaults."""
     from planners import PlannerSettings
 
-    n, default = e2e.get("planner_max_iterations"), PlannerSettings().max_iterations
-    return f"RRT* budget {n} iterations, not the default {default}" if n not in (None, default) else ""
+    default = PlannerSettings()
+    n = e2e.get("planner_max_iterations")
+    rewiring = e2e.get("planner_rewiring")  # reports from before the field ran the default
+    notes = [f"RRT* budget {n} iterations, not the default {default.max_iterations}"
+             if n not in (None, default.max_iterations) else "",
+             f"RRT* rewiring {rewiring}, not the default {default.rewiring}"
+             if rewiring not in (None, default.rewiring) else ""]
+    return "; ".join(n for n in notes if n)
 
 
 def format_report(report: dict) -> str:
@@ -1279,6 +1296,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--e2e-max-iterations", type=int, metavar="N",
                         help="RRT* iteration budget of the end-to-end cell's plans (default 1000, the planner's "
                              "default); escapes spend all of it, so it sets their cost, and changes the rows")
+    parser.add_argument("--e2e-rewiring", choices=("k_nearest", "radius"),
+                        help="RRT*'s neighbourhood in the end-to-end cell's plans (default k_nearest, the "
+                             "planner's default; radius: the thesis' Algorithm 1, faster); changes the rows")
     parser.add_argument("--iterations", type=int, metavar="N", help="steady-state iterations per size (default 2000)")
     parser.add_argument("--warmup", type=int, metavar="N", help="warm-up iterations per size (default 256)")
     parser.add_argument("--full-run-max", type=int, metavar="B",
@@ -1302,6 +1322,7 @@ def settings_from_args(args: argparse.Namespace) -> BenchSettings:
         "unique_trials": args.unique_trials, "plan_requests": args.plan_requests, "seed": args.seed,
         "max_skip": getattr(args, "max_skip", None), "devices": getattr(args, "devices", None),
         "e2e_max_iterations": getattr(args, "e2e_max_iterations", None),
+        "e2e_rewiring": getattr(args, "e2e_rewiring", None),
     }
     changes = {k: v for k, v in changes.items() if v is not None}
     changes.update(precision=args.precision, planning=not args.skip_planning, e2e=not args.skip_e2e,

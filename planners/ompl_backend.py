@@ -218,6 +218,8 @@ def _solve(s, g, packed, low, high, settings: PlannerSettings, oseed: int, state
     planner = planner_cls(si)
     if settings.range is not None and hasattr(planner, "setRange"):
         planner.setRange(settings.range)
+    if hasattr(planner, "setKNearest"):  # the RRT* family's rewiring neighbourhood
+        planner.setKNearest(settings.rewiring == "k_nearest")
     planner.setProblemDefinition(pdef)
     planner.setup()
 

@@ -56,6 +56,9 @@ KNOWN_PLANNERS = (
 )
 
 
+# PlannerSettings.rewiring: the RRT* family's neighbourhood (OMPL's setKNearest(False / True))
+REWIRINGS = ("k_nearest", "radius")
+
 # OMPL's PRM::solve checks for a solution on a second C++ thread while the
 # main thread builds the roadmap; both call our Python validity callbacks, and
 # the 2.0.1 bindings do not release the GIL in solve(), so these planners
@@ -104,6 +107,14 @@ class PlannerSettings:
       max_waypoints: more vertices than this trigger simplification, and if
         the path is still longer the plan fails `too_many_waypoints`.
       simplify: always run the (seeded, deterministic) OMPL path simplifier.
+      rewiring: the neighbourhood the RRT* family (RRTstar, InformedRRTstar,
+        SORRTstar) chooses a parent in and rewires: "k_nearest", the
+        k(|V|) = k_rrt log |V| nearest vertices (OMPL's own default, and the one
+        every shipped sweep and report was computed with), or "radius", the ball
+        of radius r(|V|) = gamma (log |V| / |V|)^(1/3) of the thesis' Algorithm 1
+        (Near(T, q_new, |V|); Karaman and Frazzoli), about 5x faster per plan at
+        1000 iterations in this R^3 (docs/benchmarks.md). Other planners have no
+        such neighbourhood and ignore it.
     """
 
     planner: str = "RRTstar"
@@ -115,6 +126,7 @@ class PlannerSettings:
     clearance: float = 0.0
     max_waypoints: int = 14  # with the retreat prefix, a replan fits the 16-point replan slot
     simplify: bool = False
+    rewiring: str = "k_nearest"  # OMPL's default; "radius": the thesis' Near(T, q_new, |V|), ~5x faster
 
     def __post_init__(self):
         self.validate()
@@ -151,6 +163,8 @@ class PlannerSettings:
         number("clearance", 0.0, 1.0, lo_open=False)
         integer("max_waypoints", 2, 100_000)
         boolean("simplify")
+        if not isinstance(self.rewiring, str) or self.rewiring not in REWIRINGS:
+            raise ValueError(f"rewiring = {self.rewiring!r}: must be one of {', '.join(REWIRINGS)}")
         # Canonical Python types, so that equal settings hash (and cache) alike.
         for name in ("force_planner", "simplify"):
             object.__setattr__(self, name, bool(getattr(self, name)))

@@ -148,34 +148,41 @@ def test_bad_sizes_exit_with_status_2(capsys):
         cli.main(["bench", "--sizes", "0"])
     assert cli.main(["bench", "--e2e-max-iterations", "0"]) == 2
     assert "e2e_max_iterations = 0" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="^e2e_rewiring = 'nearest': not a rewiring neighbourhood"):
+        bench.BenchSettings(e2e_rewiring="nearest")
 
 
 def test_e2e_part_splits_the_cell(tmp_path, monkeypatch):
-    """The cell's parts add up, and `e2e_max_iterations` is the budget of every plan in it,
-    legs and escapes alike (both planners are given it), and the report says so."""
+    """The cell's parts add up, and `e2e_max_iterations` and `e2e_rewiring` are the budget and the
+    neighbourhood of every plan in it, legs and escapes alike (both planners are given them), and
+    the report says so."""
     from bivo_jax import api
 
     budgets = []
     build, replanner = api.build_pick_and_place, api.HostReplanner
 
     def recording_build(*args, planner, **kw):
-        budgets.append(("legs", planner.max_iterations))
+        budgets.append(("legs", planner.max_iterations, planner.rewiring))
         return build(*args, planner=planner, **kw)
 
     class RecordingReplanner(replanner):
         def __init__(self, scene, params, seed, planner, *args, **kw):
-            budgets.append(("escapes", planner.max_iterations))
+            budgets.append(("escapes", planner.max_iterations, planner.rewiring))
             super().__init__(scene, params, seed, planner, *args, **kw)
 
     monkeypatch.setattr(api, "build_pick_and_place", recording_build)
     monkeypatch.setattr(api, "HostReplanner", RecordingReplanner)
-    settings = bench.BenchSettings.quick(e2e_trials=3, e2e_batch=3, e2e_max_iterations=37)
+    settings = bench.BenchSettings.quick(e2e_trials=3, e2e_batch=3, e2e_max_iterations=37, e2e_rewiring="radius")
     e = bench.bench_e2e(3, settings)
-    assert sorted(set(budgets)) == [("escapes", 37), ("legs", 37)]
-    assert e["planner_max_iterations"] == 37
-    assert "RRT* budget 37 iterations" in bench._budget_note(e)
-    default = bench.BenchSettings().e2e_planner().max_iterations
-    assert bench._budget_note({**e, "planner_max_iterations": default}) == ""  # the default says nothing
+    assert sorted(set(budgets)) == [("escapes", 37, "radius"), ("legs", 37, "radius")]
+    assert e["planner_max_iterations"] == 37 and e["planner_rewiring"] == "radius"
+    assert bench._budget_note(e) == "RRT* budget 37 iterations, not the default 1000; " \
+                                    "RRT* rewiring radius, not the default k_nearest"
+    default = bench.BenchSettings().e2e_planner()
+    plain = {**e, "planner_max_iterations": default.max_iterations, "planner_rewiring": default.rewiring}
+    assert bench._budget_note(plain) == ""  # the defaults say nothing
+    old = {k: v for k, v in plain.items() if k != "planner_rewiring"}  # a report from before the field
+    assert bench._budget_note(old) == ""
     assert e["trials"] == 3
     for key in ("total_s", "simulation_s", "reporting_s"):
         assert positive(e[key]), key
