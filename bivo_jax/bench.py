@@ -656,16 +656,23 @@ def planning_requests(scene_name: str, scene, n: int, seed: int = 0) -> list:
     return reqs
 
 
-def bench_planning(settings: BenchSettings, planners_: Sequence[str] = ("RRTstar", "RRTConnect")) -> list[dict]:
-    """plans/s for each planner x scene x shortcut x workers, cold then warm cache."""
+# the planning part's planners: OMPL's name, then "/<rewiring>" where not the default (`PlannerSettings.rewiring`)
+PLANNING_CASES = ("RRTstar", "RRTstar/radius", "RRTConnect")
+
+
+def bench_planning(settings: BenchSettings, planners_: Sequence[str] = PLANNING_CASES) -> list[dict]:
+    """plans/s for each planner x scene x shortcut x workers, cold then warm cache. A planner
+    "name/rewiring" is `name` with `PlannerSettings.rewiring` = rewiring (RRT*'s neighbourhood)."""
     from planners import PlanCache, PlannerSettings, plan_batch
 
     rows = []
     for scene_name, scene in planning_scenes().items():
         for name in planners_:
+            planner, _, rewiring = name.partition("/")
             for shortcut in (True, False):
                 reqs = planning_requests(scene_name, scene, settings.plan_requests, settings.seed)
-                ps = PlannerSettings(planner=name, force_planner=not shortcut)
+                ps = PlannerSettings(planner=planner, force_planner=not shortcut)
+                ps = ps.replace(rewiring=rewiring) if rewiring else ps
                 for workers in settings.plan_workers:
                     with tempfile.TemporaryDirectory(prefix="bivo-bench-cache-") as tmp:
                         cache = PlanCache(tmp)

@@ -68,8 +68,8 @@ def test_report_has_every_part_with_positive_finite_numbers(quick_report):
 
     plans = report["planning"]
     assert {(p["scene"], p["planner"], p["shortcut"], p["cache"]) for p in plans} == {
-        (s, pl, sc, c) for s in ("default", "wall") for pl in ("RRTstar", "RRTConnect") for sc in (True, False)
-        for c in ("cold", "warm")}
+        (s, pl, sc, c) for s in ("default", "wall") for pl in ("RRTstar", "RRTstar/radius", "RRTConnect")
+        for sc in (True, False) for c in ("cold", "warm")}
     for p in plans:
         assert positive(p["plans_per_s"]) and p["ok"] == p["requests"]
         if p["cache"] == "warm":
