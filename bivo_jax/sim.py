@@ -1002,7 +1002,9 @@ def _quick_predictions(cfg: "SimConfig", sp: SimParams, tasks: Task, state: Stat
         ok, slow = jax.vmap(_quick_run_start, in_axes=(0, None))(sub, sp)
         return jax.vmap(_predict_now, in_axes=(0, None, 0, 0, 0))(sub, sp, tasks.marks[rows], ok, slow)
 
-    return _on_slots(quick, state, cand, k)
+    if not cfg.skips_idle_slots():
+        return _on_slots(quick, state, cand, k)
+    return jax.lax.cond(jnp.any(cand), functools.partial(_on_slots, quick, k=k), lambda s, _: s, state, cand)
 
 
 # ---- (3)–(8) one tick's motion ------------------------------------------------------
@@ -1296,9 +1298,10 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
 # length every call had before the CPU's was measured), not measured on a GPU yet.
 AUTO_SCHEDULE = {
     "cpu": dict(slot_divisor=64, quick_divisor=16, chunk=512, ticks_per_iteration=1, suspend_share=16,
-                straggler_max_skip=1, tail_lanes=1, precompile_stragglers=False),
+                straggler_max_skip=1, tail_lanes=1, precompile_stragglers=False, skip_idle_slots=True),
     "accelerator": dict(slot_divisor=8, quick_divisor=8, chunk=4096, ticks_per_iteration=4, suspend_share=64,
-                        straggler_max_skip=FAST_FORWARD, tail_lanes=1024, precompile_stragglers=True),
+                        straggler_max_skip=FAST_FORWARD, tail_lanes=1024, precompile_stragglers=True,
+                        skip_idle_slots=False),
 }
 
 
@@ -1335,6 +1338,8 @@ class SimConfig:
     # save (docs/benchmarks.md); on accelerators it is not measured yet.
     devices: int = 1  # devices the batch is split over (`batch_sharding`; the first `devices` of JAX's
     # default backend): each runs the loop on its own rows with its own slots. Rows do not depend on it.
+    skip_idle_slots: int = 0  # 1: an iteration in which no trial is due for a slot skips the slots' work
+    # (a `lax.cond`); -1: every iteration runs it; 0: the backend's (`AUTO_SCHEDULE`). Rows do not depend on it.
 
     def quick_slots(self, b: int) -> int:
         """Slots per iteration for the predictions whose run starts at once (`_quick_predictions`)."""
@@ -1343,6 +1348,9 @@ class SimConfig:
 
     def divisor(self) -> int:
         return self.slot_divisor or auto_schedule()["slot_divisor"]
+
+    def skips_idle_slots(self) -> bool:
+        return self.skip_idle_slots > 0 if self.skip_idle_slots else auto_schedule()["skip_idle_slots"]
 
     def motion_ticks(self) -> int:
         return self.ticks_per_iteration or auto_schedule()["ticks_per_iteration"]
@@ -1512,14 +1520,19 @@ def _search_slots(cfg: SimConfig, sp: SimParams, tasks: Task, pre: State, rows: 
 def _gathered(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, due: jax.Array) -> State:
     """Steps (1)–(2) for the due trials, on the fewest slots of `cfg.tiers(B)` that hold
     them all (else the most): a due trial that finds no slot waits, and every slot costs
-    a prediction whether it is used or not."""
+    a prediction whether it is used or not. With `skips_idle_slots`, an iteration in which
+    no trial is due runs none of it (its slots would gather, compute and drop)."""
     step12 = functools.partial(_book_and_predict, cfg, sp, tasks)
     tiers = cfg.tiers(due.shape[0])
     branches = [functools.partial(_on_slots, step12, k=k) for k in tiers]
-    if len(branches) == 1:
+    skip = cfg.skips_idle_slots()
+    if len(branches) == 1 and not skip:
         return branches[0](state, due)
     n_due = jnp.sum(due, dtype=jnp.int32)
     which = jnp.sum(n_due > jnp.asarray(tiers[:-1], jnp.int32))
+    if skip:
+        branches = [lambda s, _: s] + branches
+        which = jnp.where(n_due > 0, which + 1, 0)
     return jax.lax.switch(which, branches, state, due)
 
 

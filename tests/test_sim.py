@@ -38,6 +38,9 @@ def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
     tiers = run(trials64, ids, cfg=sim.SimConfig(predict_slots=1, slot_tiers=(1, 3, 50)))
     for key, v in whole.items():
         np.testing.assert_array_equal(tiers[key], v, err_msg=f"{key} with slot tiers 1, 3, 50")
+    never = run(trials64, ids, cfg=sim.SimConfig(skip_idle_slots=-1))  # the CPU skips idle slots by default
+    for key, v in whole.items():
+        np.testing.assert_array_equal(never[key], v, err_msg=f"{key} with the slots' work in every iteration")
     for quick, what in ((-1, "without quick predictions"), (64, "with one quick-prediction slot")):
         other = run(trials64, ids, cfg=sim.SimConfig(quick_divisor=quick))
         for key, v in whole.items():
@@ -88,6 +91,33 @@ def test_automatic_schedule_is_the_backends_and_explicit_values_win():
     assert cfg.quick_slots(1000) == -(-1000 // cpu["quick_divisor"]) and cfg.quick_slots(3) == 1
     assert sim.SimConfig(quick_divisor=-1).quick_slots(1000) == 0
     assert sim.SimConfig(quick_divisor=10).quick_slots(95) == 10
+    assert cfg.skips_idle_slots() is cpu["skip_idle_slots"] is True and acc["skip_idle_slots"] is False
+    assert sim.SimConfig(skip_idle_slots=-1).skips_idle_slots() is False
+    assert sim.SimConfig(skip_idle_slots=1).skips_idle_slots() is True
+
+
+def test_idle_slots_are_skipped_by_a_branch_only_where_configured(trials64):
+    """With `skip_idle_slots`, an iteration's quick slots and its prediction slots (one tier, or
+    several) each sit behind one more branch, whose other arm is the identity; without it, none."""
+    import jax
+
+    from bivo_jax import runner
+
+    def branches(cfg):
+        sp, tasks, cfg, state = runner._prepare(stack_tasks(trials64[:16], 8), P, DEFAULT_SCENE.obstacles,
+                                                np.float32, cfg)
+        jaxpr = jax.make_jaxpr(lambda s: sim._iteration(cfg, sp, tasks, s))(state)
+        return sum(e.primitive.name == "cond" for e in jaxpr.jaxpr.eqns), jaxpr  # the iteration's own branches
+
+    off, _ = branches(sim.SimConfig(skip_idle_slots=-1))
+    on, jaxpr = branches(sim.SimConfig(skip_idle_slots=1))
+    assert on == off + 2
+    tiers_off, _ = branches(sim.SimConfig(skip_idle_slots=-1, slot_tiers=(1, 4)))
+    tiers_on, _ = branches(sim.SimConfig(skip_idle_slots=1, slot_tiers=(1, 4)))
+    assert tiers_on == tiers_off + 1  # the tiers' switch takes the identity as one more branch
+    idle = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "cond"
+            and any(len(b.jaxpr.eqns) == 0 for b in e.params["branches"])]
+    assert len(idle) == 2  # each skip's identity branch computes nothing
 
 
 def test_second_call_does_not_recompile(trials64):
