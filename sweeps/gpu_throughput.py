@@ -110,7 +110,7 @@ RETREAT_STRAIGHT = RetreatStraight()
 
 def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=None, slot_divisor=None,
             slot_tiers=None, steady: bool = True, log_calls: bool = False, ticks_per_iteration=None,
-            devices=None, quick_divisor=None, chunk=None) -> dict:
+            devices=None, quick_divisor=None, chunk=None, skip_idle_slots=None) -> dict:
     import dataclasses
 
     import jax
@@ -136,9 +136,12 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
             cfg = dataclasses.replace(cfg, ticks_per_iteration=ticks_per_iteration)
         if quick_divisor is not None:
             cfg = dataclasses.replace(cfg, quick_divisor=quick_divisor)
+        if skip_idle_slots is not None:
+            cfg = dataclasses.replace(cfg, skip_idle_slots=skip_idle_slots)
         out["max_skip"], out["slot_divisor"], out["slot_tiers"] = cfg.max_skip, cfg.divisor(), list(cfg.slot_tiers)
         out["motion_ticks_per_iteration"] = cfg.motion_ticks()
         out["quick_slots"] = cfg.quick_slots(b)
+        out["skip_idle_slots"] = cfg.skips_idle_slots()
         out["chunk"] = chunk or sim.auto_schedule()["chunk"]
         sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), cfg)
         out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
@@ -261,6 +264,9 @@ def main(argv=None):
                     help="SimConfig.ticks_per_iteration values to try, comma-separated")
     ap.add_argument("--quick-divisor", default="",
                     help="SimConfig.quick_divisor values to try, comma-separated (-1: no quick slots)")
+    ap.add_argument("--skip-idle-slots", default="",
+                    help="SimConfig.skip_idle_slots values to try, comma-separated (1: skip the slots' work in an "
+                         "iteration with no trial due; -1: never)")
     ap.add_argument("--chunk", default="",
                     help="iterations per device call of the full run, values to try, comma-separated "
                          "(default: the backend's)")
@@ -290,17 +296,18 @@ def main(argv=None):
     split = [int(v) for v in args.devices.split(",") if v] or [None]
     quick = [int(v) for v in args.quick_divisor.split(",") if v] or [None]
     chunks = [int(v) for v in args.chunk.split(",") if v] or [None]
+    idle = [int(v) for v in args.skip_idle_slots.split(",") if v] or [None]
     from bivo_jax import runner, xla_cache
 
     if args.compile_cache and xla_cache.enable() is None:
         ap.error(f"--compile-cache: ${xla_cache.ENV} turns the cache off")
 
-    for b, k, d, t, n, share, ss, q, c, rep, dev in itertools.product(
+    for b, k, d, t, n, share, ss, q, c, skip, rep, dev in itertools.product(
             [int(v) for v in args.sizes.split(",")], skips, divisors, tiers, per_iter, shares, straggler, quick,
-            chunks, range(args.repeat), split):
+            chunks, idle, range(args.repeat), split):
         runner.SUSPEND_SHARE, runner.STRAGGLER_MAX_SKIP = share, ss
         row = measure(b, args.precision, args.iters, args.warm, not args.no_full, k, d, t, not args.no_steady,
-                      args.log_calls, n, dev, q, c)
+                      args.log_calls, n, dev, q, c, skip)
         row["repeat"] = rep
         print(json.dumps(row), flush=True)
 
