@@ -1002,9 +1002,7 @@ def _quick_predictions(cfg: "SimConfig", sp: SimParams, tasks: Task, state: Stat
         ok, slow = jax.vmap(_quick_run_start, in_axes=(0, None))(sub, sp)
         return jax.vmap(_predict_now, in_axes=(0, None, 0, 0, 0))(sub, sp, tasks.marks[rows], ok, slow)
 
-    if not cfg.skips_idle_slots():
-        return _on_slots(quick, state, cand, k)
-    return jax.lax.cond(jnp.any(cand), functools.partial(_on_slots, quick, k=k), lambda s, _: s, state, cand)
+    return _on_slots(quick, state, cand, k, cfg.skips_idle_slots())
 
 
 # ---- (3)–(8) one tick's motion ------------------------------------------------------
@@ -1421,10 +1419,13 @@ def _slot_task(tasks: Task, i: jax.Array) -> Task:
                    for f in dataclasses.fields(Task)})
 
 
-def _on_slots(fn, state, due: jax.Array, k: int):
+def _on_slots(fn, state, due: jax.Array, k: int, skip_idle: bool = False):
     """Apply `fn(states, rows)` (a batch of trials in, the same batch out) to at most k
     trials where `due` (gathered into slots, scattered back); the others are unchanged.
-    `state`: any tree of arrays with the trials first."""
+    `state`: any tree of arrays with the trials first. skip_idle: where no trial is due,
+    run none of it (a `lax.cond`; its slots would only gather, compute and drop)."""
+    if skip_idle:
+        return jax.lax.cond(jnp.any(due), functools.partial(_on_slots, fn, k=k), lambda s, _: s, state, due)
     b = due.shape[0]
     (idx,) = jnp.nonzero(due, size=k, fill_value=b)
     safe = jnp.minimum(idx, b - 1)
@@ -1520,19 +1521,14 @@ def _search_slots(cfg: SimConfig, sp: SimParams, tasks: Task, pre: State, rows: 
 def _gathered(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, due: jax.Array) -> State:
     """Steps (1)–(2) for the due trials, on the fewest slots of `cfg.tiers(B)` that hold
     them all (else the most): a due trial that finds no slot waits, and every slot costs
-    a prediction whether it is used or not. With `skips_idle_slots`, an iteration in which
-    no trial is due runs none of it (its slots would gather, compute and drop)."""
+    a prediction whether it is used or not (unless `skips_idle_slots` and none is due)."""
     step12 = functools.partial(_book_and_predict, cfg, sp, tasks)
     tiers = cfg.tiers(due.shape[0])
-    branches = [functools.partial(_on_slots, step12, k=k) for k in tiers]
-    skip = cfg.skips_idle_slots()
-    if len(branches) == 1 and not skip:
+    branches = [functools.partial(_on_slots, step12, k=k, skip_idle=cfg.skips_idle_slots()) for k in tiers]
+    if len(branches) == 1:
         return branches[0](state, due)
     n_due = jnp.sum(due, dtype=jnp.int32)
     which = jnp.sum(n_due > jnp.asarray(tiers[:-1], jnp.int32))
-    if skip:
-        branches = [lambda s, _: s] + branches
-        which = jnp.where(n_due > 0, which + 1, 0)
     return jax.lax.switch(which, branches, state, due)
 
 

@@ -98,7 +98,7 @@ def test_automatic_schedule_is_the_backends_and_explicit_values_win():
 
 def test_idle_slots_are_skipped_by_a_branch_only_where_configured(trials64):
     """With `skip_idle_slots`, an iteration's quick slots and its prediction slots (one tier, or
-    several) each sit behind one more branch, whose other arm is the identity; without it, none."""
+    several) each sit behind a branch of their own, whose other arm is the identity; without it, none."""
     import jax
 
     from bivo_jax import runner
@@ -114,7 +114,7 @@ def test_idle_slots_are_skipped_by_a_branch_only_where_configured(trials64):
     assert on == off + 2
     tiers_off, _ = branches(sim.SimConfig(skip_idle_slots=-1, slot_tiers=(1, 4)))
     tiers_on, _ = branches(sim.SimConfig(skip_idle_slots=1, slot_tiers=(1, 4)))
-    assert tiers_on == tiers_off + 1  # the tiers' switch takes the identity as one more branch
+    assert tiers_on == tiers_off + 1  # the quick slots' branch; each tier's own sits inside the tiers' switch
     idle = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "cond"
             and any(len(b.jaxpr.eqns) == 0 for b in e.params["branches"])]
     assert len(idle) == 2  # each skip's identity branch computes nothing
