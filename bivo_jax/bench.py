@@ -4,8 +4,9 @@
 |-------------|----------------------------------------------------------------------------|
 | `simulator` | per batch size B: compile time, steady-state trial-ticks/s, trials/s,      |
 |             | tick efficiency, bytes of state and of task table per trial, peak memory   |
-| `oracle`    | the NumPy oracle's trial-ticks/s on the first K trials of the same batch;  |
-|             | the simulator/oracle ratio at every B                                      |
+| `oracle`    | the NumPy oracle's trial-ticks/s on the first K trials of the same batch,  |
+|             | run before and again after the simulator rows; the simulator/oracle ratio  |
+|             | at every B, against the two runs together                                  |
 | `planning`  | plans/s per planner x scene x workers x shortcut x cache (cold, warm)      |
 | `e2e`       | one pick-and-place cell, split into planning (legs, then deadlock          |
 |             | replans), simulation and reporting                                         |
@@ -620,6 +621,25 @@ def bench_oracle(tasks: Sequence, params=None, replanner=None) -> dict:
     }
 
 
+def combine_oracle_runs(runs: Sequence[dict]) -> dict:
+    """Runs of `bench_oracle` on the same trials as one measurement: the trials' ticks over
+    the runs' mean wall time (the ticks of all runs over their summed wall), each run's own
+    speed under "runs", and whether every run ended every trial alike (it must: the oracle
+    is deterministic)."""
+    first = runs[0]
+    wall = sum(r["wall_s"] for r in runs) / len(runs)
+    ticks, n = first["trial_ticks"], first["trials"]
+    return {
+        **first,
+        "wall_s": wall,
+        "trial_ticks_per_s": ticks / wall if wall > 0 and ticks else None,
+        "trials_per_s": n / wall if wall > 0 and n else None,
+        "runs": [{"when": "before the simulator" if i == 0 else "after the simulator",
+                  "wall_s": r["wall_s"], "trial_ticks_per_s": r["trial_ticks_per_s"]} for i, r in enumerate(runs)],
+        "runs_same_rows": all(r["end_tick"] == first["end_tick"] and r["status"] == first["status"] for r in runs),
+    }
+
+
 # ---- 3. planning ------------------------------------------------------------------------
 
 
@@ -854,12 +874,11 @@ def run_benchmark(settings: BenchSettings) -> dict:
     report["trials"] = {"distinct": n_unique, "build_s": build_s, "build_trials_per_s": n_unique / build_s,
                         "waypoints": int(arrs.waypoints), "legs": int(arrs.legs_pts.shape[1])}
 
-    oracle = None
+    oracle_runs = []
     if settings.oracle_trials:
         _log(f"oracle: {settings.oracle_trials} trials")
-        oracle = bench_oracle(tasks[: settings.oracle_trials])
-        _log(f"oracle: {oracle['trial_ticks_per_s']:.3g} trial-ticks/s")
-    report["oracle"] = oracle
+        oracle_runs.append(bench_oracle(tasks[: settings.oracle_trials]))
+        _log(f"oracle: {oracle_runs[0]['trial_ticks_per_s']:.3g} trial-ticks/s")
 
     rows = []
     for batch in settings.sizes:
@@ -873,6 +892,14 @@ def run_benchmark(settings: BenchSettings) -> dict:
             continue
         rows.append(row)
         _log(f"simulator: B = {batch}: {row['trial_ticks_per_s'] or 0:.3g} trial-ticks/s, compile {row['compile_s']:.1f} s")
+    if oracle_runs and rows:
+        # the same trials again after the simulator rows: the ratio's oracle speed brackets them
+        # in time, so a machine that slows down or speeds up during the run biases it less
+        _log("oracle: the same trials again")
+        oracle_runs.append(bench_oracle(tasks[: settings.oracle_trials]))
+        _log(f"oracle: {oracle_runs[1]['trial_ticks_per_s']:.3g} trial-ticks/s")
+    oracle = combine_oracle_runs(oracle_runs) if oracle_runs else None
+    report["oracle"] = oracle
     _fill_trials_per_s(rows, oracle)
     report["simulator"] = rows
     report["agreement"] = _agreement(rows, oracle)
@@ -1080,10 +1107,15 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
                                   rows_, markdown)))
     o = report.get("oracle")
     if o:
+        runs = o.get("runs") or []  # reports from before the second run have one, unnamed
+        rows_ = [[r["when"], _g(o["trials"]), _g(o["trial_ticks"]), _g(r["wall_s"]), _g(r["trial_ticks_per_s"]),
+                  _g(o["trials"] / r["wall_s"] if r["wall_s"] else None), _g(o["mean_ticks_per_trial"])]
+                 for r in runs] if len(runs) > 1 else []
+        rows_.append(["both runs (the ratio's)" if rows_ else "one run", _g(o["trials"]), _g(o["trial_ticks"]),
+                      _g(o["wall_s"]), _g(o["trial_ticks_per_s"]), _g(o["trials_per_s"]), _g(o["mean_ticks_per_trial"])])
         out.append(("NumPy oracle", _table(
-            ["trials", "trial-ticks", "wall s", "trial-ticks/s", "trials/s", "mean ticks/trial"],
-            [[_g(o["trials"]), _g(o["trial_ticks"]), _g(o["wall_s"]), _g(o["trial_ticks_per_s"]),
-              _g(o["trials_per_s"]), _g(o["mean_ticks_per_trial"])]], markdown)))
+            ["run", "trials", "trial-ticks", "wall s", "trial-ticks/s", "trials/s", "mean ticks/trial"],
+            rows_, markdown)))
     if report.get("planning"):
         out.append(("Planning", _table(
             ["scene", "planner", "shortcut", "workers", "cache", "requests", "OMPL plans", "wall s", "plans/s"],

@@ -65,6 +65,15 @@ def test_report_has_every_part_with_positive_finite_numbers(quick_report):
 
     o = report["oracle"]
     assert o["trials"] == 2 and positive(o["trial_ticks_per_s"]) and positive(o["wall_s"])
+    # run before and after the simulator rows; the ratio's speed is the trials' ticks over the
+    # runs' mean wall time, and the deterministic oracle ends every trial alike both times
+    before, after = o["runs"]
+    assert (before["when"], after["when"]) == ("before the simulator", "after the simulator")
+    assert positive(before["wall_s"]) and positive(after["wall_s"]) and o["runs_same_rows"] is True
+    assert o["wall_s"] == pytest.approx((before["wall_s"] + after["wall_s"]) / 2)
+    assert o["trial_ticks_per_s"] == pytest.approx(2 * o["trial_ticks"] / (before["wall_s"] + after["wall_s"]))
+    assert before["trial_ticks_per_s"] == pytest.approx(o["trial_ticks"] / before["wall_s"])
+    assert rows[0]["oracle_ratio"] == pytest.approx(rows[0]["trial_ticks_per_s"] / o["trial_ticks_per_s"])
 
     plans = report["planning"]
     assert {(p["scene"], p["planner"], p["shortcut"], p["cache"]) for p in plans} == {
@@ -101,6 +110,11 @@ def test_markdown_block_is_replaced_not_duplicated_and_keeps_other_text(quick_re
     assert "Hand-written text." in text and ("## CPU (" in text or "## GPU (" in text)
     assert "Where an iteration's time goes (B = 8" in text and "| part: slots |" in text
     assert "Full run at B = 4: " in text and "Run again, compiled: " in text and "x the oracle" in text
+    assert "| before the simulator | 2 |" in text and "| after the simulator | 2 |" in text
+    assert "| both runs (the ratio's) | 2 |" in text
+    old_report = json.loads(json.dumps(report))  # a report from before the oracle ran twice
+    del old_report["oracle"]["runs"]
+    assert "| one run | 2 |" in bench.markdown_run_block(old_report)
     flags = report["software"]["xla_flags"]
     assert (f"; XLA_FLAGS `{flags}`" in text) == bool(flags)
     no_flags = bench.markdown_run_block(dict(report, software=dict(report["software"], xla_flags="")))
