@@ -547,6 +547,12 @@ def _anchor(st_: State, a: int | jax.Array, where, mode=FREE, mu=None, rate=None
     )
 
 
+def _pick(arr, a):
+    """arr[a] for a traced arm index a (0 or 1): a select of the two rows, which vectorises over
+    the batch, where the indexed read would be a gather under vmap."""
+    return jnp.where(a == 0, arr[0], arr[1])
+
+
 def _finish(st_: State, status, tick, where) -> State:
     where = where & (st_.status == st.RUNNING)
     return st_.replace(status=jnp.where(where, status, st_.status), end_tick=jnp.where(where, tick, st_.end_tick))
@@ -1011,7 +1017,7 @@ def _quick_predictions(cfg: "SimConfig", sp: SimParams, tasks: Task, state: Stat
 def _stop(st_: State, a, where) -> State:
     """E-stop arm a (traced index) where `where`; count a new e-stop episode."""
     hit = jnp.arange(2) == a
-    new_ep = where & ~st_.estop[a] & ~st_.estop_episode[a]
+    new_ep = where & ~_pick(st_.estop, a) & ~_pick(st_.estop_episode, a)
     return st_.replace(
         estop=st_.estop | (hit & where),
         estop_episode=st_.estop_episode | (hit & where),
@@ -1199,7 +1205,7 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         prox_arm=jnp.where(release, -1, st_.prox_arm),
     )
     cand = _choose_slow_arm(st_)
-    prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & moving[cand]
+    prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & _pick(moving, cand)
     prox &= live
     st_ = _stop(st_, jnp.where(adj, st_.slow, cand), adj_stop | prox)
     st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=jnp.where(live, sep, st_.prev_sep))
@@ -1225,8 +1231,8 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     # (7) velocity reset: the fast arm advanced to or past its collision point
     slow = st_.slow
     fast = jnp.clip(1 - slow, 0, 1)
-    reached = st_.s[fast] >= st_.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
-    reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & advanced[fast] & reached
+    reached = _pick(st_.s, fast) >= st_.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
+    reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & _pick(advanced, fast) & reached
     safe_slow = jnp.clip(slow, 0, 1)
     # The slow arm's return to v0 is not written here: the prediction the reset asks for
     # (`pending`) re-anchors every arm not at v0 (`_predict_setup`) before the trial moves
@@ -1250,7 +1256,7 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         status=jnp.where(deadlock, st.SUSPENDED, st_.status),
         req_kind=jnp.where(deadlock, REQ_DEADLOCK, st_.req_kind),
         req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
-        req_center=jnp.where(deadlock, st_.pos[stopped], st_.req_center),
+        req_center=jnp.where(deadlock, _pick(st_.pos, stopped), st_.req_center),
     )
     return _taken(st0, st_, live, wait, target_s, k)
 
