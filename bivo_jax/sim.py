@@ -191,10 +191,13 @@ class State:
     in [seg_lo, seg_hi) of the current path (empty after a path change); a tick
     whose step leaves it waits (seg_due) for the next gathered step to look up
     the segment at seg_want, so the motion itself never gathers from the path table.
-    req_*: a suspended trial's request to the host planner. A deadlock's temporary
-    obstacle (SPEC §6) lives only in its request (req_center): no later replan and
-    nothing in the loop treat it as an obstacle, so "removed by a prediction that finds
-    no run" changes nothing that can be observed, and it has no field of its own.
+    req_*: a suspended trial's request to the host planner: its kind, the arm to replan
+    (req_arm) and the size of the volume to plan around. The volume's centre is the other
+    arm's position, pos[1 - req_arm], for both kinds (a deadlock's stopped arm, a DONE arm),
+    and a suspended trial does not move, so the host reads it there (`runner._requests`)
+    and it has no field. A deadlock's temporary obstacle (SPEC §6) lives only in that
+    request: no later replan and nothing in the loop treat it as an obstacle, so "removed
+    by a prediction that finds no run" changes nothing that can be observed.
     """
 
     phase: jax.Array
@@ -235,7 +238,6 @@ class State:
     booked: jax.Array
     req_kind: jax.Array
     req_arm: jax.Array
-    req_center: jax.Array
     req_size: jax.Array
     n_replans: jax.Array
     velocity_adjustments: jax.Array
@@ -496,7 +498,6 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         booked=jnp.asarray(False),
         req_kind=i0,
         req_arm=i0,
-        req_center=jnp.zeros(3, dtype),
         req_size=jnp.asarray(0, dtype),
         n_replans=i0,
         **{c: i0 for c in COUNTERS},
@@ -916,7 +917,6 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
         status=jnp.where(ask, st.SUSPENDED, st_.status),
         req_kind=jnp.where(ask, REQ_DONE_ARM, st_.req_kind),
         req_arm=jnp.where(ask, slow, st_.req_arm),
-        req_center=jnp.where(ask, st_.pos[fast], st_.req_center),
         req_size=jnp.where(ask, radius, st_.req_size),
     )
     found = found & ~detoured
@@ -1256,7 +1256,6 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
         status=jnp.where(deadlock, st.SUSPENDED, st_.status),
         req_kind=jnp.where(deadlock, REQ_DEADLOCK, st_.req_kind),
         req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
-        req_center=jnp.where(deadlock, _pick(st_.pos, stopped), st_.req_center),
     )
     return _taken(st0, st_, live, wait, target_s, k)
 

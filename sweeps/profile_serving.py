@@ -32,7 +32,6 @@ def main(argv=None):
         ap.error(f"--requests = {args.requests}: must be between 1 and --trials ({args.trials})")
 
     import jax
-    import jax.numpy as jnp
 
     from bivo_jax import runner, sim
     from bivo_jax import status as st
@@ -51,11 +50,9 @@ def main(argv=None):
             sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(args.precision), None, 16)
             jax.block_until_ready((tasks, state))
             out["prepare_s"] = round(time.perf_counter() - t0, 3)
-            pos = np.asarray(state.pos)
             state = state.replace(
                 status=state.status.at[rows].set(st.SUSPENDED),
-                req_kind=state.req_kind.at[rows].set(sim.REQ_DEADLOCK),
-                req_center=state.req_center.at[rows].set(jnp.asarray(pos[rows, 0] + 0.01, state.req_center.dtype)))
+                req_kind=state.req_kind.at[rows].set(sim.REQ_DEADLOCK))  # arm 0 replanned around arm 1
             jax.block_until_ready(state)
             us = {}
 

@@ -475,8 +475,7 @@ def test_serving_answers_each_suspended_trial():
     kind = np.where(rows % 3 == 0, sim.REQ_DONE_ARM, sim.REQ_DEADLOCK)
     arm = rows % 2
     state = state.replace(status=jnp.where(asks, st.SUSPENDED, state.status).astype(state.status.dtype),
-                          req_kind=jnp.asarray(kind, state.req_kind.dtype), req_arm=jnp.asarray(arm, state.req_arm.dtype),
-                          req_center=state.pos[:, 1])
+                          req_kind=jnp.asarray(kind, state.req_kind.dtype), req_arm=jnp.asarray(arm, state.req_arm.dtype))
     before = jax_tree_np(state)
     asked = []
 
@@ -500,7 +499,7 @@ def test_serving_answers_each_suspended_trial():
             assert after.status[i] == st.RUNNING and after.path[i, arm[i]] == n_leg + arm[i]
             req_path = retreat_straight(type("R", (), dict(start=before.pos[i, arm[i]].astype(float),
                                                            goal=before.goal[i, arm[i]].astype(float),
-                                                           center=before.pos[i, 1].astype(float)))())
+                                                           center=before.pos[i, 1 - arm[i]].astype(float)))())
             want = padded_polylines([req_path], paths_pts.shape[-2])[0][0]
             np.testing.assert_allclose(paths_pts[i, n_leg + arm[i]], want, rtol=1e-6, atol=1e-7)
             assert after.n_replans[i] == before.n_replans[i] + 1 and after.s[i, arm[i]] == 0
@@ -525,7 +524,7 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
     kind = np.where(rows % 3 == 0, sim.REQ_DONE_ARM, sim.REQ_DEADLOCK)
     state = state.replace(status=jnp.where(rows % 4 != 1, st.SUSPENDED, state.status).astype(state.status.dtype),
                           req_kind=jnp.asarray(kind, state.req_kind.dtype),
-                          req_arm=jnp.asarray(rows % 2, state.req_arm.dtype), req_center=state.pos[:, 0] + 0.01,
+                          req_arm=jnp.asarray(rows % 2, state.req_arm.dtype),
                           req_size=jnp.asarray(0.01 * rows, state.req_size.dtype),
                           n_replans=jnp.asarray(rows % 5, state.n_replans.dtype))
     host = jax_tree_np(state)
@@ -539,7 +538,7 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
         assert req.seed_index == i % 5
         np.testing.assert_array_equal(req.start, host.pos[i, arm].astype(float))
         np.testing.assert_array_equal(req.goal, host.goal[i, arm].astype(float))
-        np.testing.assert_array_equal(req.center, host.req_center[i].astype(float))
+        np.testing.assert_array_equal(req.center, host.pos[i, 1 - arm].astype(float))  # the other arm's position
         if req.kind == "deadlock":
             assert (req.shape, req.size) == (P.deadlock_shape, P.deadlock_box)
         else:
