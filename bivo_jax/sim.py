@@ -1275,7 +1275,7 @@ def _metrics(st_: State, sp: SimParams, arm_model: ArmModel, k: jax.Array, windo
     (window_min: that of the ticks a fast-forward skipped), NaN guard; only where
     the tick is taken (`live`)."""
     sep = arm_model.separation(st_.pos)
-    finite = jnp.all(jnp.isfinite(st_.pos))
+    finite = jnp.isfinite(sep)  # as the oracle: a NaN or infinite coordinate makes the separation so
     st_ = _finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite & live)
     colliding = sep < sp.collision_distance
     env = arm_model.env_collision(st_.pos, sp)
