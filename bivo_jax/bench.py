@@ -1107,12 +1107,13 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
                                   rows_, markdown)))
     o = report.get("oracle")
     if o:
+        def line(label, wall, speed):
+            return [label, _g(o["trials"]), _g(o["trial_ticks"]), _g(wall), _g(speed),
+                    _g(o["trials"] / wall if wall else None), _g(o["mean_ticks_per_trial"])]
+
         runs = o.get("runs") or []  # reports from before the second run have one, unnamed
-        rows_ = [[r["when"], _g(o["trials"]), _g(o["trial_ticks"]), _g(r["wall_s"]), _g(r["trial_ticks_per_s"]),
-                  _g(o["trials"] / r["wall_s"] if r["wall_s"] else None), _g(o["mean_ticks_per_trial"])]
-                 for r in runs] if len(runs) > 1 else []
-        rows_.append(["both runs (the ratio's)" if rows_ else "one run", _g(o["trials"]), _g(o["trial_ticks"]),
-                      _g(o["wall_s"]), _g(o["trial_ticks_per_s"]), _g(o["trials_per_s"]), _g(o["mean_ticks_per_trial"])])
+        rows_ = [line(r["when"], r["wall_s"], r["trial_ticks_per_s"]) for r in runs] if len(runs) > 1 else []
+        rows_.append(line("both runs (the ratio's)" if rows_ else "one run", o["wall_s"], o["trial_ticks_per_s"]))
         out.append(("NumPy oracle", _table(
             ["run", "trials", "trial-ticks", "wall s", "trial-ticks/s", "trials/s", "mean ticks/trial"],
             rows_, markdown)))

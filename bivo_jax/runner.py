@@ -201,10 +201,10 @@ def _apply_answers(state: sim.State, tasks: sim.Task, idx: np.ndarray, reqs: Seq
 def _requests(state: sim.State, rows) -> dict:
     """The request fields of batch rows `rows` (padded to a `_bucket` length: one compile per bucket).
     The volume's centre is the other arm's position (`sim.State`, req_*)."""
-    arm = state.req_arm[rows]
-    center = jnp.take_along_axis(state.pos[rows], (1 - arm)[:, None, None], axis=1)[:, 0]
+    arm, pos = state.req_arm[rows], state.pos[rows]
+    center = jnp.take_along_axis(pos, (1 - arm)[:, None, None], axis=1)[:, 0]
     return dict(kind=state.req_kind[rows], arm=arm, center=center,
-                size=state.req_size[rows], pos=state.pos[rows], goal=state.goal[rows], t=state.t[rows],
+                size=state.req_size[rows], pos=pos, goal=state.goal[rows], t=state.t[rows],
                 n_replans=state.n_replans[rows])
 
 
