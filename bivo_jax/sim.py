@@ -1210,19 +1210,17 @@ def advance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordina
     st_ = _stop(st_, jnp.where(adj, st_.slow, cand), adj_stop | prox)
     st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=jnp.where(live, sep, st_.prev_sep))
     # (4) step lengths from the velocity functions, then the fast-arm hold
+    # (an arm that cannot move is never held, so the hold reads its target only where it can)
     can = moving & ~st_.estop & live
-    new_s = jnp.where(can, target_s, st_.s)
-    new_pos = jnp.where(can[:, None], target_pos, st_.pos)
-    other = st_.pos[::-1]
-    d_next, d_now = _dist(new_pos, other), _dist(st_.pos[0], st_.pos[1])  # d_now: the same for both arms
+    d_next, d_now = _dist(target_pos, st_.pos[::-1]), _dist(st_.pos[0], st_.pos[1])  # d_now: the same for both arms
     held = can & st_.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
     # (5) move
     go = can & ~held
-    advanced = go & (new_s > st_.s)
+    advanced = go & (target_s > st_.s)
     st_ = st_.replace(
         x=st_.x + go * k,
-        s=jnp.where(go, new_s, st_.s),
-        pos=jnp.where(go[:, None], new_pos, st_.pos),
+        s=jnp.where(go, target_s, st_.s),
+        pos=jnp.where(go[:, None], target_pos, st_.pos),
         held=jnp.where(live, held, st_.held),
         estop_episode=st_.estop_episode & ~advanced,
     )
@@ -1625,46 +1623,171 @@ def _shard_limits(max_suspended, devices: int):
     return m
 
 
-def _run(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended):
-    """`_loop` on one device, or on each device's rows at once (`cfg.devices` > 1): every
-    device's loop has its own slots, stops on its own and never waits for another's
-    trials, so no row depends on the split. Returns (iterations: the most any device ran,
-    state)."""
-    n = cfg.devices
-    if n <= 1:
-        return _loop(cfg, sp, tasks, state, chunk, max_suspended)
-    rows = jax.sharding.PartitionSpec(BATCH_AXIS)
-
-    def local(sp_, tasks_, state_, chunk_, limit):
-        i, out = _loop(cfg, sp_, tasks_, state_, chunk_, limit[0])
-        return i[None], out
-
-    split = jax.shard_map(local, mesh=_mesh(n), in_specs=(jax.sharding.PartitionSpec(), rows, rows,
-                                                            jax.sharding.PartitionSpec(), rows),
-                          out_specs=(rows, rows), check_vma=False)
-    i, state = split(sp, tasks, state, jnp.asarray(chunk, jnp.int32), _shard_limits(max_suspended, n))
-    return jnp.max(i), state
+def _chunk_state(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None) -> State:
+    return _loop(cfg, sp, tasks, state, chunk, max_suspended)[1]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
-def run_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None) -> State:
-    """Up to `chunk` iterations (traced: any length, one compile); stops once no trial runs,
-    or once `max_suspended` trials (traced; default: no limit) wait for the host.
-
-    With `cfg.devices` > 1 the batch is split over that many devices (`place` it so),
-    each running its own loop; `max_suspended` is then one limit per device, or one for
-    the batch that each device takes an even share of.
-
-    A suspended trial's clock stands still, so where a call stops changes no row.
-    """
-    return _run(cfg, sp, tasks, state, chunk, max_suspended)[1]
+def _chunk_counted(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None):
+    return _loop(cfg, sp, tasks, state, chunk, max_suspended)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
-def run_chunk_counted(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_suspended=None):
-    """`run_chunk` that also returns the number of iterations it ran (for benchmarks;
-    split over devices: the most any device ran)."""
-    return _run(cfg, sp, tasks, state, chunk, max_suspended)
+_chunk_state.__name__ = _chunk_state.__qualname__ = "run_chunk"  # the name JAX gives its compiles
+_chunk_counted.__name__ = _chunk_counted.__qualname__ = "run_chunk_counted"
+
+
+def _device_rows(tree, n: int) -> list:
+    """Each of the n devices' rows of a batch-major tree split over them (`place`), as
+    single-device arrays: views of the tree's buffers, no copy."""
+    leaves, treedef = jax.tree.flatten(place(tree, n))
+    per_leaf = [[s.data for s in sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)] for x in leaves]
+    return [jax.tree.unflatten(treedef, [p[d] for p in per_leaf]) for d in range(n)]
+
+
+def _whole(parts: list, n: int):
+    """The inverse of `_device_rows`: one batch-major tree split over n devices, no copy."""
+    sharding = batch_sharding(n)
+    leaves = [jax.tree.leaves(p) for p in parts]
+    out = [jax.make_array_from_single_device_arrays((sum(ls[i].shape[0] for ls in leaves),) + leaves[0][i].shape[1:],
+                                                    sharding, [ls[i] for ls in leaves])
+           for i in range(len(leaves[0]))]
+    return jax.tree.unflatten(jax.tree.structure(parts[0]), out)
+
+
+def _on_device(tree, d: int):
+    """A replicated (small) tree, or its abstract form, committed to device d."""
+    dev = jax.sharding.SingleDeviceSharding(jax.devices()[d])
+    if all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(tree)):
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type, sharding=dev), tree)
+    return jax.device_put(tree, dev)
+
+
+def _abstract_rows(tree, n: int, d: int):
+    """Device d's rows of a batch-major tree split over n devices, as ShapeDtypeStructs."""
+    dev = jax.sharding.SingleDeviceSharding(jax.devices()[d])
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct((x.shape[0] // n,) + x.shape[1:], x.dtype,
+                                                       weak_type=getattr(x, "weak_type", False), sharding=dev), tree)
+
+
+_POOL: dict = {}
+
+
+def _each_device(fn, n: int) -> list:
+    """[fn(0), ..., fn(n-1)], each in a thread of its own (in this thread's precision), so that
+    the devices' compiles run side by side and no device waits for another's dispatch."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = _POOL.get(n)
+    if pool is None:
+        pool = _POOL[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="bivo-device")
+    x64 = jax.config.jax_enable_x64  # a thread starts with the global value, not this context's
+
+    def one(d):
+        with jax.enable_x64(x64):
+            return fn(d)
+
+    return list(pool.map(one, range(n)))
+
+
+class _Compiled:
+    """`_SplitLoop.lower(...).compile()` where the batch is split: one executable per device,
+    called as the single-device one is, `(sp, tasks, state, chunk, max_suspended=None)`."""
+
+    def __init__(self, compiled: list, counted: bool):
+        self.compiled, self.counted = compiled, counted
+
+    def __call__(self, sp, tasks, state, chunk, max_suspended=None):
+        n = len(self.compiled)
+        return _split_call(lambda d, *a: self.compiled[d](*a), n, self.counted, sp, tasks, state, chunk, max_suspended)
+
+    def cost_analysis(self):
+        return self.compiled[0].cost_analysis()  # every device's program is the same
+
+    def as_text(self):
+        return self.compiled[0].as_text()
+
+
+class _Lowered:
+    def __init__(self, lowered: list, counted: bool):
+        self.lowered, self.counted = lowered, counted
+
+    def compile(self) -> _Compiled:
+        return _Compiled(_each_device(lambda d: self.lowered[d].compile(), len(self.lowered)), self.counted)
+
+    def as_text(self):
+        return self.lowered[0].as_text()
+
+
+def _split_call(call, n: int, counted: bool, sp, tasks, state, chunk, max_suspended):
+    """One device call per device on its own rows, dispatched from a thread each; the rows
+    come back as one batch split over the n devices."""
+    limits = np.asarray(_shard_limits(max_suspended, n))
+    tasks_d, state_d = _device_rows(tasks, n), _device_rows(state, n)
+    outs = _each_device(lambda d: call(d, _on_device(sp, d), tasks_d[d], state_d[d], chunk, np.int32(limits[d])), n)
+    if counted:
+        return jnp.max(jnp.stack([jax.device_put(i, jax.devices()[0]) for i, _ in outs])), _whole([s for _, s in outs], n)
+    return _whole(outs, n)
+
+
+def _split_args(sp, tasks, state, chunk, max_suspended=None) -> tuple:
+    return sp, tasks, state, chunk, max_suspended
+
+
+class _SplitLoop:
+    """The device call: up to `chunk` loop iterations. With `cfg.devices` = n > 1 the batch
+    (placed by `place`) is split over n devices, and each device runs an executable of its
+    own on its rows, all n dispatched at once: every device's loop has its own slots, stops
+    on its own and never waits for another's trials, so no row depends on the split.
+
+    One executable per device, not one program partitioned over them (`shard_map`): on
+    the CPU, where each device is a core, XLA ran the partitioned program's iteration about
+    1.35 x slower than the same rows as one executable per device (docs/benchmarks.md).
+    The price is a compile per device; they run side by side."""
+
+    def __init__(self, fun, counted: bool):
+        self.jitted = jax.jit(fun, static_argnames=("cfg",), donate_argnames=("state",))
+        self.counted = counted
+        functools.update_wrapper(self, fun)
+
+    def __call__(self, cfg: SimConfig, *args):
+        """(cfg, sp, tasks, state, chunk, max_suspended=None)."""
+        n = cfg.devices
+        if n <= 1:
+            return self.jitted(cfg, *args)  # as given: an omitted max_suspended is another program
+        one = dataclasses.replace(cfg, devices=1)
+        return _split_call(lambda d, *a: self.jitted(one, *a), n, self.counted, *_split_args(*args))
+
+    def lower(self, cfg: SimConfig, *args):
+        """As `jax.jit(...).lower`; with the batch split, one lowering per device (of its rows),
+        whose `compile()` compiles them side by side."""
+        n = cfg.devices
+        if n <= 1:
+            return self.jitted.lower(cfg, *args)
+        sp, tasks, state, chunk, _ = _split_args(*args)
+        one = dataclasses.replace(cfg, devices=1)
+        return _Lowered([self.jitted.lower(one, _on_device(sp, d), _abstract_rows(tasks, n, d),
+                                           _abstract_rows(state, n, d), chunk, np.int32(0)) for d in range(n)],
+                        self.counted)
+
+    def _cache_size(self) -> int:
+        return self.jitted._cache_size()
+
+
+run_chunk = _SplitLoop(_chunk_state, counted=False)
+run_chunk.__doc__ = """run_chunk(cfg, sp, tasks, state, chunk, max_suspended=None) -> State
+
+Up to `chunk` iterations (traced: any length, one compile); stops once no trial runs,
+or once `max_suspended` trials (traced; default: no limit) wait for the host.
+
+With `cfg.devices` > 1 the batch is split over that many devices (`place` it so),
+each running its own loop (`_SplitLoop`); `max_suspended` is then one limit per device,
+or one for the batch that each device takes an even share of.
+
+A suspended trial's clock stands still, so where a call stops changes no row. The
+state is donated."""
+
+run_chunk_counted = _SplitLoop(_chunk_counted, counted=True)
+run_chunk_counted.__doc__ = """`run_chunk` that also returns the number of iterations it ran (for benchmarks;
+split over devices: the most any device ran)."""
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "chunk"))

@@ -58,8 +58,11 @@ def load_version(rev: str, tmp: str, i: int):
     return module
 
 
-def prepare(sim, arrs, batch: int, dtype, iters: int, warm: int):
-    """(compiled run_chunk, params, tasks, warm state) of one version on the batch."""
+def prepare(sim, arrs, batch: int, dtype, iters: int, warm: int, devices: int = 1):
+    """(compiled run_chunk, params, tasks, warm state) of one version on the batch, split over
+    `devices` devices (`SimConfig.devices`, the version's `place`)."""
+    import dataclasses
+
     from bivo_jax.params import Params
     from bivo_jax.scene import DEFAULT_SCENE, Box, Sphere
 
@@ -67,11 +70,11 @@ def prepare(sim, arrs, batch: int, dtype, iters: int, warm: int):
     sp = sim.SimParams.build(Params(), [o for o in obstacles if isinstance(o, Box)],
                              [o for o in obstacles if isinstance(o, Sphere)], dtype)
     tasks = sim.to_device_tasks(arrs, dtype, arrs.legs_pts.shape[2] + 2)
-    cfg = sim.SimConfig(mode=arrs.mode)
+    cfg = dataclasses.replace(sim.SimConfig(mode=arrs.mode), devices=devices)
     state = sim.init_batch(tasks, sp, cfg.mode)
     idx = jnp.arange(batch) % arrs.n_trials
-    tasks = jax.tree.map(lambda x: x[idx], tasks)
-    state = jax.tree.map(lambda x: x[idx], state)
+    tasks = sim.place(jax.tree.map(lambda x: x[idx], tasks), devices)
+    state = sim.place(jax.tree.map(lambda x: x[idx], state), devices)
     compiled = sim.run_chunk.lower(cfg, sp, tasks, state, iters).compile()
     state = jax.block_until_ready(compiled(sp, tasks, state, warm))
     return compiled, sp, tasks, state
@@ -86,6 +89,8 @@ def main(argv=None) -> int:
     parser.add_argument("--iters", type=int, default=100, help="iterations per round (default 100)")
     parser.add_argument("--warm", type=int, default=300, help="iterations before the rounds (default 300)")
     parser.add_argument("--unique", type=int, default=2000, help="distinct trials built (default 2000)")
+    parser.add_argument("--devices", type=int, default=1,
+                        help="devices the batch is split over (SimConfig.devices; default 1; on the CPU one per core)")
     args = parser.parse_args(argv)
     if args.rounds < 1 or args.iters < 1:
         parser.error("--rounds and --iters must be positive")
@@ -93,7 +98,8 @@ def main(argv=None) -> int:
 
     with jax.enable_x64(args.precision == "float64"), tempfile.TemporaryDirectory() as tmp:
         _, arrs, _ = bench.build_trials(min(args.batch, args.unique))
-        runs = [prepare(load_version(rev, tmp, i), arrs, args.batch, jnp.dtype(args.precision), args.iters, args.warm)
+        runs = [prepare(load_version(rev, tmp, i), arrs, args.batch, jnp.dtype(args.precision), args.iters, args.warm,
+                        args.devices)
                 for i, rev in enumerate(args.revisions)]
         times = [[] for _ in runs]
         for _ in range(args.rounds):
@@ -102,7 +108,7 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 jax.block_until_ready(compiled(sp, tasks, start, args.iters))
                 times[i].append((time.perf_counter() - t0) / args.iters * 1e3)
-    print(f"device {jax.devices()[0].device_kind}, B = {args.batch}, {args.precision}, {args.rounds} rounds of "
+    print(f"device {jax.devices()[0].device_kind} x {args.devices}, B = {args.batch}, {args.precision}, {args.rounds} rounds of "
           f"{args.iters} iterations after {args.warm}")
     for rev, t in zip(args.revisions, times):
         print(f"{rev:12s} median {statistics.median(t):6.3f}  min {min(t):6.3f} ms/iteration   rounds "

@@ -341,6 +341,48 @@ def test_rows_do_not_depend_on_the_device_count(trials64, rows500, monkeypatch):
         np.testing.assert_array_equal(got[key], v[:63], err_msg=key)
 
 
+def test_split_device_call_is_each_devices_rows_run_alone(trials64):
+    """With the batch split over two devices, `run_chunk` runs one executable per device on
+    that device's rows: the state after the call, after `lower(...).compile()`'s
+    executables, and the counted variant's (one limit per device) are those of each
+    device's rows run alone on one device. Both halves hold the same 64 trials."""
+    import dataclasses
+
+    import jax
+
+    from bivo_jax import runner
+
+    def prepared(n):
+        arrs = stack_tasks(trials64[:64] * n, 8)
+        return runner._prepare(arrs, P, DEFAULT_SCENE.obstacles, np.float32, sim.SimConfig())
+
+    sp_h, tasks_h, cfg1, state_h = prepared(1)
+    sp, tasks, _, state = prepared(2)
+    cfg2 = dataclasses.replace(cfg1, devices=2)
+    copy = lambda s: jax.tree.map(lambda x: x.copy(), s)
+    split = lambda: sim.place(copy(state), 2)
+    t2 = sim.place(tasks, 2)
+    alone = sim.run_chunk(cfg1, sp_h, tasks_h, copy(state_h), 300)
+    assert int(np.sum(np.asarray(alone.t))) > 0
+
+    def same(got):
+        assert len(got.t.sharding.device_set) == 2 and got.t.shape == (128,)
+        for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(got)):
+            np.testing.assert_array_equal(np.concatenate([np.asarray(a)] * 2), np.asarray(b))
+
+    same(sim.run_chunk(cfg2, sp, t2, split(), 300))
+    compiled = sim.run_chunk.lower(cfg2, sp, t2, split(), 300).compile()
+    assert len(compiled.compiled) == 2 and compiled.cost_analysis() is not None
+    same(compiled(sp, t2, split(), 300))
+    # one limit per device: device 0's rows stop at their first suspension, device 1's run on
+    i_stop, stop = sim.run_chunk_counted(cfg1, sp_h, tasks_h, copy(state_h), 5000, np.int32(1))
+    i_on, on = sim.run_chunk_counted(cfg1, sp_h, tasks_h, copy(state_h), 5000, np.int32(10**6))
+    assert int(i_stop) < int(i_on)
+    i2, c2 = sim.run_chunk_counted(cfg2, sp, t2, split(), 5000, np.array([1, 10**6], np.int32))
+    assert int(i2) == int(i_on)  # the most any device ran
+    np.testing.assert_array_equal(np.asarray(c2.t), np.concatenate([np.asarray(stop.t), np.asarray(on.t)]))
+
+
 def test_device_quotas_and_counts():
     """Each device's call ends on its own trials' suspensions (those planned for in the
     background count where they lie); `devices` is checked with the field's name."""
