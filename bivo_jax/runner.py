@@ -439,10 +439,16 @@ def _quotas(n_dev: int, live: np.ndarray, where: np.ndarray, inflight: dict, sha
     return (waiting + np.maximum(1, -(-local // share))).astype(np.int32)
 
 
+# A compacted batch of fewer rows than this runs on one device: split, each device would
+# compile an executable of its own (`sim.run_chunk`), about 7 s more on the 2-core CPU, for
+# a batch whose remaining iterations take a fraction of a second there.
+STRAGGLER_SPLIT_MIN = 16384
+
+
 def _straggler_layout(n_live: int, devices: Optional[int]) -> tuple[int, int]:
     """(rows, devices) of the compacted batch for `n_live` live trials."""
     size = _batch_size(n_live)
-    n_dev = devices_for(size, devices)
+    n_dev = devices_for(size, devices) if size >= STRAGGLER_SPLIT_MIN else 1
     return -(-size // n_dev) * n_dev, n_dev
 
 

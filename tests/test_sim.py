@@ -321,6 +321,7 @@ def test_rows_do_not_depend_on_the_device_count(trials64, rows500, monkeypatch):
 
     assert jax.device_count() >= 2  # tests/conftest.py asks for two CPU devices
     monkeypatch.setattr(runner, "MIN_ROWS_PER_DEVICE", 16)
+    monkeypatch.setattr(runner, "STRAGGLER_SPLIT_MIN", 16)  # compacted batches split too
     monkeypatch.setattr(runner, "COMPACT_MIN", 16)
     monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
     calls = []  # (rows, cfg.devices, devices holding the state) of every device call
@@ -397,6 +398,11 @@ def test_device_quotas_and_counts():
     np.testing.assert_array_equal(runner._quotas(3, live, where, inflight, 4), [3 + 1, 0 + 1, 0 + 1])
     assert runner._quotas(1, live, where, inflight, 4) == 3 + 3
     assert runner.devices_for(10_000, 1) == 1
+    # a compacted batch splits only from STRAGGLER_SPLIT_MIN rows (each device compiles its own)
+    small, large = runner.STRAGGLER_SPLIT_MIN // 2, runner.STRAGGLER_SPLIT_MIN
+    assert runner._straggler_layout(small - 3, None) == (small, 1)
+    assert runner._straggler_layout(large - 3, None) == (large, jax.device_count())
+    assert runner._straggler_layout(large - 3, 1) == (large, 1)
     assert runner.devices_for(2 * runner.MIN_ROWS_PER_DEVICE - 1) == 1
     assert runner.devices_for(10_000) == jax.device_count() >= 2
     for bad in (0, -1, 1.5, "2", True):
