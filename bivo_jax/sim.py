@@ -1741,7 +1741,8 @@ class _SplitLoop:
     One executable per device, not one program partitioned over them (`shard_map`): on
     the CPU, where each device is a core, XLA ran the partitioned program's iteration about
     1.35 x slower than the same rows as one executable per device (docs/benchmarks.md).
-    The price is a compile per device; they run side by side."""
+    The price is a compile per device: compiled side by side, but an XLA compile already
+    keeps about 1.5 cores busy, so on 2 cores the pair takes about 1.7 x one compile."""
 
     def __init__(self, fun, counted: bool):
         self.jitted = jax.jit(fun, static_argnames=("cfg",), donate_argnames=("state",))
