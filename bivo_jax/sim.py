@@ -1614,10 +1614,10 @@ def _shard_limits(max_suspended, devices: int):
     """Each device's share of the suspended-trial limit: `max_suspended` is None (no limit),
     one number for the whole batch (split evenly, rounded up) or one per device."""
     if max_suspended is None:
-        return jnp.full(devices, jnp.iinfo(jnp.int32).max, jnp.int32)
-    m = jnp.asarray(max_suspended, jnp.int32)
+        return np.full(devices, np.iinfo(np.int32).max, np.int32)
+    m = np.asarray(max_suspended, np.int32)  # on the host: the split reads one per device call
     if m.ndim == 0:
-        return jnp.full(devices, -(-m // devices), jnp.int32)
+        return np.full(devices, -(-m // devices), np.int32)
     if m.shape != (devices,):
         raise ValueError(f"max_suspended has shape {m.shape}: give one number, or one per device ({devices})")
     return m
@@ -1702,9 +1702,6 @@ class _Compiled:
     def cost_analysis(self):
         return self.compiled[0].cost_analysis()  # every device's program is the same
 
-    def as_text(self):
-        return self.compiled[0].as_text()
-
 
 class _Lowered:
     def __init__(self, lowered: list, counted: bool):
@@ -1713,14 +1710,11 @@ class _Lowered:
     def compile(self) -> _Compiled:
         return _Compiled(_each_device(lambda d: self.lowered[d].compile(), len(self.lowered)), self.counted)
 
-    def as_text(self):
-        return self.lowered[0].as_text()
-
 
 def _split_call(call, n: int, counted: bool, sp, tasks, state, chunk, max_suspended):
     """One device call per device on its own rows, dispatched from a thread each; the rows
     come back as one batch split over the n devices."""
-    limits = np.asarray(_shard_limits(max_suspended, n))
+    limits = _shard_limits(max_suspended, n)
     tasks_d, state_d = _device_rows(tasks, n), _device_rows(state, n)
     outs = _each_device(lambda d: call(d, _on_device(sp, d), tasks_d[d], state_d[d], chunk, np.int32(limits[d])), n)
     if counted:
