@@ -369,8 +369,15 @@ def arm_point(task: Task, path: jax.Array, s: jax.Array) -> jax.Array:
 def _norm(v):
     """Euclidean norm over the last axis of length 3, written out (XLA on the CPU
     reduces a minor axis of 3 far slower than it adds three squares)."""
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    return jnp.sqrt(x * x + y * y + z * z)
+    return jnp.sqrt(_dot3(v, v))
+
+
+def _dot3(u, v):
+    """Sum of u * v over the last axis of length 3, written out: XLA on the CPU turns the
+    reduction into a batched dot product (a library call per block of lanes), far slower
+    than three products and two adds."""
+    w = u * v
+    return w[..., 0] + w[..., 1] + w[..., 2]
 
 
 def _cached_points(st_: State, new_s: jax.Array, need: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -732,7 +739,7 @@ def _future_distance(st_: State, task: Task, sp: SimParams, arm_model: ArmModel,
     if isinstance(arm_model, PointArms):
         r = p0[:-1] - p1[:-1]
         dr = dp0 - dp1
-        growth = jnp.sum(dr * (2 * r + dr), axis=-1) / jnp.maximum(d[1:] + d[:-1], 1e-30)
+        growth = _dot3(dr, 2 * r + dr) / jnp.maximum(d[1:] + d[:-1], 1e-30)
     else:
         growth = d[1:] - d[:-1]
     return d, growth, (p0[-1] - p1[-1], v0 - v1, jnp.minimum(left0, left1))
@@ -745,9 +752,9 @@ def _linear_ticks(tail, radius: jax.Array, within: bool) -> jax.Array:
     tick is not strictly on that side. ‖r0 + j v‖ is convex, so its sub-level set is an
     interval and every tick up to the returned one is on the same side."""
     r0, v, left = tail
-    a = jnp.sum(v * v)
-    b = 2 * jnp.sum(r0 * v)
-    c = jnp.sum(r0 * r0) - radius * radius
+    a = _dot3(v, v)
+    b = 2 * _dot3(r0, v)
+    c = _dot3(r0, r0) - radius * radius
     disc = b * b - 4 * a * c
     root = jnp.sqrt(jnp.maximum(disc, 0))
     left = jnp.minimum(left, 2.0**30)
