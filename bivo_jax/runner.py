@@ -558,7 +558,9 @@ def _precompile_stragglers(cfg: sim.SimConfig, sp: sim.SimParams, tasks: sim.Tas
         except Exception:  # noqa: BLE001 - the call itself then compiles what it needs
             pass
 
-    thread = threading.Thread(target=compile_, name="bivo-precompile", daemon=True)
+    # not a daemon: the interpreter waits for it at exit, where a daemon thread still inside
+    # XLA's compiler would abort the process (rc 134) after its results were written
+    thread = threading.Thread(target=compile_, name="bivo-precompile", daemon=False)
     thread.start()
     return size, thread, n_dev
 

@@ -225,6 +225,62 @@ def test_stragglers_batch_compiled_ahead_in_the_background(trials64, monkeypatch
         _precompiled_call_compiles_nothing(stack_tasks(trials64, 8), monkeypatch)
 
 
+EXIT_SCRIPT = """
+import atexit, json, os, threading
+import jax
+from bivo_jax import runner, sim
+from bivo_jax.params import Params
+from sweeps.gpu_throughput import RETREAT_STRAIGHT, vector_trials
+
+gate, compiled = threading.Event(), []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda name, secs, **kw: compiled.append(threading.current_thread().name)
+    if name == "/jax/core/compile/backend_compile_duration" else None)
+
+
+class Gated:  # sim.run_chunk, whose compile ahead waits for the gate
+    def __init__(self, f):
+        self.f = f
+
+    def __call__(self, *a, **k):
+        return self.f(*a, **k)
+
+    def lower(self, *a, **k):
+        gate.wait()
+        return self.f.lower(*a, **k)
+
+
+sim.run_chunk = Gated(sim.run_chunk)
+runner.COMPACT_MIN, runner.PRECOMPILE_STRAGGLERS = 16, True
+arrs, scene = vector_trials(32, 2)
+fin = runner.simulate(arrs, Params(), obstacles=scene.obstacles, replanner=RETREAT_STRAIGHT, precision="float32")
+alive = [t.name for t in threading.enumerate() if t.name == "bivo-precompile" and t.is_alive()]
+# at exit (after the interpreter has joined the threads it waits for): was the compile ahead done?
+atexit.register(lambda: print(json.dumps({"trials": len(fin["status"]), "alive_at_end": len(alive),
+                                          "done_at_exit": compiled.count("bivo-precompile")}), flush=True))
+gate.set()  # the compile ahead starts only now, a few milliseconds before the interpreter exits
+"""
+
+
+def test_a_process_ending_during_a_compile_ahead_waits_for_it():
+    """A compile ahead (accelerators) may still run when `simulate` returns. The interpreter
+    must wait for it: a daemon thread inside XLA when the process exits aborts it (rc 134,
+    "terminate called after throwing an instance of ''"), after the results were written."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, BIVO_XLA_CACHE_DIR="off", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", EXIT_SCRIPT], capture_output=True, text=True, env=env,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["trials"] == 32 and out["alive_at_end"] == 1  # the compile ahead outlived the run
+    assert out["done_at_exit"] >= 1  # and the interpreter let it finish before exiting
+
+
 def _precompiled_call_compiles_nothing(arrs, monkeypatch):
     import threading
     import warnings
