@@ -226,7 +226,7 @@ def test_stragglers_batch_compiled_ahead_in_the_background(trials64, monkeypatch
 
 
 EXIT_SCRIPT = """
-import atexit, json, os, threading
+import atexit, json, threading
 import jax
 from bivo_jax import runner, sim
 from bivo_jax.params import Params
