@@ -977,8 +977,7 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     p1 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, s1), st_.pos)
     r, dr = p0[0] - p0[1], (p1[0] - p0[0]) - (p1[1] - p0[1])
     d0, d1 = _norm(r), _norm(p1[0] - p1[1])
-    w = dr * (2 * r + dr)  # the sums over the axis of 3 written out (see `_norm`)
-    growth = (w[0] + w[1] + w[2]) / jnp.maximum(d0 + d1, 1e-30)
+    growth = _dot3(dr, 2 * r + dr) / jnp.maximum(d0 + d1, 1e-30)
     slow = _choose_slow_arm(st_)
     both = moving[0] & moving[1]
     on = held | ~moving
