@@ -447,13 +447,11 @@ def adjusted_distance(fn: jax.Array, x: jax.Array, mu: jax.Array, sp: SimParams,
     return jnp.where(mu <= 0, 0, d)
 
 
-ARMS = slice(None)  # an arm index meaning both arms (per-arm fields are (2,) arrays)
-
-
-def arm_distance(st_: State, a, x: jax.Array, sp: SimParams) -> jax.Array:
+def arm_distance(st_: State, x: jax.Array, sp: SimParams) -> jax.Array:
+    """Both arms' distances d(x) from their anchors at ticks x (2,)."""
     free = x.astype(st_.s.dtype) * sp.s0
-    adj = adjusted_distance(sp.velocity_function, x, st_.mu[a], sp, st_.rate[a])
-    return jnp.where(st_.mode[a] == FREE, free, adj)
+    adj = adjusted_distance(sp.velocity_function, x, st_.mu, sp, st_.rate)
+    return jnp.where(st_.mode == FREE, free, adj)
 
 
 # ---- state construction -----------------------------------------------------------
@@ -1034,18 +1032,18 @@ def _stop(st_: State, a, where) -> State:
     )
 
 
-def _arc_after(st_: State, a, x: jax.Array, sp: SimParams, coordinate: bool) -> jax.Array:
-    """Arc length of arm a once its velocity function has reached tick x (not clipped
-    by e-stops: the caller knows the arm moves); a = ARMS: both arms, x of shape (2,).
+def _arc_after(st_: State, x: jax.Array, sp: SimParams, coordinate: bool) -> jax.Array:
+    """Both arms' arc lengths once their velocity functions have reached ticks x (2,)
+    (not clipped by e-stops: the caller knows which arms move).
 
-    Both arms at once are one elementwise computation; a stack of the two arms' own
+    Both arms at once are one elementwise computation; a stack of per-arm calls
     (`jnp.stack([... for a in range(2)])`) is a concatenation, which XLA's CPU
     backend vectorises less well."""
     if coordinate:
-        d = arm_distance(st_, a, x, sp)
+        d = arm_distance(st_, x, sp)
     else:  # the baselines always move at S0
         d = x.astype(st_.s.dtype) * sp.s0
-    return jnp.minimum(st_.anchor_s[a] + d, st_.path_len[a])
+    return jnp.minimum(st_.anchor_s + d, st_.path_len)
 
 
 def quiet_ticks(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coordinate: bool, k_max: int,
@@ -1085,7 +1083,7 @@ def quiet_ticks(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coor
     if coordinate:  # quadratic steps reach up to 2 S0; the others at most S0
         free = st_.mode == FREE
         # a slowed arm whose velocity function has come to rest at its collision point
-        standing = (_arc_after(st_, ARMS, st_.x + k_max, sp, True) == st_.s) & ~free
+        standing = (_arc_after(st_, st_.x + k_max, sp, True) == st_.s) & ~free
         speed = jnp.where(moving & ~standing, jnp.where(free, sp.s0, 2 * sp.s0), 0)
         free = free | standing
     else:
@@ -1124,7 +1122,7 @@ def quiet_ticks(st_: State, task: Task, sp: SimParams, arm_model: ArmModel, coor
     k = jnp.clip(jnp.minimum(k, sp.max_ticks - st_.t), 1, k_max)
 
     def arc(j):  # the arms' arc lengths at the end of tick t+j-1, as single ticks compute them
-        return jnp.where(moving, _arc_after(st_, ARMS, st_.x + j, sp, coordinate), st_.s)
+        return jnp.where(moving, _arc_after(st_, st_.x + j, sp, coordinate), st_.s)
 
     def pos_at(j):
         s_ = arc(j)
@@ -1171,7 +1169,7 @@ def _step_targets(st_: State, sp: SimParams, k: jax.Array, coordinate: bool, rea
     lookup (`wait`). Steps (3)–(4) change none of the function's inputs, so an
     arm's target is known before them; an arm they stop simply does not move."""
     moving = st_.phase == MOVE
-    new_s = jnp.where(moving, _arc_after(st_, ARMS, st_.x + k, sp, coordinate), st_.s)
+    new_s = jnp.where(moving, _arc_after(st_, st_.x + k, sp, coordinate), st_.s)
     new_pos, miss = _cached_points(st_, new_s, moving)
     return new_s, new_pos, ready & ~miss, ready & miss
 
