@@ -298,7 +298,9 @@ def environment() -> dict[str, Any]:
         },
         "code": {
             "git_commit": (_git("rev-parse", "--short", "HEAD") or "").strip() or None,
-            "git_dirty": sorted(line[3:] for line in (_git("status", "--porcelain", "--", str(pkg)) or "").splitlines()),
+            # the simulator's and the planners' code (planning and the end-to-end cell run planners/)
+            "git_dirty": sorted(line[3:] for line in (_git("status", "--porcelain", "--", str(pkg),
+                                                           str(pkg.parent / "planners")) or "").splitlines()),
             "sim_py_sha256": _file_digest(pkg / "sim.py"),
             "runner_py_sha256": _file_digest(pkg / "runner.py"),
         },

@@ -58,6 +58,14 @@ OMPL_VERSION = importlib.metadata.version("ompl")
 # interpolation) use this resolution; our own motion validator is exact.
 MOTION_RESOLUTION_M = 0.005
 
+# The RRT* family's parent choice (OMPL's setDelayCC). Both ways take the cheapest
+# neighbour whose motion is valid: with delayCC (OMPL's default) the neighbours are sorted
+# by cost and checked cheapest first until one is valid; without it each neighbour that
+# beats the best so far is checked in turn. The exact validators are cheap next to OMPL's
+# sort, so the second way is faster here (about a quarter of the planning time of a
+# default run), and the tree it grows is the same up to exact cost ties (tested).
+DELAY_CC = False
+
 # Rounds of vertex reduction when simplifying; each round is bounded by the
 # path size, so this bounds the simplifier's work without a clock.
 SIMPLIFY_ROUNDS = 8
@@ -220,6 +228,8 @@ def _solve(s, g, packed, low, high, settings: PlannerSettings, oseed: int, state
         planner.setRange(settings.range)
     if hasattr(planner, "setKNearest"):  # the RRT* family's rewiring neighbourhood
         planner.setKNearest(settings.rewiring == "k_nearest")
+    if hasattr(planner, "setDelayCC"):
+        planner.setDelayCC(DELAY_CC)
     planner.setProblemDefinition(pdef)
     planner.setup()
 

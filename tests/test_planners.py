@@ -179,6 +179,34 @@ def test_rewiring_picks_rrtstars_neighbourhood_and_other_planners_ignore_it():
     assert a.ok and digest(a.path) == digest(b.path)
 
 
+def test_parent_choice_without_delayed_checks_grows_the_same_tree(monkeypatch):
+    """`ompl_backend.DELAY_CC` (OMPL's setDelayCC) changes which motions RRT* checks,
+    never the cheapest valid parent it picks: the same paths with it on and off, for both
+    neighbourhoods, while the number of motion checks differs (so the setting reaches OMPL)."""
+    obstacles = [TABLE, WALL]
+    checks = {"n": 0}
+    check_motion = ompl_backend._ExactMotionValidator.checkMotion
+
+    def counted(self, s1, s2):
+        checks["n"] += 1
+        return check_motion(self, s1, s2)
+
+    monkeypatch.setattr(ompl_backend._ExactMotionValidator, "checkMotion", counted)
+    assert ompl_backend.DELAY_CC is False
+    for rewiring in ("k_nearest", "radius"):
+        settings = FAST.replace(rewiring=rewiring)
+        for seed in (3, 4, 5):
+            found = {}
+            for delay in (False, True):
+                monkeypatch.setattr(ompl_backend, "DELAY_CC", delay)
+                checks["n"] = 0
+                res = plan_path(START, GOAL, obstacles, LO, HI, settings, seed=seed)
+                assert_valid_path(res, START, GOAL, obstacles)
+                found[delay] = (digest(res.path), res.iterations, checks["n"])
+            assert found[False][:2] == found[True][:2], (rewiring, seed, found)
+            assert found[False][2] != found[True][2], (rewiring, seed, found)
+
+
 def test_same_seed_same_path_in_a_fresh_process():
     here = plan_path(START, GOAL, [WALL], LO, HI, FAST, seed=11)
     script = textwrap.dedent(
