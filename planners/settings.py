@@ -112,7 +112,7 @@ class PlannerSettings:
         k(|V|) = k_rrt log |V| nearest vertices (OMPL's own default, and the one
         every shipped sweep and report was computed with), or "radius", the ball
         of radius r(|V|) = gamma (log |V| / |V|)^(1/3) of the thesis' Algorithm 1
-        (Near(T, q_new, |V|); Karaman and Frazzoli), about 5x faster per plan at
+        (Near(T, q_new, |V|); Karaman and Frazzoli), about 3x faster per escape at
         1000 iterations in this R^3 (docs/benchmarks.md). Other planners have no
         such neighbourhood and ignore it.
     """
@@ -126,7 +126,7 @@ class PlannerSettings:
     clearance: float = 0.0
     max_waypoints: int = 14  # with the retreat prefix, a replan fits the 16-point replan slot
     simplify: bool = False
-    rewiring: str = "k_nearest"  # OMPL's default; "radius": the thesis' Near(T, q_new, |V|), ~5x faster
+    rewiring: str = "k_nearest"  # OMPL's default; "radius": the thesis' Near(T, q_new, |V|), ~3x faster
 
     def __post_init__(self):
         self.validate()
