@@ -61,9 +61,10 @@ MOTION_RESOLUTION_M = 0.005
 # The RRT* family's parent choice (OMPL's setDelayCC). Both ways take the cheapest
 # neighbour whose motion is valid: with delayCC (OMPL's default) the neighbours are sorted
 # by cost and checked cheapest first until one is valid; without it each neighbour that
-# beats the best so far is checked in turn. The exact validators are cheap next to OMPL's
-# sort, so the second way is faster here (about a quarter of the planning time of a
-# default run), and the tree it grows is the same up to exact cost ties (tested).
+# beats the best so far is checked in turn. The second way calls the motion validator more
+# often and is still faster here: the escapes' planner time of the 10 000-trial cell fell
+# by a quarter (docs/benchmarks.md). The tree is the same (tested), barring exact cost ties
+# and segments that graze an obstacle exactly, whose answer could depend on the direction.
 DELAY_CC = False
 
 # Rounds of vertex reduction when simplifying; each round is bounded by the
