@@ -679,7 +679,7 @@ def planning_requests(scene_name: str, scene, n: int, seed: int = 0) -> list:
 
 
 # the planning part's planners: OMPL's name, then "/<rewiring>" where not the default (`PlannerSettings.rewiring`)
-PLANNING_CASES = ("RRTstar", "RRTstar/radius", "RRTConnect")
+PLANNING_CASES = ("RRTstar", "RRTstar/k_nearest", "RRTConnect")
 
 
 def bench_planning(settings: BenchSettings, planners_: Sequence[str] = PLANNING_CASES) -> list[dict]:
@@ -1145,14 +1145,18 @@ def report_tables(report: dict, markdown: bool = False) -> list[tuple[str, str]]
     return out
 
 
+REWIRING_BEFORE_THE_FIELD = "k_nearest"
+
+
 def _budget_note(e2e: dict) -> str:
-    """'RRT* budget N iterations, not the default M' and 'RRT* rewiring radius, not the default
-    k_nearest' for what the cell's plans ran with otherwise than the planner's defaults."""
+    """'RRT* budget N iterations, not the default M' and 'RRT* rewiring k_nearest, not the
+    default radius' for what the cell's plans ran with otherwise than the planner's defaults."""
     from planners import PlannerSettings
 
     default = PlannerSettings()
     n = e2e.get("planner_max_iterations")
-    rewiring = e2e.get("planner_rewiring")  # reports from before the field ran the default
+    # Reports from before the field ran k_nearest, the default until radius replaced it.
+    rewiring = e2e.get("planner_rewiring", REWIRING_BEFORE_THE_FIELD)
     notes = [f"RRT* budget {n} iterations, not the default {default.max_iterations}"
              if n not in (None, default.max_iterations) else "",
              f"RRT* rewiring {rewiring}, not the default {default.rewiring}"
@@ -1339,7 +1343,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="RRT* iteration budget of the end-to-end cell's plans (default 1000, the planner's "
                              "default); escapes spend all of it, so it sets their cost, and changes the rows")
     parser.add_argument("--e2e-rewiring", choices=("k_nearest", "radius"),
-                        help="RRT*'s neighbourhood in the end-to-end cell's plans (default k_nearest, the "
+                        help="RRT*'s neighbourhood in the end-to-end cell's plans (default radius, the "
                              "planner's default; radius: the thesis' Algorithm 1, faster); changes the rows")
     parser.add_argument("--iterations", type=int, metavar="N", help="steady-state iterations per size (default 2000)")
     parser.add_argument("--warmup", type=int, metavar="N", help="warm-up iterations per size (default 256)")

@@ -108,13 +108,14 @@ class PlannerSettings:
         the path is still longer the plan fails `too_many_waypoints`.
       simplify: always run the (seeded, deterministic) OMPL path simplifier.
       rewiring: the neighbourhood the RRT* family (RRTstar, InformedRRTstar,
-        SORRTstar) chooses a parent in and rewires: "k_nearest", the
-        k(|V|) = k_rrt log |V| nearest vertices (OMPL's own default, and the one
-        every shipped sweep and report was computed with), or "radius", the ball
-        of radius r(|V|) = gamma (log |V| / |V|)^(1/3) of the thesis' Algorithm 1
-        (Near(T, q_new, |V|); Karaman and Frazzoli), about 3x faster per escape at
-        1000 iterations in this R^3 (docs/benchmarks.md). Other planners have no
-        such neighbourhood and ignore it.
+        SORRTstar) chooses a parent in and rewires: "radius" (the default), the
+        ball of radius r(|V|) = gamma (log |V| / |V|)^(1/3) of the thesis'
+        Algorithm 1 (Near(T, q_new, |V|); Karaman and Frazzoli), or "k_nearest",
+        the k(|V|) = k_rrt log |V| nearest vertices (OMPL's own default). At the
+        1000-iteration budget in this R^3, "k_nearest" spends about 3.6x the
+        time per deadlock escape for escape paths about 3 % shorter
+        (docs/benchmarks.md). Other planners have no such neighbourhood and
+        ignore it.
     """
 
     planner: str = "RRTstar"
@@ -126,7 +127,7 @@ class PlannerSettings:
     clearance: float = 0.0
     max_waypoints: int = 14  # with the retreat prefix, a replan fits the 16-point replan slot
     simplify: bool = False
-    rewiring: str = "k_nearest"  # OMPL's default; "radius": the thesis' Near(T, q_new, |V|), ~3x faster
+    rewiring: str = "radius"  # the thesis' Near(T, q_new, |V|); "k_nearest" (OMPL's default): ~3.6x slower
 
     def __post_init__(self):
         self.validate()

@@ -32,12 +32,14 @@ A grid value that is not a list is one value. A key may be in [grid] or in
 where `params` holds *every* `Params` field: the sweep's values over the
 scenario's defaults (`bivo_jax.scenarios.SCENARIO_PARAMS`, e.g. the double
 intersection's δc = 0.1) over the `Params` defaults, so that what is hashed is
-what runs. Its id is a readable slug plus a hash of its *key*, the spec
-with the parameters that equal `Params` defaults left out, so that the same
-cell reached from two sweep files (e.g. VO/natlog/first in tables 4.2.4 and
-4.4.1) has one id and is computed once when both write to the same `out`. The
-number of trials is not part of the id. A changed default or simulator makes
-existing cells stale: use a new `out`.
+what runs, and `planner` every `PlannerSettings` field likewise. Its id is a
+readable slug of its *key* (the spec with the values that equal the defaults
+left out) plus a hash of the whole spec, so that the same cell reached from two
+sweep files (e.g. VO/natlog/first in tables 4.2.4 and 4.4.1) has one id and is
+computed once when both write to the same `out`, and a changed default of
+`Params` or `PlannerSettings` gives every cell it touches a new id instead of
+mixing old rows with new. The number of trials is not part of the id. A changed
+simulator makes existing cells stale: use a new `out`.
 
 **Files**, under `out`:
 
@@ -134,8 +136,9 @@ def _coerce_param(name: str, value: Any) -> Any:
 class Cell:
     """One grid point.
 
-    spec: what `run_cell` gets (every Params field). key: the spec without
-    default-valued parameters (what the id hashes). cell_id: slug + hash.
+    spec: what `run_cell` gets (every Params and PlannerSettings field; what the id
+    hashes). key: the spec without default-valued fields (what the slug shows).
+    cell_id: slug + hash.
     """
 
     spec: Mapping[str, Any]
@@ -152,13 +155,32 @@ class Cell:
 
 
 def _canonical_json(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))  # inf is a valid cost_factor
 
 
 def _slug_value(value: Any) -> str:
     if isinstance(value, float):
         return repr(value)
     return str(value)
+
+
+def _resolved_planner(planner: Mapping[str, Any]) -> dict[str, Any]:
+    """Every `PlannerSettings` field, the given ones over the defaults, sorted by name.
+
+    The integers of float fields become floats (TOML writes 1 for 1.0). Without the
+    planners package (a sweep file checked on a machine without OMPL) the given
+    fields alone.
+    """
+    try:
+        from planners import PlannerSettings
+    except ImportError:
+        return {k: planner[k] for k in sorted(planner)}
+    full = dataclasses.asdict(PlannerSettings(**planner))
+    defaults = dataclasses.asdict(PlannerSettings())
+    for k, v in full.items():
+        if isinstance(defaults[k], float) and isinstance(v, int) and not isinstance(v, bool):
+            full[k] = float(v)
+    return {k: full[k] for k in sorted(full)}
 
 
 def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], planner: Mapping[str, Any]) -> Cell:
@@ -173,12 +195,13 @@ def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], p
     full = Params.from_mapping(params).to_dict()
     defaults = Params().to_dict()
     changed = {k: full[k] for k in PARAM_FIELDS if full[k] != defaults[k]}
-    planner = {k: planner[k] for k in sorted(planner)}
-    spec = {"model": model, "scenario": scenario, "seed": int(seed), "params": full, "planner": dict(planner)}
-    key = {"model": model, "scenario": scenario, "seed": int(seed), "params": changed, "planner": dict(planner)}
-    digest = hashlib.sha256(_canonical_json(key).encode()).hexdigest()[:HASH_CHARS]
+    planner_full, planner_defaults = _resolved_planner(planner), _resolved_planner({})
+    planner_changed = {k: v for k, v in planner_full.items() if v != planner_defaults.get(k)}
+    spec = {"model": model, "scenario": scenario, "seed": int(seed), "params": full, "planner": planner_full}
+    key = {"model": model, "scenario": scenario, "seed": int(seed), "params": changed, "planner": planner_changed}
+    digest = hashlib.sha256(_canonical_json(spec).encode()).hexdigest()[:HASH_CHARS]
     parts = [scenario, model, f"s{seed}"] + [f"{k}={_slug_value(v)}" for k, v in changed.items()]
-    if planner:
+    if planner_changed:
         parts.append("planner")
     slug = re.sub(r"[^A-Za-z0-9._=+-]+", "_", "-".join(parts))[:SLUG_MAX].rstrip("-_")
     return Cell(spec=spec, key=key, cell_id=f"{slug}-{digest}")

@@ -77,7 +77,7 @@ def test_report_has_every_part_with_positive_finite_numbers(quick_report):
 
     plans = report["planning"]
     assert {(p["scene"], p["planner"], p["shortcut"], p["cache"]) for p in plans} == {
-        (s, pl, sc, c) for s in ("default", "wall") for pl in ("RRTstar", "RRTstar/radius", "RRTConnect")
+        (s, pl, sc, c) for s in ("default", "wall") for pl in ("RRTstar", "RRTstar/k_nearest", "RRTConnect")
         for sc in (True, False) for c in ("cold", "warm")}
     for p in plans:
         assert positive(p["plans_per_s"]) and p["ok"] == p["requests"]
@@ -186,17 +186,19 @@ def test_e2e_part_splits_the_cell(tmp_path, monkeypatch):
 
     monkeypatch.setattr(api, "build_pick_and_place", recording_build)
     monkeypatch.setattr(api, "HostReplanner", RecordingReplanner)
-    settings = bench.BenchSettings.quick(e2e_trials=3, e2e_batch=3, e2e_max_iterations=37, e2e_rewiring="radius")
+    settings = bench.BenchSettings.quick(e2e_trials=3, e2e_batch=3, e2e_max_iterations=37, e2e_rewiring="k_nearest")
     e = bench.bench_e2e(3, settings)
-    assert sorted(set(budgets)) == [("escapes", 37, "radius"), ("legs", 37, "radius")]
-    assert e["planner_max_iterations"] == 37 and e["planner_rewiring"] == "radius"
+    assert sorted(set(budgets)) == [("escapes", 37, "k_nearest"), ("legs", 37, "k_nearest")]
+    assert e["planner_max_iterations"] == 37 and e["planner_rewiring"] == "k_nearest"
     assert bench._budget_note(e) == "RRT* budget 37 iterations, not the default 1000; " \
-                                    "RRT* rewiring radius, not the default k_nearest"
+                                    "RRT* rewiring k_nearest, not the default radius"
     default = bench.BenchSettings().e2e_planner()
+    assert default.rewiring == "radius"
     plain = {**e, "planner_max_iterations": default.max_iterations, "planner_rewiring": default.rewiring}
     assert bench._budget_note(plain) == ""  # the defaults say nothing
-    old = {k: v for k, v in plain.items() if k != "planner_rewiring"}  # a report from before the field
-    assert bench._budget_note(old) == ""
+    # A report from before the field ran k_nearest, the default then.
+    old = {k: v for k, v in plain.items() if k != "planner_rewiring"}
+    assert bench._budget_note(old) == "RRT* rewiring k_nearest, not the default radius"
     assert e["trials"] == 3
     for key in ("total_s", "simulation_s", "reporting_s"):
         assert positive(e[key]), key

@@ -162,12 +162,12 @@ def test_same_seed_same_path_and_other_seed_other_path():
 
 
 def test_rewiring_picks_rrtstars_neighbourhood_and_other_planners_ignore_it():
-    """"k_nearest" (the default, OMPL's) and "radius" (the thesis' Near(T, q_new, |V|)) are two
+    """"radius" (the default, the thesis' Near(T, q_new, |V|)) and "k_nearest" (OMPL's) are two
     RRT* variants: same seed, both valid, different trees; RRTConnect has no rewiring."""
     obstacles = [TABLE, WALL]
-    k_nearest = plan_path(START, GOAL, obstacles, LO, HI, FAST, seed=5)
-    radius = plan_path(START, GOAL, obstacles, LO, HI, FAST.replace(rewiring="radius"), seed=5)
-    assert PlannerSettings().rewiring == "k_nearest"
+    k_nearest = plan_path(START, GOAL, obstacles, LO, HI, FAST.replace(rewiring="k_nearest"), seed=5)
+    radius = plan_path(START, GOAL, obstacles, LO, HI, FAST, seed=5)
+    assert PlannerSettings().rewiring == "radius"
     for res in (radius, k_nearest):
         assert_valid_path(res, START, GOAL, obstacles)
     assert digest(radius.path) != digest(k_nearest.path)
@@ -175,7 +175,7 @@ def test_rewiring_picks_rrtstars_neighbourhood_and_other_planners_ignore_it():
     assert digest(again.path) == digest(radius.path)
     connect = PlannerSettings(planner="RRTConnect", max_iterations=1500)
     a = plan_path(START, GOAL, obstacles, LO, HI, connect, seed=5)
-    b = plan_path(START, GOAL, obstacles, LO, HI, connect.replace(rewiring="radius"), seed=5)
+    b = plan_path(START, GOAL, obstacles, LO, HI, connect.replace(rewiring="k_nearest"), seed=5)
     assert a.ok and digest(a.path) == digest(b.path)
 
 
@@ -393,7 +393,7 @@ def test_cache_key_covers_inputs_but_not_wall_time_or_obstacle_order():
     assert key(START, GOAL, [TABLE, WALL], LO, HI, FAST, 2) != base
     assert key(START, GOAL, [TABLE, WALL], LO, HI, FAST.replace(planner="BITstar"), 1) != base
     assert key(START, GOAL, [TABLE, WALL], LO, HI, FAST.replace(clearance=0.001), 1) != base
-    assert key(START, GOAL, [TABLE, WALL], LO, HI, FAST.replace(rewiring="radius"), 1) != base
+    assert key(START, GOAL, [TABLE, WALL], LO, HI, FAST.replace(rewiring="k_nearest"), 1) != base
     assert key(START, np.nextafter(GOAL, 1.0), [TABLE, WALL], LO, HI, FAST, 1) != base
     assert key(START, GOAL, [TABLE], LO, HI, FAST, 1) != base
 

@@ -6,6 +6,7 @@ The simulation is `sweeps.synthetic.synthetic_run_cell` (deterministic rows per
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -75,6 +76,29 @@ def test_grid_cross_product_and_cell_ids():
         runner.make_cell("vo", "deadlock", 0, {"max_time": 100.0}, {}).cell_id
     assert runner.make_cell("vo", "pick_and_place", 1, {}, {}).cell_id != ids[1]
     assert runner.make_cell("vo", "pick_and_place", 0, {}, {"max_iterations": 10}).cell_id != ids[1]
+
+
+def test_cell_id_hashes_every_planner_setting_with_its_default():
+    """The id hashes the resolved PlannerSettings, so a planner default that changes gives new ids
+    (old rows are never mixed with new), while an explicit default is the same cell as none."""
+    from planners import PlannerSettings
+
+    default = runner.make_cell("vo", "pick_and_place", 0, {}, {})
+    assert set(default.spec["planner"]) == {f.name for f in dataclasses.fields(PlannerSettings)}
+    assert default.spec["planner"]["rewiring"] == PlannerSettings().rewiring and default.key["planner"] == {}
+    explicit = runner.make_cell("vo", "pick_and_place", 0, {}, {"rewiring": PlannerSettings().rewiring,
+                                                                 "cost_factor": PlannerSettings().cost_factor})
+    assert explicit.cell_id == default.cell_id and "planner" not in default.cell_id
+    other = "k_nearest" if PlannerSettings().rewiring == "radius" else "radius"
+    changed = runner.make_cell("vo", "pick_and_place", 0, {}, {"rewiring": other})
+    assert changed.cell_id != default.cell_id and changed.key["planner"] == {"rewiring": other}
+    assert "-planner-" in changed.cell_id
+    # 2 and 2.0 for a float field are one cell; inf is a valid cost_factor and hashes.
+    assert runner.make_cell("vo", "pick_and_place", 0, {}, {"cost_factor": 2}).cell_id == \
+        runner.make_cell("vo", "pick_and_place", 0, {}, {"cost_factor": 2.0}).cell_id
+    assert runner.make_cell("vo", "pick_and_place", 0, {}, {"cost_factor": float("inf")}).cell_id != default.cell_id
+    # What runs is what was hashed: run_cell rebuilds the same settings from the spec.
+    assert PlannerSettings(**changed.spec["planner"]).rewiring == other
 
 
 def test_part_ranges():
