@@ -176,9 +176,9 @@ def _resolved_planner(planner: Mapping[str, Any]) -> dict[str, Any]:
     except ImportError:
         return {k: planner[k] for k in sorted(planner)}
     full = dataclasses.asdict(PlannerSettings(**planner))
-    defaults = dataclasses.asdict(PlannerSettings())
+    floats = {f.name for f in dataclasses.fields(PlannerSettings) if "float" in str(f.type)}
     for k, v in full.items():
-        if isinstance(defaults[k], float) and isinstance(v, int) and not isinstance(v, bool):
+        if k in floats and isinstance(v, int) and not isinstance(v, bool):
             full[k] = float(v)
     return {k: full[k] for k in sorted(full)}
 

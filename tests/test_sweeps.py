@@ -93,9 +93,11 @@ def test_cell_id_hashes_every_planner_setting_with_its_default():
     changed = runner.make_cell("vo", "pick_and_place", 0, {}, {"rewiring": other})
     assert changed.cell_id != default.cell_id and changed.key["planner"] == {"rewiring": other}
     assert "-planner-" in changed.cell_id
-    # 2 and 2.0 for a float field are one cell; inf is a valid cost_factor and hashes.
-    assert runner.make_cell("vo", "pick_and_place", 0, {}, {"cost_factor": 2}).cell_id == \
-        runner.make_cell("vo", "pick_and_place", 0, {}, {"cost_factor": 2.0}).cell_id
+    # 2 and 2.0 for a float field are one cell (also for range, whose default is None);
+    # inf is a valid cost_factor and hashes.
+    for field in ("cost_factor", "range"):
+        assert runner.make_cell("vo", "pick_and_place", 0, {}, {field: 2}).cell_id == \
+            runner.make_cell("vo", "pick_and_place", 0, {}, {field: 2.0}).cell_id
     assert runner.make_cell("vo", "pick_and_place", 0, {}, {"cost_factor": float("inf")}).cell_id != default.cell_id
     # What runs is what was hashed: run_cell rebuilds the same settings from the spec.
     assert PlannerSettings(**changed.spec["planner"]).rewiring == other
