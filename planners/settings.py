@@ -113,9 +113,10 @@ class PlannerSettings:
         Algorithm 1 (Near(T, q_new, |V|); Karaman and Frazzoli), or "k_nearest",
         the k(|V|) = k_rrt log |V| nearest vertices (OMPL's own default). At the
         1000-iteration budget in this R^3, "k_nearest" spends about 3.6x the
-        time per deadlock escape for escape paths about 3 % shorter
-        (docs/benchmarks.md). Other planners have no such neighbourhood and
-        ignore it.
+        time per deadlock escape for escape paths about 3 % shorter; where the
+        cost threshold can be met (a forced plan in free space) it meets it in
+        fewer iterations and is the faster one (docs/benchmarks.md). Other
+        planners have no such neighbourhood and ignore it.
     """
 
     planner: str = "RRTstar"
