@@ -165,21 +165,16 @@ def _slug_value(value: Any) -> str:
 
 
 def _resolved_planner(planner: Mapping[str, Any]) -> dict[str, Any]:
-    """Every `PlannerSettings` field, the given ones over the defaults, sorted by name.
-
-    The integers of float fields become floats (TOML writes 1 for 1.0). Without the
-    planners package (a sweep file checked on a machine without OMPL) the given
-    fields alone.
+    """Every `PlannerSettings` field, the given ones over the defaults, sorted by name
+    (`PlannerSettings` makes the integers of its float fields floats, so TOML's 1 for
+    1.0 hashes alike). Without the planners package (a sweep file checked on a machine
+    without OMPL) the given fields alone.
     """
     try:
         from planners import PlannerSettings
     except ImportError:
         return {k: planner[k] for k in sorted(planner)}
     full = dataclasses.asdict(PlannerSettings(**planner))
-    floats = {f.name for f in dataclasses.fields(PlannerSettings) if "float" in str(f.type)}
-    for k, v in full.items():
-        if k in floats and isinstance(v, int) and not isinstance(v, bool):
-            full[k] = float(v)
     return {k: full[k] for k in sorted(full)}
 
 
