@@ -174,7 +174,7 @@ def _resolved_planner(planner: Mapping[str, Any]) -> dict[str, Any]:
         from planners import PlannerSettings
     except ImportError:
         return {k: planner[k] for k in sorted(planner)}
-    full = dataclasses.asdict(PlannerSettings(**planner))
+    full = PlannerSettings(**planner).to_dict()
     return {k: full[k] for k in sorted(full)}
 
 
