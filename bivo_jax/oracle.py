@@ -197,7 +197,7 @@ class Oracle:
         self.c_fast = math.inf  # fast arm's collision point (arc length); inf: no path reset
         self.episode_arm = -1
         self.prox_arm = -1  # arm stopped by the no-adjustment safety rule
-        self.prev_sep = math.inf
+        self.prev_sep = self.sep()  # arms that start within r_s have not come within it
         self.deadlock_ticks = 0
         self.in_collision = False
         self.in_env = [False, False]
@@ -465,7 +465,7 @@ class Oracle:
         radius = self.p.detection_range + 0.005
         if math.dist(arm.goal(), other.pos) < radius:
             radius = self.p.safety_radius
-            if math.dist(arm.goal(), other.pos) < radius:
+            if math.dist(arm.goal(), other.pos) <= radius:  # within r_s (≤)
                 self.finish(st.PLANNING_FAILED, t)
                 return False
         req = ReplanRequest("done_arm", mover, np.array(arm.pos), np.array(arm.goal()), np.array(other.pos),

@@ -498,7 +498,9 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         c_fast=inf,
         episode_arm=jnp.asarray(-1, jnp.int32),
         prox_arm=jnp.asarray(-1, jnp.int32),
-        prev_sep=inf,
+        # the separation the tick-0 safety check compares against: arms that start within
+        # r_s have not come within it (SPEC §6), so they are not stopped for it
+        prev_sep=_dist(task.start[0], task.start[1]),
         deadlock_ticks=i0,
         in_collision=jnp.asarray(False),
         in_env=f2,
@@ -917,7 +919,7 @@ def _predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fi
     detoured = found & (st_.phase[fast] == DONE) & st_.done_replanned[slow] & replan_done_arm
     g_to_done = _dist(goal[slow], st_.pos[fast])
     radius = jnp.where(g_to_done < sp.detection_range + 0.005, sp.safety_radius, sp.detection_range + 0.005)
-    goal_blocked = done_case & (g_to_done < sp.safety_radius)
+    goal_blocked = done_case & (g_to_done <= sp.safety_radius)  # within r_s (≤): no replan can end there
     st_ = _finish(st_, st.PLANNING_FAILED, st_.t, goal_blocked)
     ask = done_case & ~goal_blocked
     st_ = st_.replace(

@@ -318,3 +318,50 @@ def test_head_on_without_escape_is_an_unresolved_deadlock(shape):
         assert row["unresolved_deadlocks"] == 1
         assert row["path_recalculations"] == 0
         assert row["end_tick"] == deadlock[0][0] + 1  # the trial ends there: no hang
+
+
+def test_arms_that_start_within_the_safety_radius_and_part_are_not_stopped():
+    # 2.5 cm apart at tick 0 (inside r_s = 3 cm and δc = 5 cm), moving straight apart: they
+    # have not *come* within r_s, and the prediction sees them departing, so nothing happens
+    half = 0.0125
+    length = 0.2 - half
+    jx, tr, o = run_both([[line([0, half, 0.1], [0, 0.2, 0.1])], [line([0, -half, 0.1], [0, -0.2, 0.1])]])
+    expected = math.ceil(length / S0 - 1e-9)
+    for row in (jx, vars(o)):
+        assert row["status"] == st.OK
+        assert row["end_tick"] == expected  # neither arm waited a tick
+        assert row["emergency_stops"] == 0
+        assert row["velocity_adjustments"] == 0 and row["adjustment_updates"] == 0
+    assert not tr["estop"].any()
+    assert [e for e in o.events if e[1] in ("estop", "slow")] == []
+    assert jx["min_separation_m"] == pytest.approx(2 * half)
+
+
+@pytest.mark.parametrize("extra", [0.0, 2.0**-10])
+def test_goal_within_safety_radius_of_a_done_arm_fails_planning(extra):
+    # Arm 2 is DONE at its start; arm 1's leg ends r_s + extra short of it. Dyadic lengths, so
+    # the distance is exactly r_s when extra = 0: "within r_s" includes it (≤), no replan can
+    # end there and the trial ends planning_failed at the tick-0 prediction. Just beyond r_s,
+    # the leg is replanned around a sphere of radius r_s (here a straight path to the goal).
+    r_s = 2.0**-5
+    p = P.replace(safety_radius=r_s)
+    done_at = np.array([0.0, 0.0, 0.125])
+    goal = done_at - [r_s + extra, 0.0, 0.0]
+    asked = []
+
+    def straight(req):
+        asked.append(req)
+        return np.stack([req.start, req.goal])
+
+    jx, tr, o = run_both([[line([-0.25, 0.0, 0.125], goal)], [done_at[None, :]]], p, replanner=straight)
+    if extra == 0.0:
+        for row in (jx, vars(o)):
+            assert row["status"] == st.PLANNING_FAILED
+            assert row["end_tick"] == 0
+            assert row["path_recalculations"] == 0
+        assert asked == []
+    else:
+        for row in (jx, vars(o)):
+            assert row["status"] == st.OK
+            assert row["path_recalculations"] == 1
+        assert asked and all(r.kind == "done_arm" and r.size == pytest.approx(r_s) for r in asked)
