@@ -12,7 +12,7 @@ Public API:
 | `build_pick_and_place`, `HostReplanner`, `run_pick_and_place` | end-to-end jobs (`bivo_jax.api`) |
 | `to_dataframe`, `summarize`, `status_counts`, `write_results` | result tables (`bivo_jax.results`) |
 
-Modules that jit (`sim`, `runner`) never import OMPL; `planners` is host-only.
+Modules that jit (`core`, `batch`, `runner`) never import OMPL; `planners` is host-only.
 """
 
 from . import cpu_devices as _cpu_devices

@@ -240,7 +240,7 @@ def default_batch(backend: Optional[str] = None, devices: Optional[int] = None) 
     default backend), split over at most `devices` of its devices (None: all)."""
     import jax
 
-    from .sim import backend_kind
+    from .batch import backend_kind
 
     if backend_kind(backend) == "cpu":
         return DEFAULT_BATCH["cpu"]
@@ -303,7 +303,8 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     from planners import PlannerSettings
 
     from . import scenarios as sc
-    from . import sim
+    from .batch import SimConfig
+    from .core.coordination import MODELS
     from .results import to_dataframe
     from .runner import simulate
 
@@ -311,8 +312,8 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     if unknown:
         raise ValueError(f"cell spec: unknown key(s) {', '.join(unknown)}")
     model = spec.get("model", "vo")
-    if model not in sim.MODELS:
-        raise ValueError(f"model = {model!r}: must be one of {', '.join(sim.MODELS)}")
+    if model not in MODELS:
+        raise ValueError(f"model = {model!r}: must be one of {', '.join(MODELS)}")
     scenario = sc.check_scenario(spec.get("scenario", "pick_and_place"))
     if scenario != "pick_and_place" and model in ("hcsm", "sequential"):
         raise ValueError(f"model = {model!r}: needs objects and a bowl; scenario {scenario!r} has none")
@@ -338,7 +339,7 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
         tasks = sc.build_deadlock(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
     import os
 
-    cfg = sim.SimConfig(mode=tasks[0].mode, model=sim.MODELS[model])
+    cfg = SimConfig(mode=tasks[0].mode, model=MODELS[model])
     chunk = None if chunk_ticks is None else max(1, -(-int(chunk_ticks) // cfg.motion_ticks()))
     replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or os.cpu_count() or 1)
     try:

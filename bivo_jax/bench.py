@@ -22,7 +22,7 @@ Methodology (docs/benchmarks.md repeats it for readers of the numbers):
   built; a larger B repeats them (tiled on the device), because sampling and
   stacking 10^6 trials on the host takes longer than simulating them.
 * Simulator timings drive the jitted core directly: `runner._prepare`, then
-  `sim.run_chunk` compiled ahead of time (`.lower().compile()`, which is the
+  `batch.run_chunk` compiled ahead of time (`.lower().compile()`, which is the
   compile time), a warm-up of `warmup` iterations that drains the tick-0
   prediction burst, then `iterations` iterations in chunks of `chunk`, each
   call closed by `block_until_ready`. trial-ticks = the sum over trials of
@@ -115,7 +115,7 @@ class BenchSettings:
       escapes' cost, on which the planning share turns; it changes the cell's paths and rows.
       e2e_rewiring: RRT*'s neighbourhood in the cell's plans (`PlannerSettings.rewiring`,
       "k_nearest" or "radius"; None: its default); it changes the cell's paths and rows.
-      max_skip: `sim.SimConfig.max_skip` of the simulator part.
+      max_skip: `SimConfig.max_skip` of the simulator part.
       devices: the most devices a simulator batch is split over (`runner.devices_for`;
       None: all of the default backend's, as `runner.simulate` does).
       profile: run the profile part (where an iteration's time goes, `bench_profile`);
@@ -141,7 +141,7 @@ class BenchSettings:
     e2e_workers: Optional[int] = None
     e2e_max_iterations: Optional[int] = None
     e2e_rewiring: Optional[str] = None
-    max_skip: int = 1  # sim.SimConfig.max_skip (1: tick by tick, the default)
+    max_skip: int = 1  # SimConfig.max_skip (1: tick by tick, the default)
     devices: Optional[int] = None
     profile: bool = True
     profile_iterations: int = 50
@@ -231,6 +231,17 @@ def _file_digest(path: Path) -> Optional[str]:
         return None
 
 
+def _code_digest(*packages: Path) -> Optional[str]:
+    """One digest of the Python files of `packages` (their names and contents, in order)."""
+    files = sorted(f for p in packages for f in p.glob("*.py"))
+    if not files:
+        return None
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f"{f.parent.name}/{f.name}".encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def _git(*args: str) -> Optional[str]:
     try:
         out = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
@@ -301,7 +312,7 @@ def environment() -> dict[str, Any]:
             # the simulator's and the planners' code (planning and the end-to-end cell run planners/)
             "git_dirty": sorted(line[3:] for line in (_git("status", "--porcelain", "--", str(pkg),
                                                            str(pkg.parent / "planners")) or "").splitlines()),
-            "sim_py_sha256": _file_digest(pkg / "sim.py"),
+            "simulator_sha256": _code_digest(pkg / "core", pkg / "batch"),
             "runner_py_sha256": _file_digest(pkg / "runner.py"),
         },
     }
@@ -410,40 +421,32 @@ def compile_timer():
     return timer()
 
 
-def _timed_serving(runner):
-    """Context manager timing the host's serving of suspended trials inside `simulate`
-    (`runner._serve_replans`, and `runner._serve_overlapped` for background replanners)."""
+def serving_timer():
+    """Context manager: the seconds the host spends serving suspended trials inside
+    `runner.simulate` (its `runner.SERVING_EVENT` monitoring events), in the yielded dict's
+    "s", and the device calls served, in its "calls"."""
     import contextlib
 
-    names = [n for n in ("_serve_replans", "_serve_overlapped") if hasattr(runner, n)]
+    import jax
 
-    def timed(original, box):
-        def serve(*args, **kwargs):
-            import jax
-
-            jax.block_until_ready(args[0])  # the chunk before it ran asynchronously: not serving time
-            t0 = time.perf_counter()
-            try:
-                return original(*args, **kwargs)
-            finally:
-                box["s"] += time.perf_counter() - t0
-                box["calls"] += 1
-
-        return serve
+    from .runner import SERVING_EVENT
 
     @contextlib.contextmanager
-    def patch():
+    def timer():
         box = {"s": 0.0, "calls": 0}
-        originals = {n: getattr(runner, n) for n in names}
-        for n, f in originals.items():
-            setattr(runner, n, timed(f, box))
+
+        def on_event(name, secs, **kwargs):
+            if name == SERVING_EVENT:
+                box["s"] += secs
+                box["calls"] += 1
+
+        jax.monitoring.register_event_duration_secs_listener(on_event)
         try:
             yield box
         finally:
-            for n, f in originals.items():
-                setattr(runner, n, f)
+            jax.monitoring.unregister_event_duration_listener(on_event)
 
-    return patch()
+    return timer()
 
 
 def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obstacles=None, replanner=None) -> dict:
@@ -453,7 +456,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
     rows, or them repeated when `batch` exceeds their count (on the device for
     the steady state, on the host for the full run).
 
-    Steady state: the core driven directly (`runner._prepare`, `sim.run_chunk`
+    Steady state: the core driven directly (`runner._prepare`, `batch.run_chunk`
     compiled ahead of time). Full run (batch <= settings.full_run_max): the
     production loop, `runner.simulate`, from tick 0 to the last trial, its
     straggler handling included; the executable compiled here is reused from
@@ -463,7 +466,8 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
     import jax.numpy as jnp
     import numpy as np
 
-    from . import runner, sim
+    from . import runner
+    from .batch import SimConfig, place, run_chunk
     from . import status as st
     from .params import Params
     from .scene import DEFAULT_SCENE
@@ -478,7 +482,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
     with jax.enable_x64(precision == "float64"):
         base = arrs.take(np.arange(batch)) if batch <= n_unique else arrs
         t0 = time.perf_counter()
-        cfg = sim.SimConfig(mode=base.mode, max_skip=settings.max_skip)
+        cfg = SimConfig(mode=base.mode, max_skip=settings.max_skip)
         sp, tasks, cfg, state = _prepare_like_simulate(runner, base, params, obstacles, dtype, cfg)
         row["max_skip"] = cfg.max_skip
         if batch > n_unique:
@@ -498,7 +502,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
         trial_ids = np.arange(batch)
 
         t0 = time.perf_counter()
-        compiled = sim.run_chunk.lower(cfg, sp, tasks, state, settings.chunk).compile()
+        compiled = run_chunk.lower(cfg, sp, tasks, state, settings.chunk).compile()
         row["compile_s"] = time.perf_counter() - t0
         try:
             cost = compiled.cost_analysis()
@@ -518,7 +522,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             ticks = int(np.sum(np.asarray(state.t).astype(np.int64) - t_before))
             t0 = time.perf_counter()
             state, tasks = runner._serve_replans(state, tasks, params, replanner, trial_ids)
-            state, tasks = sim.place(state, n_dev), sim.place(tasks, n_dev)
+            state, tasks = place(state, n_dev), place(tasks, n_dev)
             return state, tasks, dt, time.perf_counter() - t0, ticks, running * n
 
         # Warm-up: the executable's first run and the tick-0 burst, when every
@@ -553,7 +557,7 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
             full_arrs = base if batch <= n_unique else arrs.take(np.arange(batch) % n_unique)
             def full_run():
                 counting = _CountingReplanner(replanner)
-                with _timed_serving(runner) as serving:
+                with serving_timer() as serving:
                     t0 = time.perf_counter()
                     final = runner.simulate(full_arrs, params, obstacles=obstacles, replanner=counting,
                                             trial_ids=np.arange(batch), precision=precision, cfg=cfg,
@@ -825,21 +829,20 @@ PROFILE_TOP = 12  # functions listed
 
 def bench_profile(arrs, settings: BenchSettings) -> dict:
     """Where one loop iteration's time goes: the JAX profiler's trace of
-    `settings.profile_iterations` iterations of `sim.run_chunk` on one device (after
+    `settings.profile_iterations` iterations of `batch.run_chunk` on one device (after
     `profile_warmup`), at the largest size up to `PROFILE_MAX_BATCH`, every XLA op's time
-    given to the `bivo_jax` function it was traced from (`sweeps.profile_ops`) and to the
-    part of the iteration it belongs to (`sweeps.profile_ops.STAGES`). ms are per iteration,
+    given to the `bivo_jax` function it was traced from (`profiling.attribute`) and to the
+    part of the iteration it belongs to (`profiling.STAGES`). ms are per iteration,
     summed over the attributed ops; the sum is below the iteration's wall time (the gaps
     between ops are nobody's)."""
-    from sweeps import profile_ops
-
+    from . import profiling
     from .runner import resolve_precision
 
     batch = max([b for b in settings.sizes if b <= PROFILE_MAX_BATCH] or [min(settings.sizes)])
     precision = resolve_precision(settings.precision)
-    total, by_fn, by_line, by_op = profile_ops.profile(batch, precision, settings.profile_iterations,
-                                                       settings.profile_warmup, settings.max_skip, arrs=arrs)
-    stages = profile_ops.by_stage(by_op, batch)
+    total, by_fn, by_line, by_op = profiling.profile(arrs, batch, precision, settings.profile_iterations,
+                                                     settings.profile_warmup, settings.max_skip)
+    stages = profiling.by_stage(by_op, batch)
     return {
         "batch": batch,
         "precision": precision,
@@ -848,7 +851,7 @@ def bench_profile(arrs, settings: BenchSettings) -> dict:
         "warmup": settings.profile_warmup,
         "ms_per_iteration": total,
         "stages": [{"stage": k, "ms": v, "share": v / total if total > 0 else None,
-                    "what": profile_ops.STAGES[k]} for k, v in stages.items()],
+                    "what": profiling.STAGES[k]} for k, v in stages.items()],
         "functions": [{"function": fn, "ms": ms, "share": ms / total if total > 0 else None}
                       for fn, ms in by_fn.most_common(PROFILE_TOP)],
         "lines": [{"line": line, "function": fn, "ms": ms} for (fn, line), ms in by_line.most_common(PROFILE_TOP)],
@@ -1196,7 +1199,7 @@ def markdown_run_block(report: dict) -> str:
         f"- software: Python {s['python']}, jax {s['jax']}, jaxlib {s['jaxlib']}, numpy {s['numpy']}"
         + (f"; XLA_FLAGS `{s['xla_flags']}`" if s.get("xla_flags") else ""),
         f"- code: commit {c['git_commit']}" + (f", uncommitted changes in {', '.join(c['git_dirty'])}" if c['git_dirty']
-                                               else "") + f"; sim.py {c['sim_py_sha256']}, runner.py {c['runner_py_sha256']}",
+                                               else "") + f"; core+batch {c['simulator_sha256']}, runner.py {c['runner_py_sha256']}",
         f"- trials: {report['trials']['distinct']} distinct default pick-and-place trials (seed "
         f"{report['settings']['seed']}), {report['trials']['legs']} legs x {report['trials']['waypoints']} waypoints; "
         f"steady state {report['settings']['iterations']} iterations after {report['settings']['warmup']}",

@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Sequence
 
 from bivo_jax.config import RunConfig, load_config
-from bivo_jax.params import RESET_POINTS, VELOCITY_FUNCTIONS
+from bivo_jax.core.velocity import VELOCITY_FUNCTIONS
+from bivo_jax.params import RESET_POINTS
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -46,8 +46,8 @@ class RunConfig:
         batches of at most this many, of one padded size); None: the backend's
         (`api.default_batch`: 4096 on the CPU, 131 072 per device used on accelerators).
       chunk_ticks: the most ticks a device call advances a trial before returning to
-        the host (in whole loop iterations of `sim.SimConfig.motion_ticks()` ticks each);
-        None: the backend's (`sim.AUTO_SCHEDULE` chunk).
+        the host (in whole loop iterations of `batch.SimConfig.motion_ticks()` ticks each);
+        None: the backend's (`batch.AUTO_SCHEDULE` chunk).
       devices: the most devices a batch is split over (`runner.devices_for`); None:
         all of JAX's default backend (on the CPU one per core, `bivo_jax.cpu_devices`).
     """

@@ -2,7 +2,7 @@
 
 JAX's CPU backend has one device by default, and XLA runs most of one device's
 simulator loop on one core. With one device per core, `runner.simulate` splits
-the batch over them (`sim.batch_sharding`), each core running its own loop on
+the batch over them (`batch.batch_sharding`), each core running its own loop on
 its own rows; no row depends on the split (SPEC §11).
 
 `bivo_jax` calls `configure()` on import, before it runs any JAX operation. It

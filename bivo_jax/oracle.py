@@ -2,7 +2,7 @@
 
 This is the simulation the way the thesis' own code would be written: a loop
 over ticks, an `if` for every rule, float64 throughout. It exists to check the
-JAX simulator (`bivo_jax.sim`) trial by trial, and as the executable reading
+JAX simulator (`bivo_jax.core`, run by `bivo_jax.batch`) trial by trial, and as the executable reading
 of the SPEC: where the SPEC is silent, the decision is made here first, in a
 comment, and the JAX version follows it.
 
@@ -22,6 +22,9 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import status as st
+from .core.coordination import MODELS
+from .core.types import DONE_ARM_MARGIN
+from .core.velocity import VELOCITY_FUNCTIONS
 from .params import Params
 from .tasks import (
     hcsm_sides,
@@ -46,7 +49,6 @@ GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (SPE
 NEAR = 2e-5
 
 MOVE, PAUSE, DONE = 0, 1, 2
-MODELS = ("vo", "independent", "hcsm", "sequential")
 FREE, ADJUSTED = 0, 1
 
 
@@ -154,23 +156,13 @@ class OracleResult:
 
 
 def adjusted_distance(fn: str, x: int, mu: float, p: Params) -> float:
-    """Distance d(x) moved x ticks after an adjustment with collision distance mu began."""
-    s0 = p.step_length
+    """Distance d(x) moved x ticks after an adjustment with collision distance mu began: the
+    oracle law of velocity function `fn` (`core.velocity.VELOCITY_FUNCTIONS`)."""
     if mu <= 0.0:
         return 0.0  # a run starting now: hold
-    if mu <= s0:
+    if mu <= p.step_length:
         return mu if x >= 1 else 0.0  # one step straight to the collision point
-    if fn == "step":
-        return x * p.step_function_length  # does not stop by itself
-    if fn == "quadratic":
-        b = 2 * mu - math.sqrt(4 * mu * mu - 4 * mu * s0)
-        a = s0 - b
-        n = -b / (2 * a)
-        return a * x * x + b * x if x <= n else mu
-    # natlog, K = k_scale · mu · (1 + m); T carries the minus sign the thesis drops.
-    k = p.k_scale * mu * (1 + p.m)
-    t = -1.0 / math.log(1 - s0 / k)
-    return min(mu, k * (1 - math.exp(-x / t)))
+    return VELOCITY_FUNCTIONS[fn].oracle(x, mu, p)
 
 
 class Oracle:
@@ -180,7 +172,7 @@ class Oracle:
                  trial: int = 0, model: str = "vo"):
         if model not in MODELS:
             raise ValueError(f"model = {model!r}: must be one of {', '.join(MODELS)}")
-        self.trial, self.model = trial, model
+        self.trial, self.model = trial, MODELS[model]  # its hooks: `model.oracle`
         self.bowl_lock = -1  # HCSM: the arm holding the bowl
         self.turn = 0  # sequential: the arm whose pick-and-drop cycle it is
         self.side = hcsm_sides(task.objects)
@@ -246,8 +238,8 @@ class Oracle:
         # claim the nearest unclaimed object by Euclidean distance (the reference code multiplies vectors: a bug)
         best, best_d, second = -1, math.inf, math.inf
         for j in range(n):
-            if self.model == "hcsm" and self.side[j] != a:
-                continue  # HCSM: only the objects on this arm's side of the median y
+            if not self.model.oracle.claimable(self, a, j):
+                continue
             if not self.claimed[j]:
                 d = math.dist(arm.pos, tuple(task.objects[j]))
                 if d < best_d:
@@ -257,7 +249,7 @@ class Oracle:
         if math.isfinite(second):
             self.near("claim", t, best_d, second, 1.0)
         at_home = arm.leg < 0 or task.leg_kind(arm.leg) == KIND_TO_HOME
-        if self.model == "sequential" and not at_home:
+        if self.model.claims_only_at_home and not at_home:
             best = -1  # after a drop it goes home first
         if best < 0:
             return -1 if at_home else leg_bowl_to_home(a, n)
@@ -293,24 +285,13 @@ class Oracle:
             self.finish(st.TIMEOUT, t)
 
     def may_begin(self, a: int, t: int) -> bool:
-        """The baselines' coordination at a pause end (SPEC §7)."""
-        arm, other = self.arms[a], self.arms[1 - a]
+        """The coordination model's say at a pause end (SPEC §7; `model.oracle.may_begin`)."""
+        arm = self.arms[a]
         if self.task.mode != PICK_AND_PLACE:
             return True
         # the drop ends on this tick (an arm waiting on afterwards has dropped already)
         dropped = arm.leg >= 0 and self.task.leg_kind(arm.leg) == KIND_TO_BOWL and t == arm.pause_end
-        if self.model == "hcsm":
-            if dropped and self.bowl_lock == a:
-                self.bowl_lock = -1  # the drop is over: the bowl is free
-            if arm.carrying >= 0:
-                if self.bowl_lock == 1 - a:
-                    return False  # wait where it is until the other's drop ends
-                self.bowl_lock = a
-        if self.model == "sequential":
-            # whole home -> object -> bowl -> home cycles, one arm at a time
-            if arm.carrying < 0 and self.turn != a and other.phase != DONE:
-                return False
-        return True
+        return self.model.oracle.may_begin(self, a, t, dropped)
 
     def end_leg(self, a: int, t: int):
         arm = self.arms[a]
@@ -325,12 +306,11 @@ class Oracle:
         self.anchor(arm)
         self.pending = True  # trigger (b): it is stationary now
         if kind == KIND_TO_HOME:
-            if self.model != "sequential":
+            self.model.oracle.on_arrival_home(self, a)
+            if self.model.ends_at_home:
                 arm.phase = DONE
                 return
-            if self.turn == a:
-                self.turn = 1 - a  # a cycle ended at home: the other arm's turn
-            arm.phase, arm.pause_end = PAUSE, t  # waits at home for its next turn
+            arm.phase, arm.pause_end = PAUSE, t  # a cycle ended: it waits at home for its next turn
             return
         if kind == KIND_TO_BOWL:
             arm.carrying = -1  # dropped
@@ -462,7 +442,7 @@ class Oracle:
     def replan_around_done(self, mover: int, done: int, t: int) -> bool:
         arm, other = self.arms[mover], self.arms[done]
         arm.done_replanned = True
-        radius = self.p.detection_range + 0.005
+        radius = self.p.detection_range + DONE_ARM_MARGIN
         if math.dist(arm.goal(), other.pos) < radius:
             radius = self.p.safety_radius
             if math.dist(arm.goal(), other.pos) <= radius:  # within r_s (≤)
@@ -483,7 +463,7 @@ class Oracle:
     # ---- one tick --------------------------------------------------------------
     def tick(self, t: int):
         p, arms = self.p, self.arms
-        if self.model != "vo":
+        if not self.model.coordinates:
             self.move_uncoordinated(t)
             return
         if self.pending:

@@ -3,7 +3,7 @@
 `Params` is a frozen dataclass that never enters `jit`. `Params.validate()`
 raises a `ValueError` that names the field, the bad value and the allowed
 range. The simulator turns a validated `Params` into tick counts and a small
-pytree of dynamic arrays (see `bivo_jax.sim.SimParams`).
+pytree of dynamic arrays (see `bivo_jax.core.types.SimParams`).
 
 | group      | fields                                                        |
 |------------|---------------------------------------------------------------|
@@ -22,7 +22,6 @@ import dataclasses
 import math
 from typing import Any, Mapping
 
-VELOCITY_FUNCTIONS = ("step", "quadratic", "natlog")
 RESET_POINTS = ("first", "last")
 DEADLOCK_SHAPES = ("box", "sphere")
 DEADLOCK_ESCAPES = ("retreat", "none")
@@ -124,7 +123,9 @@ class Params:
         number("detection_range", 0.0, 1.0)
         number("safety_radius", 0.0, self.detection_range, hi_open=True)
         number("pause_time", 0.0, 60.0, lo_open=False)
-        choice("velocity_function", VELOCITY_FUNCTIONS)
+        from .core.velocity import VELOCITY_FUNCTIONS  # the registry (JAX is imported only to validate)
+
+        choice("velocity_function", tuple(VELOCITY_FUNCTIONS))
         choice("reset_point", RESET_POINTS)
         number("m", 0.0, 10.0)
         number("k_scale", 0.0, 100.0)

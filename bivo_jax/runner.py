@@ -16,14 +16,16 @@ import collections.abc
 import dataclasses
 import functools
 import threading
+import time
 from typing import Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import sim
+from . import batch
 from . import status as st
+from .core.types import COUNTERS, FREE, REQ_DEADLOCK, REQ_NONE, SimParams, State, Task
 from .oracle import ReplanRequest
 from .params import Params
 from .tasks import TaskArrays, padded_polylines
@@ -34,7 +36,7 @@ from .tasks import TaskArrays, padded_polylines
 # returns one path or None per request, or one (m, n, 3) array of paths.
 HostReplanner = Callable[[ReplanRequest], Optional[np.ndarray]]
 
-FINAL_FIELDS = ("status", "end_tick", *sim.COUNTERS, "min_separation_m")
+FINAL_FIELDS = ("status", "end_tick", *COUNTERS, "min_separation_m")
 PRECISIONS = ("auto", "float32", "float64")
 
 
@@ -46,7 +48,7 @@ def resolve_precision(precision) -> str:
     if precision not in PRECISIONS:
         raise ValueError(f"precision = {precision!r}: must be one of {', '.join(PRECISIONS)}")
     if precision == "auto":
-        return "float64" if sim.backend_kind() == "cpu" else "float32"
+        return "float64" if batch.backend_kind() == "cpu" else "float32"
     return precision
 
 
@@ -55,18 +57,18 @@ def _x64(precision: str):
     return jax.enable_x64(precision == "float64")
 
 
-def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: Optional[sim.SimConfig],
+def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: Optional[batch.SimConfig],
              slot_waypoints: int = 32):
     from .scene import Box, Sphere
 
     boxes = [o for o in obstacles if isinstance(o, Box)]
     spheres = [o for o in obstacles if isinstance(o, Sphere)]
-    sp = sim.SimParams.build(params, boxes, spheres, dtype)
-    tasks = sim.to_device_tasks(arrs, dtype, slot_waypoints)
-    cfg = cfg or sim.SimConfig(mode=arrs.mode)
+    sp = SimParams.build(params, boxes, spheres, dtype)
+    tasks = batch.to_device_tasks(arrs, dtype, slot_waypoints)
+    cfg = cfg or batch.SimConfig(mode=arrs.mode)
     if cfg.mode != arrs.mode:
         cfg = dataclasses.replace(cfg, mode=arrs.mode)
-    state = sim.init_batch(tasks, sp, cfg.mode)
+    state = batch.init_batch(tasks, sp, cfg.mode)
     return sp, tasks, cfg, state
 
 
@@ -109,7 +111,7 @@ class ReplanBatch(collections.abc.Sequence):
         )
 
 
-def _read_requests(state: sim.State, rows: np.ndarray, params: Params,
+def _read_requests(state: State, rows: np.ndarray, params: Params,
                    trials: np.ndarray) -> tuple[Sequence[ReplanRequest], np.ndarray]:
     """The requests of suspended batch rows `rows` (trial ids `trials`), as a `ReplanBatch`
     ([] for no rows), and their clocks."""
@@ -122,15 +124,35 @@ def _read_requests(state: sim.State, rows: np.ndarray, params: Params,
     arms = host["arm"].astype(np.int64)
     at = np.arange(m)
     batch = ReplanBatch(
-        deadlock=host["kind"] == sim.REQ_DEADLOCK, arm=arms, start=host["pos"][at, arms].astype(float),
+        deadlock=host["kind"] == REQ_DEADLOCK, arm=arms, start=host["pos"][at, arms].astype(float),
         goal=host["goal"][at, arms].astype(float), center=host["center"].astype(float),
         size=host["size"].astype(float), seed_index=host["n_replans"].astype(np.int64),
         trial=np.asarray(trials, np.int64)[:m], params=params)
     return batch, host["t"].astype(np.int64)
 
 
-def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner: Optional[HostReplanner],
-                   trial_ids: np.ndarray) -> tuple[sim.State, sim.Task]:
+# The host's serving of suspended trials after each device call is reported as a
+# `jax.monitoring` duration event (seconds from the call's end to the trials' resumption):
+# what `bench.serving_timer` listens to.
+SERVING_EVENT = "/bivo/runner/serve_duration"
+
+
+def _reports_serving(serve):
+    @functools.wraps(serve)
+    def timed(state, *args):
+        jax.block_until_ready(state)  # the device call before it ran asynchronously: not serving time
+        t0 = time.perf_counter()
+        try:
+            return serve(state, *args)
+        finally:
+            jax.monitoring.record_event_duration_secs(SERVING_EVENT, time.perf_counter() - t0)
+
+    return timed
+
+
+@_reports_serving
+def _serve_replans(state: State, tasks: Task, params: Params, replanner: Optional[HostReplanner],
+                   trial_ids: np.ndarray) -> tuple[State, Task]:
     """Plan for every suspended trial on the host (and wait), then resume or end it."""
     idx = np.nonzero(np.asarray(state.status) == st.SUSPENDED)[0]
     if len(idx) == 0:
@@ -145,8 +167,8 @@ def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner:
     return _apply_answers(state, tasks, idx, reqs, ticks, paths)
 
 
-def _apply_answers(state: sim.State, tasks: sim.Task, idx: np.ndarray, reqs: Sequence[ReplanRequest],
-                   ticks: np.ndarray, paths: Sequence[Optional[np.ndarray]]) -> tuple[sim.State, sim.Task]:
+def _apply_answers(state: State, tasks: Task, idx: np.ndarray, reqs: Sequence[ReplanRequest],
+                   ticks: np.ndarray, paths: Sequence[Optional[np.ndarray]]) -> tuple[State, Task]:
     """Resume suspended rows `idx` on their new paths (row L + arm of the task table),
     or end them where the answer is None (or longer than the table's rows)."""
     if len(idx) == 0:
@@ -198,9 +220,9 @@ def _apply_answers(state: sim.State, tasks: sim.Task, idx: np.ndarray, reqs: Seq
 
 
 @jax.jit
-def _requests(state: sim.State, rows) -> dict:
+def _requests(state: State, rows) -> dict:
     """The request fields of batch rows `rows` (padded to a `_bucket` length: one compile per bucket).
-    The volume's centre is the other arm's position (`sim.State`, req_*)."""
+    The volume's centre is the other arm's position (`State`, req_*)."""
     arm, pos = state.req_arm[rows], state.pos[rows]
     center = jnp.take_along_axis(pos, (1 - arm)[:, None, None], axis=1)[:, 0]
     return dict(kind=state.req_kind[rows], arm=arm, center=center,
@@ -225,8 +247,8 @@ def _bucket(n: int) -> int:
 
 
 @functools.partial(jax.jit, donate_argnames=("state", "tasks"))
-def _apply_replans(state: sim.State, tasks: sim.Task, req_idx, ok_idx, ok_arm, pts, cum, n, length, start, fail_idx,
-                   fail_status, fail_tick, fail_unres) -> tuple[sim.State, sim.Task]:
+def _apply_replans(state: State, tasks: Task, req_idx, ok_idx, ok_arm, pts, cum, n, length, start, fail_idx,
+                   fail_status, fail_tick, fail_unres) -> tuple[State, Task]:
     """The device side of `_apply_answers`. Index arrays are padded with B (out of
     range: those updates are dropped). Trials `req_idx` had a request answered; trials
     `ok_idx` resume on the new path in their arm's replan slot; trials `fail_idx` end. The state and
@@ -235,7 +257,7 @@ def _apply_replans(state: sim.State, tasks: sim.Task, req_idx, ok_idx, ok_arm, p
     n_leg = tasks.legs_ok.shape[1]
     drop = dict(mode="drop")
     state = state.replace(n_replans=state.n_replans.at[req_idx].add(1, **drop),
-                          req_kind=state.req_kind.at[req_idx].set(sim.REQ_NONE, **drop))
+                          req_kind=state.req_kind.at[req_idx].set(REQ_NONE, **drop))
     tasks = dataclasses.replace(
         tasks,
         paths_pts=tasks.paths_pts.at[ok_idx, n_leg + ok_arm].set(pts, **drop),
@@ -249,7 +271,7 @@ def _apply_replans(state: sim.State, tasks: sim.Task, req_idx, ok_idx, ok_arm, p
         s=state.s.at[ok_idx, ok_arm].set(0, **drop),
         anchor_s=state.anchor_s.at[ok_idx, ok_arm].set(0, **drop),
         x=state.x.at[ok_idx, ok_arm].set(0, **drop),
-        mode=state.mode.at[ok_idx, ok_arm].set(sim.FREE, **drop),
+        mode=state.mode.at[ok_idx, ok_arm].set(FREE, **drop),
         mu=state.mu.at[ok_idx, ok_arm].set(0, **drop),
         pos=state.pos.at[ok_idx, ok_arm].set(start, **drop),
         seg_lo=state.seg_lo.at[ok_idx, ok_arm].set(jnp.inf, **drop),  # a new path: its segments are looked up
@@ -272,7 +294,7 @@ def simulate(
     obstacles: Sequence = (),
     replanner: Optional[HostReplanner] = None,
     trial_ids: Optional[np.ndarray] = None,
-    cfg: Optional[sim.SimConfig] = None,
+    cfg: Optional[batch.SimConfig] = None,
     chunk: Optional[int] = None,
     precision="auto",
     progress: bool = False,
@@ -284,7 +306,7 @@ def simulate(
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
     precision: "auto" (float64 on CPU, float32 on GPU), "float32" or "float64".
-    chunk: the most loop iterations of one device call (None: the backend's, `sim.AUTO_SCHEDULE`).
+    chunk: the most loop iterations of one device call (None: the backend's, `batch.AUTO_SCHEDULE`).
       A trial that suspends itself for a replan waits for the end of its call, so on the CPU,
       where a call's end costs little, calls are short. No row depends on it.
     devices: the most devices of JAX's default backend to split the batch over (None: all
@@ -303,7 +325,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
               devices=None, rows=None):
     dtype = jnp.dtype(precision)
     params.validate()
-    chunk = sim.auto_schedule()["chunk"] if chunk is None else chunk
+    chunk = batch.auto_schedule()["chunk"] if chunk is None else chunk
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be a positive number of iterations")
     check_devices(devices)
@@ -324,17 +346,17 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     results: dict[str, np.ndarray] = {}
     finished = 0
     live = where >= 0
-    share = SUSPEND_SHARE or sim.auto_schedule()["suspend_share"]
+    share = SUSPEND_SHARE or batch.auto_schedule()["suspend_share"]
     overlap = _overlaps(replanner)
     inflight: dict[int, tuple] = {}  # trial position -> (request, its clock, future): planning meanwhile
     ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
     while True:
-        state = sim.run_chunk(cfg, sp, tasks, state, chunk, _quotas(cfg.devices, live, where, inflight, share))
+        state = batch.run_chunk(cfg, sp, tasks, state, chunk, _quotas(cfg.devices, live, where, inflight, share))
         if overlap:
             state, tasks = _serve_overlapped(state, tasks, params, replanner, trial_ids, where, inflight)
         else:
             state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids[np.maximum(where, 0)])
-        state, tasks = sim.place(state, cfg.devices), sim.place(tasks, cfg.devices)
+        state, tasks = batch.place(state, cfg.devices), batch.place(tasks, cfg.devices)
         status = np.asarray(state.status)
         live = (status == st.RUNNING) | (status == st.SUSPENDED)
         now = arrs.n_trials - int(np.sum(live & (where >= 0)))
@@ -361,7 +383,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
             live = live[keep]
             live = np.concatenate([live, np.zeros(len(pad), bool)])
             cfg = dataclasses.replace(_straggler_cfg(cfg), devices=n_dev)
-            state, tasks = sim.place(state, n_dev), sim.place(tasks, n_dev)
+            state, tasks = batch.place(state, n_dev), batch.place(tasks, n_dev)
             ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
     if bar is not None:
         bar.close()
@@ -406,7 +428,7 @@ def devices_for(rows: int, devices: Optional[int] = None) -> int:
     return max(1, min(most, int(rows) // MIN_ROWS_PER_DEVICE))
 
 
-def _split(cfg: sim.SimConfig, state: sim.State, tasks: sim.Task, where: np.ndarray, n_dev: int,
+def _split(cfg: batch.SimConfig, state: State, tasks: Task, where: np.ndarray, n_dev: int,
            rows: int = 0):
     """The batch padded to at least `rows` rows and to a multiple of `n_dev` (padding: copies
     of row 0 marked finished, which do nothing) and placed on `n_dev` devices."""
@@ -419,7 +441,7 @@ def _split(cfg: sim.SimConfig, state: sim.State, tasks: sim.Task, where: np.ndar
         state = state.replace(status=jnp.where(jnp.arange(len(idx)) >= len(where), st.OK,
                                                state.status).astype(state.status.dtype))
         where = np.concatenate([where, np.full(extra, -1)])
-    return cfg, sim.place(state, n_dev), sim.place(tasks, n_dev), where
+    return cfg, batch.place(state, n_dev), batch.place(tasks, n_dev), where
 
 
 def _quotas(n_dev: int, live: np.ndarray, where: np.ndarray, inflight: dict, share: int):
@@ -440,7 +462,7 @@ def _quotas(n_dev: int, live: np.ndarray, where: np.ndarray, inflight: dict, sha
 
 
 # A compacted batch of fewer rows than this runs on one device: split, each device would
-# compile an executable of its own (`sim.run_chunk`), about 7 s more on the 2-core CPU, for
+# compile an executable of its own (`batch.run_chunk`), about 7 s more on the 2-core CPU, for
 # a batch whose remaining iterations take a fraction of a second there.
 STRAGGLER_SPLIT_MIN = 16384
 
@@ -453,7 +475,7 @@ def _straggler_layout(n_live: int, devices: Optional[int]) -> tuple[int, int]:
 
 
 @jax.jit
-def _take_rows(state: sim.State, tasks: sim.Task, rows) -> tuple[sim.State, sim.Task]:
+def _take_rows(state: State, tasks: Task, rows) -> tuple[State, Task]:
     """Batch rows `rows` of the state and the task table (one compile per pair of sizes,
     not one per field)."""
     return jax.tree.map(lambda x: x[rows], (state, tasks))
@@ -465,8 +487,9 @@ def _overlaps(replanner) -> bool:
         callable(getattr(replanner, m, None)) for m in ("submit", "wait", "answer"))
 
 
-def _serve_overlapped(state: sim.State, tasks: sim.Task, params: Params, replanner, trial_ids: np.ndarray,
-                      where: np.ndarray, inflight: dict) -> tuple[sim.State, sim.Task]:
+@_reports_serving
+def _serve_overlapped(state: State, tasks: Task, params: Params, replanner, trial_ids: np.ndarray,
+                      where: np.ndarray, inflight: dict) -> tuple[State, Task]:
     """Hand new requests to a background replanner and resume the trials whose answers are in.
 
     The next device call runs while the requests are planned: a suspended trial
@@ -506,11 +529,11 @@ COMPACT_FACTOR = 8
 COMPACT_MIN = 256
 # A device call stops once 1/SUSPEND_SHARE of the trials that were live at its start
 # are suspended: they idle until the host serves them, and every iteration costs the
-# same whether they advance or not. None: the backend's (`sim.AUTO_SCHEDULE`).
+# same whether they advance or not. None: the backend's (`batch.AUTO_SCHEDULE`).
 SUSPEND_SHARE: Optional[int] = None
 # Quiet ticks fast-forwarded at once (`SimConfig.max_skip`) in the batches of stragglers,
 # where a configuration left at tick by tick (max_skip 1) has point arms; None: the
-# backend's (`sim.AUTO_SCHEDULE`: on accelerators a compacted batch is latency-bound,
+# backend's (`batch.AUTO_SCHEDULE`: on accelerators a compacted batch is latency-bound,
 # and fast-forward cut its iterations 3-9 fold in CPU runs of that schedule; on the CPU
 # its compile costs more than it saves). 1: tick by tick throughout. No row depends on
 # it (tests/test_sim.py).
@@ -520,7 +543,7 @@ STRAGGLER_MAX_SKIP: Optional[int] = None
 # Compile the device call of the next compacted batch in a background thread while the
 # batch runs, at 1/COMPACT_FACTOR of its size (the most its live trials can be when it
 # shrinks, so every compaction then takes that size, once the compile is done);
-# None: the backend's (`sim.AUTO_SCHEDULE`: on accelerators the host's cores are idle
+# None: the backend's (`batch.AUTO_SCHEDULE`: on accelerators the host's cores are idle
 # meanwhile, on the CPU they run the batch).
 PRECOMPILE_STRAGGLERS: Optional[bool] = None
 
@@ -530,19 +553,19 @@ def _batch_size(n_live: int) -> int:
     return max(8, 1 << (int(n_live) - 1).bit_length())
 
 
-def _precompile_stragglers(cfg: sim.SimConfig, sp: sim.SimParams, tasks: sim.Task, state: sim.State,
+def _precompile_stragglers(cfg: batch.SimConfig, sp: SimParams, tasks: Task, state: State,
                            chunk: int, devices: Optional[int] = None) -> Optional[tuple[int, threading.Thread, int]]:
-    """Start compiling `sim.run_chunk` for the next compacted batch of this one (see
+    """Start compiling `batch.run_chunk` for the next compacted batch of this one (see
     PRECOMPILE_STRAGGLERS): (its size, the compiling thread, its devices), or None. The
     loop compacts to that size once the thread is done; if its compile failed, the call
     compiles then."""
-    on = PRECOMPILE_STRAGGLERS if PRECOMPILE_STRAGGLERS is not None else sim.auto_schedule()["precompile_stragglers"]
+    on = PRECOMPILE_STRAGGLERS if PRECOMPILE_STRAGGLERS is not None else batch.auto_schedule()["precompile_stragglers"]
     b = state.t.shape[0]
-    lower = getattr(sim.run_chunk, "lower", None)
+    lower = getattr(batch.run_chunk, "lower", None)
     if not on or lower is None or b < COMPACT_MIN:
         return None
     size, n_dev = _straggler_layout(b // COMPACT_FACTOR, devices)
-    sharding = sim.batch_sharding(n_dev)
+    sharding = batch.batch_sharding(n_dev)
     rows = lambda x: jax.ShapeDtypeStruct((size,) + x.shape[1:], x.dtype, weak_type=getattr(x, "weak_type", False),
                                           sharding=sharding)
     limit = np.int32(0) if n_dev == 1 else np.zeros(n_dev, np.int32)
@@ -565,15 +588,15 @@ def _precompile_stragglers(cfg: sim.SimConfig, sp: sim.SimParams, tasks: sim.Tas
     return size, thread, n_dev
 
 
-def _straggler_cfg(cfg: sim.SimConfig) -> sim.SimConfig:
+def _straggler_cfg(cfg: batch.SimConfig) -> batch.SimConfig:
     """The configuration of a compacted batch (see STRAGGLER_MAX_SKIP)."""
-    skip = STRAGGLER_MAX_SKIP or sim.auto_schedule()["straggler_max_skip"]
-    if cfg.max_skip == 1 and skip > 1 and isinstance(cfg.arm_model, sim.PointArms):
+    skip = STRAGGLER_MAX_SKIP or batch.auto_schedule()["straggler_max_skip"]
+    if cfg.max_skip == 1 and skip > 1:
         return dataclasses.replace(cfg, max_skip=skip)
     return cfg
 
 
-def _collect(results: dict, state: sim.State, where: np.ndarray, rows: np.ndarray, n: int) -> None:
+def _collect(results: dict, state: State, where: np.ndarray, rows: np.ndarray, n: int) -> None:
     """Copy the final metrics of batch rows `rows` into `results` (indexed by trial position)."""
     sel = rows & (where >= 0)
     if not sel.any():
@@ -585,10 +608,10 @@ def _collect(results: dict, state: sim.State, where: np.ndarray, rows: np.ndarra
         results[k][where[sel]] = v[sel]
 
 
-def final_metrics(state: sim.State) -> dict[str, np.ndarray]:
+def final_metrics(state: State) -> dict[str, np.ndarray]:
     host = jax.device_get(state)
     out = {"status": np.asarray(host.status, np.int64), "end_tick": np.asarray(host.end_tick, np.int64)}
-    for c in sim.COUNTERS:
+    for c in COUNTERS:
         out[c] = np.asarray(getattr(host, c), np.int64)
     out["min_separation_m"] = np.asarray(host.min_separation, np.float64)
     out["marks_hit"] = np.asarray(host.marks_hit, np.int64)
@@ -602,7 +625,7 @@ def trace(
     obstacles: Sequence = (),
     replanner: Optional[HostReplanner] = None,
     trial_ids: Optional[np.ndarray] = None,
-    cfg: Optional[sim.SimConfig] = None,
+    cfg: Optional[batch.SimConfig] = None,
     chunk: int = 2048,
     precision="auto",
     max_ticks: Optional[int] = None,
@@ -627,7 +650,7 @@ def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max
     records = []
     limit = max_ticks if max_ticks is not None else params.max_ticks + 1
     while True:
-        state, rec = sim.trace_chunk(cfg, sp, tasks, state, chunk)
+        state, rec = batch.trace_chunk(cfg, sp, tasks, state, chunk)
         records.append(jax.device_get(rec))
         state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids)
         status = np.asarray(state.status)

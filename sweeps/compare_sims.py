@@ -1,16 +1,16 @@
-"""Two or more versions of the simulator's core timed side by side, in one process.
+"""Two or more versions of the simulator timed side by side, in one process.
 
     python -m sweeps.compare_sims 4c2d588 HEAD WORKTREE [--batch 10000] [--rounds 20] [--iters 100]
 
-Each version is `bivo_jax/sim.py` at a git revision (`WORKTREE`: the file as it is on
-disk), loaded as a module of its own next to the installed package (the rest of
-`bivo_jax` is shared, so a version must fit today's `tasks`, `params` and `status`).
-Every version runs the same default pick-and-place trials (`bench.build_trials`,
-repeated up to the batch size): its `run_chunk` is compiled, warmed for `--warm`
-iterations, then timed in `--rounds` rounds of `--iters` iterations from that same
-state, the versions taking turns round by round, so that a slow spell of the machine
-falls on all of them. Output: per version, the median and the smallest ms per
-iteration, and every round.
+Each version is the `bivo_jax` package at a git revision (`WORKTREE`: as it is on disk),
+loaded as a package of its own (`bivo_jax._v{i}`, without its `__init__`'s API imports),
+so a version brings its own simulator, parameters and tasks: the one-file simulator
+(`sim.py`) of older revisions, or the `core` and `batch` packages. Every version runs
+the same default pick-and-place trials (`bench.build_trials`, repeated up to the batch
+size): its `run_chunk` is compiled, warmed for `--warm` iterations, then timed in
+`--rounds` rounds of `--iters` iterations from that same state, the versions taking
+turns round by round, so that a slow spell of the machine falls on all of them.
+Output: per version, the median and the smallest ms per iteration, and every round.
 
 On the 2-core CPU, rounds of one executable spread widely when XLA runs it on both
 cores (1.6–2.8 ms at B = 10^4 on 2026-12-17) and far less on one (`taskset -c 1
@@ -21,13 +21,17 @@ prefer one core for changes of a few per cent.
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.util
 import os
+import shutil
 import statistics
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -35,54 +39,65 @@ import jax.numpy as jnp
 WORKTREE = "WORKTREE"
 
 
-def load_version(rev: str, tmp: str, i: int):
-    """`bivo_jax/sim.py` at git revision `rev` as module `bivo_jax._sim_v{i}`."""
+def load_version(rev: str, tmp: str, i: int) -> types.SimpleNamespace:
+    """The simulator of `bivo_jax` at git revision `rev`, loaded as package `bivo_jax._v{i}`:
+    its SimParams, Params, to_device_tasks, SimConfig, init_batch, place and run_chunk."""
     import bivo_jax
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(bivo_jax.__file__)))
+    dest = os.path.join(tmp, f"_v{i}")
     if rev == WORKTREE:
-        path = os.path.join(root, "bivo_jax", "sim.py")
+        shutil.copytree(os.path.join(root, "bivo_jax"), dest, ignore=shutil.ignore_patterns("__pycache__"))
     else:
-        path = os.path.join(tmp, f"sim_{i}.py")
+        archive = os.path.join(tmp, f"_v{i}.tar")
         try:
-            text = subprocess.run(["git", "show", f"{rev}:bivo_jax/sim.py"], cwd=root, check=True,
-                                  capture_output=True, text=True).stdout
+            subprocess.run(["git", "archive", "-o", archive, rev, "bivo_jax"], cwd=root, check=True,
+                           capture_output=True, text=True)
         except subprocess.CalledProcessError as e:
-            raise SystemExit(f"revision {rev!r}: git show failed: {e.stderr.strip()}") from None
-        with open(path, "w") as fh:
-            fh.write(text)
-    spec = importlib.util.spec_from_file_location(f"bivo_jax._sim_v{i}", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+            raise SystemExit(f"revision {rev!r}: git archive failed: {e.stderr.strip()}") from None
+        with tarfile.open(archive) as tar:
+            tar.extractall(os.path.join(tmp, f"_x{i}"), filter="data")
+        shutil.move(os.path.join(tmp, f"_x{i}", "bivo_jax"), dest)
+    with open(os.path.join(dest, "__init__.py"), "w") as fh:
+        fh.write("")  # the package's modules only: no device configuration, no API imports
+    name = f"bivo_jax._v{i}"
+    spec = importlib.util.spec_from_file_location(name, os.path.join(dest, "__init__.py"),
+                                                  submodule_search_locations=[dest])
+    sys.modules[name] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sys.modules[name])
+    if os.path.isdir(os.path.join(dest, "batch")):
+        sim, data = importlib.import_module(f"{name}.batch"), importlib.import_module(f"{name}.core.types")
+    else:
+        sim = data = importlib.import_module(f"{name}.sim")
+    return types.SimpleNamespace(SimParams=data.SimParams, Params=importlib.import_module(f"{name}.params").Params,
+                                 **{k: getattr(sim, k) for k in ("to_device_tasks", "SimConfig", "init_batch", "place",
+                                                                 "run_chunk")})
 
 
-def prepare(sim, arrs, batch: int, dtype, iters: int, warm: int, devices: int = 1):
-    """(compiled run_chunk, params, tasks, warm state) of one version on the batch, split over
-    `devices` devices (`SimConfig.devices`, the version's `place`)."""
+def prepare(version, arrs, b: int, dtype, iters: int, warm: int, devices: int = 1):
+    """(compiled run_chunk, params, tasks, warm state) of one version on the batch of b rows,
+    split over `devices` devices (`SimConfig.devices`, the version's `place`)."""
     import dataclasses
 
-    from bivo_jax.params import Params
     from bivo_jax.scene import DEFAULT_SCENE, Box, Sphere
 
     obstacles = DEFAULT_SCENE.obstacles
-    sp = sim.SimParams.build(Params(), [o for o in obstacles if isinstance(o, Box)],
-                             [o for o in obstacles if isinstance(o, Sphere)], dtype)
-    tasks = sim.to_device_tasks(arrs, dtype, arrs.legs_pts.shape[2] + 2)
-    cfg = dataclasses.replace(sim.SimConfig(mode=arrs.mode), devices=devices)
-    state = sim.init_batch(tasks, sp, cfg.mode)
-    idx = jnp.arange(batch) % arrs.n_trials
-    tasks = sim.place(jax.tree.map(lambda x: x[idx], tasks), devices)
-    state = sim.place(jax.tree.map(lambda x: x[idx], state), devices)
-    compiled = sim.run_chunk.lower(cfg, sp, tasks, state, iters).compile()
+    sp = version.SimParams.build(version.Params(), [o for o in obstacles if isinstance(o, Box)],
+                                 [o for o in obstacles if isinstance(o, Sphere)], dtype)
+    tasks = version.to_device_tasks(arrs, dtype, arrs.legs_pts.shape[2] + 2)
+    cfg = dataclasses.replace(version.SimConfig(mode=arrs.mode), devices=devices)
+    state = version.init_batch(tasks, sp, cfg.mode)
+    idx = jnp.arange(b) % arrs.n_trials
+    tasks = version.place(jax.tree.map(lambda x: x[idx], tasks), devices)
+    state = version.place(jax.tree.map(lambda x: x[idx], state), devices)
+    compiled = version.run_chunk.lower(cfg, sp, tasks, state, iters).compile()
     state = jax.block_until_ready(compiled(sp, tasks, state, warm))
     return compiled, sp, tasks, state
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sweeps.compare_sims", description=__doc__.splitlines()[0])
-    parser.add_argument("revisions", nargs="+", help=f"git revisions of bivo_jax/sim.py, or {WORKTREE}")
+    parser.add_argument("revisions", nargs="+", help=f"git revisions of bivo_jax, or {WORKTREE}")
     parser.add_argument("--batch", type=int, default=10000)
     parser.add_argument("--precision", choices=("float32", "float64"), default="float64")
     parser.add_argument("--rounds", type=int, default=20)

@@ -115,7 +115,7 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
 
     import jax
 
-    from bivo_jax import runner, sim
+    from bivo_jax import batch, runner
     from bivo_jax.params import Params
 
     p = Params()
@@ -125,7 +125,7 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
     prec = runner.resolve_precision(precision)
     out = {"trials": b, "precision": prec, "device": jax.devices()[0].device_kind, "build_s": round(build_s, 2)}
     with runner._x64(prec):
-        cfg = sim.SimConfig(mode=arrs.mode)
+        cfg = batch.SimConfig(mode=arrs.mode)
         if max_skip is not None:
             cfg = dataclasses.replace(cfg, max_skip=max_skip)
         if slot_divisor is not None:
@@ -142,7 +142,7 @@ def measure(b: int, precision: str, iters: int, warm: int, full: bool, max_skip=
         out["motion_ticks_per_iteration"] = cfg.motion_ticks()
         out["quick_slots"] = cfg.quick_slots(b)
         out["skip_idle_slots"] = cfg.skips_idle_slots()
-        out["chunk"] = chunk or sim.auto_schedule()["chunk"]
+        out["chunk"] = chunk or batch.auto_schedule()["chunk"]
         sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(prec), cfg)
         out["state_bytes_per_trial"] = sum(x.nbytes for x in jax.tree.leaves(state)) / b
         out["devices"] = runner.devices_for(b, devices)  # the batch split as `runner.simulate` splits it
@@ -158,19 +158,19 @@ def _steady(cfg, sp, tasks, state, prec, iters, warm, b) -> dict:
     """Compile time and trial-ticks/s over `iters` iterations after `warm` (no replans served)."""
     import jax
 
-    from bivo_jax import runner, sim
+    from bivo_jax import batch, runner
 
     out = {}
     with runner._x64(prec):
         t0 = time.perf_counter()
-        state = sim.run_chunk(cfg, sp, tasks, state, 1)
+        state = batch.run_chunk(cfg, sp, tasks, state, 1)
         jax.block_until_ready(state)
         out["compile_s"] = round(time.perf_counter() - t0, 2)
-        state = sim.run_chunk(cfg, sp, tasks, state, warm)
+        state = batch.run_chunk(cfg, sp, tasks, state, warm)
         jax.block_until_ready(state)
         before = int(np.asarray(state.t, np.int64).sum())
         t0 = time.perf_counter()
-        state = sim.run_chunk(cfg, sp, tasks, state, iters)
+        state = batch.run_chunk(cfg, sp, tasks, state, iters)
         jax.block_until_ready(state)
         el = time.perf_counter() - t0
         ticks = int(np.asarray(state.t, np.int64).sum()) - before
@@ -185,23 +185,23 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None, chunk=None) -> 
     host serving of suspended trials, device calls, loop iterations, statuses."""
     import jax
 
-    from bivo_jax import bench, runner, sim
+    from bivo_jax import batch, bench, runner
     from bivo_jax import status as st
 
     calls = []  # per device call: running trials at its start, batch rows, iterations, trial-ticks, seconds
-    original = sim.run_chunk
+    original = batch.run_chunk
 
     def counted(cfg_, sp, tasks, state, *rest):
         running = int(np.sum(np.asarray(state.status) == st.RUNNING))
         before = int(np.asarray(state.t, np.int64).sum())
         t0 = time.perf_counter()
-        iters, state = sim.run_chunk_counted(cfg_, sp, tasks, state, *rest)
+        iters, state = batch.run_chunk_counted(cfg_, sp, tasks, state, *rest)
         iters = int(iters)  # waits for the call
         calls.append((running, int(state.t.shape[0]), iters, int(np.asarray(state.t, np.int64).sum()) - before,
                       time.perf_counter() - t0))
         return state
 
-    counted.lower = sim.run_chunk_counted.lower  # what `runner._precompile_stragglers` compiles ahead
+    counted.lower = batch.run_chunk_counted.lower  # what `runner._precompile_stragglers` compiles ahead
     host = {"prepare_s": 0.0, "collect_s": 0.0}  # moving the batch to the device, and results off it
 
     def timed(name, f):
@@ -214,16 +214,16 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None, chunk=None) -> 
         return run
 
     originals = (runner._prepare, runner._collect)
-    sim.run_chunk = counted
+    batch.run_chunk = counted
     runner._prepare, runner._collect = timed("prepare_s", runner._prepare), timed("collect_s", runner._collect)
     try:
-        with bench._timed_serving(runner) as serving, bench.compile_timer() as compiling:
+        with bench.serving_timer() as serving, bench.compile_timer() as compiling:
             t0 = time.perf_counter()
             fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=RETREAT_STRAIGHT, precision=prec, cfg=cfg,
                                   devices=devices, chunk=chunk)
             wall = time.perf_counter() - t0
     finally:
-        sim.run_chunk = original
+        batch.run_chunk = original
         runner._prepare, runner._collect = originals
     end = np.asarray(fin["end_tick"], np.int64)
     log = np.asarray(calls, float).reshape(-1, 5)
@@ -232,7 +232,7 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None, chunk=None) -> 
            "compile_s": round(compiling["s"], 2),
            "compiles": {k: [n, round(t, 2)] for k, (n, t) in
                         sorted(compiling["by_fun"].items(), key=lambda kv: -kv[1][1])[:8]},
-           "suspend_share": runner.SUSPEND_SHARE or sim.auto_schedule()["suspend_share"],
+           "suspend_share": runner.SUSPEND_SHARE or batch.auto_schedule()["suspend_share"],
            "straggler_max_skip": runner._straggler_cfg(cfg).max_skip,
            "device_s": round(float(log[:, 4].sum()), 2), "iterations": int(log[:, 2].sum()),
            "full_trial_ticks_per_s": float(end.sum()) / wall, "mean_ticks_per_trial": float(end.mean()),

@@ -2,7 +2,7 @@
 
     python -m sweeps.profile_compile --batch 1000 [--precision float64] [--repeat 1]
 
-Every `sim.run_chunk` executable (one per batch shape and configuration) is compiled
+Every `batch.run_chunk` executable (one per batch shape and configuration) is compiled
 before it runs: on the 2-core CPU that is seconds per shape, in `bivo run`, in the
 benchmark's compile column and in the test suite. This lowers and compiles, for the
 default pick-and-place trials (`bench.build_trials`, repeated up to the batch size),
@@ -10,14 +10,14 @@ the whole loop and then each stage of one iteration as a program of its own:
 
 | part        | compiled                                                                   |
 |-------------|----------------------------------------------------------------------------|
-| loop        | `sim._loop`: what `run_chunk` compiles                                     |
-| iteration   | `sim._iteration`: one loop body                                            |
-| gathered    | `sim._gathered`: the due trials gathered into slots, booked and predicted  |
-| slots-book  | the slots' bookkeeping alone, gathered and scattered back (`sim._on_slots`) |
+| loop        | `batch.loop._loop`: what `run_chunk` compiles                                     |
+| iteration   | `batch.loop._iteration`: one loop body                                            |
+| gathered    | `batch.loop._gathered`: the due trials gathered into slots, booked and predicted  |
+| slots-book  | the slots' bookkeeping alone, gathered and scattered back (`batch.slots.on_slots`) |
 | gather      | the gather into slots and the scatter back alone (an elementwise stand-in for the work) |
-| bookkeeping | `sim.bookkeeping` (+ `refresh_segments`) vmapped over the slots, no gather |
-| search      | `sim._search_slots` over the slots: the collision search                  |
-| motion      | `sim._tick`: one motion tick of every trial                               |
+| bookkeeping | `core.bookkeeping.bookkeeping` (+ `refresh_segments`) vmapped over the slots, no gather |
+| search      | `batch.slots.search_slots` over the slots: the collision search                  |
+| motion      | `batch.loop._tick`: one motion tick of every trial                               |
 
 The parts overlap (the loop holds the iteration, which holds the rest), so their times
 are not a decomposition; they tell which stage to look at. Output: one line per part
@@ -42,9 +42,12 @@ PARTS = ("loop", "iteration", "gathered", "slots-book", "gather", "bookkeeping",
 
 
 def _programs(cfg, sp, tasks, state):
-    """part -> (function, arguments): the stages of `sim._iteration` as programs of their own."""
-    from bivo_jax import sim
+    """part -> (function, arguments): the stages of `batch.loop._iteration` as programs of their own."""
     from bivo_jax import status as st
+    from bivo_jax.batch import loop, slots as batch_slots
+    from bivo_jax.core.advance import refresh_segments
+    from bivo_jax.core.bookkeeping import bookkeeping
+    from bivo_jax.core.predict import predict_setup
 
     b = state.t.shape[0]
     k = cfg.slots(b)
@@ -54,23 +57,23 @@ def _programs(cfg, sp, tasks, state):
         return jax.tree.map(lambda x: x[:k], s)
 
     def book(s_, t_, i):
-        task = sim._slot_task(t_, i)
-        return sim.refresh_segments(sim.bookkeeping(s_, task, sp, cfg.mode, cfg.model), task)
+        task = batch_slots.slot_task(t_, i)
+        return refresh_segments(bookkeeping(cfg, sp, task, s_), task)
 
     def bump(x):  # stands in for the slots' work: every leaf changed, nothing computed
         return ~x if x.dtype == jnp.bool_ else x + 1
 
     return {
-        "loop": (lambda t_, s: sim._loop(cfg, sp, t_, s, 100, None), (tasks, state)),
-        "iteration": (lambda t_, s: sim._iteration(cfg, sp, t_, s), (tasks, state)),
-        "gathered": (lambda t_, s, d: sim._gathered(cfg, sp, t_, s, d), (tasks, state, due)),
-        "slots-book": (lambda t_, s, d: sim._on_slots(lambda sub, rows: jax.vmap(lambda a, i: book(a, t_, i))(sub, rows),
+        "loop": (lambda t_, s: loop._loop(cfg, sp, t_, s, 100, None), (tasks, state)),
+        "iteration": (lambda t_, s: loop._iteration(cfg, sp, t_, s), (tasks, state)),
+        "gathered": (lambda t_, s, d: loop._gathered(cfg, sp, t_, s, d), (tasks, state, due)),
+        "slots-book": (lambda t_, s, d: batch_slots.on_slots(lambda sub, rows: jax.vmap(lambda a, i: book(a, t_, i))(sub, rows),
                                                       s, d, k), (tasks, state, due)),
-        "gather": (lambda s, d: sim._on_slots(lambda sub, rows: jax.tree.map(bump, sub), s, d, k), (state, due)),
+        "gather": (lambda s, d: batch_slots.on_slots(lambda sub, rows: jax.tree.map(bump, sub), s, d, k), (state, due)),
         "bookkeeping": (lambda t_, s: jax.vmap(lambda a, i: book(a, t_, i))(slots(s), jnp.arange(k)), (tasks, state)),
-        "search": (lambda t_, s, d: sim._search_slots(cfg, sp, t_, jax.vmap(sim._predict_setup)(slots(s)),
+        "search": (lambda t_, s, d: batch_slots.search_slots(cfg, sp, t_, jax.vmap(predict_setup)(slots(s)),
                                                       jnp.arange(k), d[:k]), (tasks, state, due)),
-        "motion": (lambda t_, s: sim._tick(cfg, sp, t_, s), (tasks, state)),
+        "motion": (lambda t_, s: loop._tick(cfg, sp, t_, s), (tasks, state)),
     }
 
 
@@ -81,7 +84,7 @@ def _ops(text: str) -> int:
 def profile(batch: int, precision: str = "float64", parts=PARTS, repeat: int = 1, ticks_per_iteration: int = 0) -> dict:
     """{part: {"lower_s", "compile_s", "ops"}} (times: the smallest of `repeat` compiles)."""
     from bivo_jax import bench, runner
-    from sweeps.profile_stages import prepared_batch
+    from bivo_jax.profiling import prepared_batch
 
     unknown = sorted(set(parts) - set(PARTS))
     if unknown:

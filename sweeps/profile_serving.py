@@ -3,7 +3,7 @@
     python -m sweeps.profile_serving --trials 100000 --requests 65536
 
 Builds the vectorised default trials of `sweeps.gpu_throughput`, times
-`sim.to_device_tasks` (the path table, padded on the device), then forces
+`batch.to_device_tasks` (the path table, padded on the device), then forces
 `--requests` trials to ask for a deadlock escape and times, per request, the
 stages of one serving as `runner._serve_replans` runs them: reading the requests
 (`runner._read_requests`, a `ReplanBatch`), the stand-in replanner's `plan_many`,
@@ -33,8 +33,9 @@ def main(argv=None):
 
     import jax
 
-    from bivo_jax import runner, sim
+    from bivo_jax import runner
     from bivo_jax import status as st
+    from bivo_jax.core.types import REQ_DEADLOCK
     from bivo_jax.params import Params
     from bivo_jax.tasks import padded_polylines
     from sweeps.gpu_throughput import RETREAT_STRAIGHT, vector_trials
@@ -52,7 +53,7 @@ def main(argv=None):
             out["prepare_s"] = round(time.perf_counter() - t0, 3)
             state = state.replace(
                 status=state.status.at[rows].set(st.SUSPENDED),
-                req_kind=state.req_kind.at[rows].set(sim.REQ_DEADLOCK))  # arm 0 replanned around arm 1
+                req_kind=state.req_kind.at[rows].set(REQ_DEADLOCK))  # arm 0 replanned around arm 1
             jax.block_until_ready(state)
             us = {}
 

@@ -225,11 +225,11 @@ class SweepConfig:
 
 
 def _known_names(kind: str) -> tuple[str, ...] | None:
-    """The models (`bivo_jax.sim.MODELS`) or scenarios (`bivo_jax.scenarios.SCENARIOS`) the simulator knows.
+    """The models (`bivo_jax.core.coordination.MODELS`) or scenarios (`bivo_jax.scenarios.SCENARIOS`) the simulator knows.
 
     None when that module is unimportable here: run_cell then checks the name.
     """
-    module, attr = {"model": ("bivo_jax.sim", "MODELS"), "scenario": ("bivo_jax.scenarios", "SCENARIOS")}[kind]
+    module, attr = {"model": ("bivo_jax.core.coordination", "MODELS"), "scenario": ("bivo_jax.scenarios", "SCENARIOS")}[kind]
     try:
         names = getattr(importlib.import_module(module), attr, None)
     except Exception:

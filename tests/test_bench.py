@@ -214,57 +214,82 @@ def test_machine_labels():
 
 
 def test_profile_ops_attributes_op_time_to_source_lines():
-    """`sweeps.profile_ops` maps each XLA op of a compiled module to the bivo_jax line it came from."""
+    """`bivo_jax.profiling` maps each XLA op of a compiled module to the bivo_jax line it came from."""
     import re
 
     import jax
     import jax.numpy as jnp
 
-    from bivo_jax import sim
-    from sweeps import profile_ops
+    from bivo_jax import core
+    from bivo_jax import profiling
 
     pos = jnp.array([[0.0, 0.0, 0.0], [0.03, 0.04, 0.0]])
-    hlo = jax.jit(lambda p: sim._norm(p[0] - p[1]) * 2.0).lower(pos).compile().as_text()
-    where = profile_ops.source_map(hlo)
-    ours = {name for name, stack in where.items() if any(f[1] == "_norm" for f in stack)}
-    assert ours, "no op traced back to sim._norm"
+    hlo = jax.jit(lambda p: core.geometry.norm(p[0] - p[1]) * 2.0).lower(pos).compile().as_text()
+    where = profiling.source_map(hlo)
+    ours = {name for name, stack in where.items() if any(f[1] == "norm" for f in stack)}
+    assert ours, "no op traced back to core.geometry.norm"
     events = [{"ph": "X", "name": n, "dur": 1000.0} for n in ours] + [{"ph": "X", "name": "not-an-op", "dur": 5e6}]
-    total, by_fn, by_line, by_op = profile_ops.attribute(hlo, events, iters=2)
+    total, by_fn, by_line, by_op = profiling.attribute(hlo, events, iters=2)
     assert total == pytest.approx(0.5 * len(ours))  # 1 ms each over 2 iterations, the unknown event ignored
-    assert by_fn["_norm"] == pytest.approx(0.5 * len(ours))
-    assert all(re.fullmatch(r"sim\.py:\d+", line) for fn, line in by_line if fn == "_norm")
+    assert by_fn["norm"] == pytest.approx(0.5 * len(ours))
+    assert all(re.fullmatch(r"geometry\.py:\d+", line) for fn, line in by_line if fn == "norm")
     # each op on its own, with its output shape (float32 here) and its line
     assert {op for op, _, _ in by_op} == ours and all(ms == pytest.approx(0.5) for ms in by_op.values())
     assert all(re.fullmatch(r"f32\[[\d,]*\]\S*", shape) for _, shape, _ in by_op)
-    assert all(re.fullmatch(r"sim\.py:\d+ _norm", where) for _, _, where in by_op)
+    assert all(re.fullmatch(r"geometry\.py:\d+ norm", where) for _, _, where in by_op)
 
 
 def test_profile_stage_of_an_op_from_its_function_and_shape():
-    """`sweeps.profile_ops.stage`: the slots' gather and scatter are slot work at any shape;
+    """`bivo_jax.profiling.stage`: the slots' gather and scatter are slot work at any shape;
     otherwise the first axis tells the whole batch from the slots; tuples and scalars are loop."""
-    from sweeps.profile_ops import STAGES, by_stage, stage
+    from bivo_jax.profiling import STAGES, by_stage, stage
 
     b = 10000
-    assert stage("_on_slots.<locals>.<lambda>", "f64[10000]{0}", b) == "slots"
-    assert stage("_on_slots", "s32[313,1]{1,0}", b) == "slots"
+    assert stage("on_slots.<locals>.<lambda>", "f64[10000]{0}", b) == "slots"
+    assert stage("on_slots", "s32[313,1]{1,0}", b) == "slots"
     assert stage("advance", "f64[10000,2,3]{2,1,0}", b) == "whole batch"
-    assert stage("_set", "s32[313,2]{1,0}", b) == "slots"
-    assert stage("_norm", "f64[100000,2]{1,0}", b) == "slots"  # a first axis other than the batch
+    assert stage("set_row", "s32[313,2]{1,0}", b) == "slots"
+    assert stage("norm", "f64[100000,2]{1,0}", b) == "slots"  # a first axis other than the batch
     assert stage("bookkeeping", "(s64[], f64[10000]{0})", b) == "loop"
     assert stage("_loop.<locals>.cond", "pred[]", b) == "loop"
-    ops = {("a", "f64[10000]{0}", "sim.py:1 advance"): 1.0, ("b", "f64[313]{0}", "sim.py:2 _set"): 0.25,
-           ("c", "f64[10000]{0}", "sim.py:3 _on_slots.<locals>.<lambda>"): 0.5, ("d", "pred[]", "sim.py:4 _loop"): 0.125}
+    ops = {("a", "f64[10000]{0}", "advance.py:1 advance"): 1.0, ("b", "f64[313]{0}", "state.py:2 set_row"): 0.25,
+           ("c", "f64[10000]{0}", "slots.py:3 on_slots.<locals>.<lambda>"): 0.5, ("d", "pred[]", "loop.py:4 _loop"): 0.125}
     assert dict(by_stage(ops, b)) == {"whole batch": 1.0, "slots": 0.75, "loop": 0.125}
     assert list(by_stage({}, b)) == list(STAGES)
+
+
+def test_profile_by_scope_gives_op_time_to_the_stages_named_scopes():
+    """`bivo_jax.profiling.by_scope`: an op's time goes to the SPEC §6 stage of the innermost
+    stage scope it was traced in (`SCOPES`), the rest to "control"; nothing is patched."""
+    import jax
+    import jax.numpy as jnp
+
+    from bivo_jax import profiling
+
+    def f(x):
+        with jax.named_scope("bookkeeping"):
+            y = jnp.sort(x)  # a sort: not fused with its neighbours
+        with jax.named_scope("advance"):
+            with jax.named_scope("collision_run"):
+                z = jnp.sort(y * 3.0)[::-1]
+        return jnp.sort(z + y)
+
+    hlo = jax.jit(f).lower(jnp.arange(64.0)).compile().as_text()
+    scopes = profiling.scope_map(hlo)
+    sorts = {name: path for name, path in scopes.items() if name.startswith("sort")}
+    assert len(sorts) == 3
+    events = [{"ph": "X", "name": n, "dur": 2000.0} for n in sorts] + [{"ph": "X", "name": "unknown", "dur": 1e6}]
+    got = profiling.by_scope(hlo, events, iters=2)
+    assert dict(got) == {"bookkeeping": 1.0, "prediction": 1.0, "motion": 0.0, "control": 1.0}
 
 
 def test_gpu_throughput_full_run_accounts_for_every_tick():
     """`sweeps.gpu_throughput`'s full run: the device calls it logs add up to every trial's
     ticks, each call runs at least as many iterations as any trial advanced, and the
-    counted loop (`sim.run_chunk_counted`) leaves the rows of `runner.simulate` unchanged."""
+    counted loop (`batch.run_chunk_counted`) leaves the rows of `runner.simulate` unchanged."""
     import numpy as np
 
-    from bivo_jax import runner, sim
+    from bivo_jax import batch, runner
     from bivo_jax.params import Params
     from sweeps import gpu_throughput
 
@@ -280,7 +305,7 @@ def test_gpu_throughput_full_run_accounts_for_every_tick():
                             precision="float32")
     assert out["statuses"] == {int(k): int(v) for k, v in zip(*np.unique(plain["status"], return_counts=True))}
     assert np.isclose(out["mean_ticks_per_trial"], plain["end_tick"].mean())
-    assert sim.run_chunk is not None and sim.run_chunk.__name__ == "run_chunk"  # the patch was undone
+    assert batch.run_chunk is not None and batch.run_chunk.__name__ == "run_chunk"  # the patch was undone
 
 
 def test_stand_in_replanner_answers_many_as_one_by_one():

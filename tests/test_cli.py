@@ -323,7 +323,7 @@ def test_run_default_batch_is_the_backends(monkeypatch):
 
 @pytest.mark.parametrize("ticks, per_iteration, expected", [(None, 1, None), (777, 1, 777), (777, 4, 195), (1, 4, 1)])
 def test_chunk_ticks_become_the_device_calls_iterations(monkeypatch, ticks, per_iteration, expected):
-    from bivo_jax import api, runner, sim
+    from bivo_jax import api, batch, runner
 
     class Stop(Exception):
         pass
@@ -335,7 +335,7 @@ def test_chunk_ticks_become_the_device_calls_iterations(monkeypatch, ticks, per_
         raise Stop
 
     monkeypatch.setattr(runner, "simulate", fake_simulate)
-    monkeypatch.setattr(sim.SimConfig, "motion_ticks", lambda self: per_iteration)
+    monkeypatch.setattr(batch.SimConfig, "motion_ticks", lambda self: per_iteration)
     with pytest.raises(Stop):
         api.run_cell({"scenario": "double_intersection"}, trial_range=(0, 3), rows=5, chunk_ticks=ticks)
     assert seen == {"chunk": expected, "rows": 5}

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bivo_jax import sim
+from bivo_jax import batch, core
 from bivo_jax import status as st
 from bivo_jax.oracle import simulate_trial
 from bivo_jax.params import Params
@@ -31,7 +31,7 @@ def hand_task(objects):
 
 
 def run_model(task, model, p=P):
-    fin, (tr,) = trace(stack_tasks([task]), p, obstacles=DEFAULT_SCENE.obstacles, cfg=sim.SimConfig(model=sim.MODELS[model]))
+    fin, (tr,) = trace(stack_tasks([task]), p, obstacles=DEFAULT_SCENE.obstacles, cfg=batch.SimConfig(model=core.coordination.MODELS[model]))
     o = simulate_trial(task, p, model=model, trace=True)
     return fin, tr, o
 

@@ -27,7 +27,7 @@ from bivo_jax.oracle import simulate_trial
 from bivo_jax.params import Params
 from bivo_jax.runner import simulate, trace
 from bivo_jax.scene import DEFAULT_SCENE
-from bivo_jax.sim import FAST_FORWARD, SimConfig
+from bivo_jax.batch import FAST_FORWARD, SimConfig
 from bivo_jax.tasks import stack_tasks
 
 FIELDS = ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops",

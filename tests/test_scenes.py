@@ -150,9 +150,11 @@ def _search_and_dense(pts):
 def _first_search(mode, one, task, sp):
     """The search of a trial's first prediction (after its first bookkeeping), compiled
     once for every scene of one shape: the scenes are arguments, not constants."""
-    from bivo_jax import sim
+    from bivo_jax.core.bookkeeping import bookkeeping
+    from bivo_jax.core.predict import collision_run
+    from bivo_jax.core.types import Structure
 
-    return sim.collision_run(sim.bookkeeping(one, task, sp, mode), task, sp, sim.PointArms())
+    return collision_run(bookkeeping(Structure(mode=mode), sp, task, one), task, sp)
 
 
 def test_block_search_finds_the_same_run_as_the_dense_check():
@@ -195,7 +197,7 @@ def test_block_search_follows_long_runs_across_segments():
 
 @pytest.mark.parametrize("tail_lanes", [1, 64])
 def test_slot_search_runs_each_lanes_own_search(monkeypatch, tail_lanes):
-    """`sim._search_slots` (every slot's first SEARCH_TRIPS trips together, the searches
+    """`batch.slots.search_slots` (every slot's first SEARCH_TRIPS trips together, the searches
     still going gathered into slots / TAIL_DIVISOR lanes) returns each lane's
     `collision_run`, and the per-tick check's run, on a batch of scenes where many
     searches outlast the first trips and more of them than the tail has lanes (so the
@@ -204,7 +206,7 @@ def test_slot_search_runs_each_lanes_own_search(monkeypatch, tail_lanes):
     import jax
     import jax.numpy as jnp
 
-    from bivo_jax import sim
+    from bivo_jax import batch, core
     from bivo_jax.oracle import Oracle
     from bivo_jax.runner import _prepare
 
@@ -222,25 +224,25 @@ def test_slot_search_runs_each_lanes_own_search(monkeypatch, tail_lanes):
             scenes.append(pts)
     tasks_np = [scripted_task([[p[0]], [p[1]]], P.tau) for p in scenes]
     sp, tasks, cfg, state = _prepare(stack_tasks(tasks_np, 8), P, (), jnp.float32, None)
-    pre = jax.jit(jax.vmap(lambda s_, t: sim._predict_setup(sim.bookkeeping(s_, t, sp, cfg.mode))))(state, tasks)
+    pre = jax.jit(jax.vmap(lambda s_, t: core.predict.predict_setup(core.bookkeeping.bookkeeping(cfg, sp, t, s_))))(state, tasks)
     rows = jnp.arange(len(scenes))
     due = jnp.asarray(np.arange(len(scenes)) % 8 != 7)
-    monkeypatch.setattr(sim, "TAIL_DIVISOR", 12)  # 4 tail lanes, or all 48 (the accelerators' floor)
-    monkeypatch.setitem(sim.AUTO_SCHEDULE["cpu"], "tail_lanes", tail_lanes)
+    monkeypatch.setattr(batch.slots, "TAIL_DIVISOR", 12)  # 4 tail lanes, or all 48 (the accelerators' floor)
+    monkeypatch.setitem(batch.AUTO_SCHEDULE["cpu"], "tail_lanes", tail_lanes)
 
     def trips(s_, i):
-        task = sim._slot_task(tasks, i)
-        c, n = jax.lax.while_loop(lambda cn: cn[0][1] != sim.FINISHED,
-                                  lambda cn: (sim._search_trip(s_, task, sp, cfg.arm_model, cn[0]), cn[1] + 1),
-                                  (sim._search_start(s_, sp), 0))
+        task = batch.slots.slot_task(tasks, i)
+        c, n = jax.lax.while_loop(lambda cn: cn[0][1] != core.predict.FINISHED,
+                                  lambda cn: (core.predict.search_trip(s_, task, sp, cn[0]), cn[1] + 1),
+                                  (core.predict.search_start(s_, sp), 0))
         return n
 
     n_trips = np.asarray(jax.jit(jax.vmap(trips))(pre, rows))
-    long = np.asarray(due) & (n_trips > sim.SEARCH_TRIPS)
+    long = np.asarray(due) & (n_trips > batch.slots.SEARCH_TRIPS)
     assert long.sum() > 2 * (len(scenes) // 12), long.sum()  # several tail rounds
     found, k1, k2 = (np.asarray(v) for v in jax.jit(
-        lambda p, r, d: sim._search_slots(cfg, sp, tasks, p, r, d))(pre, rows, due))
-    own = jax.jit(jax.vmap(lambda s_, i: sim.collision_run(s_, sim._slot_task(tasks, i), sp, cfg.arm_model)))(pre, rows)
+        lambda p, r, d: batch.slots.search_slots(cfg, sp, tasks, p, r, d))(pre, rows, due))
+    own = jax.jit(jax.vmap(lambda s_, i: core.predict.collision_run(s_, batch.slots.slot_task(tasks, i), sp)))(pre, rows)
     checked = 0
     for j, task in enumerate(tasks_np):
         if not due[j]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from simkit import P, retreat_straight, run
 
-from bivo_jax import runner, sim
+from bivo_jax import batch, core, runner
 from bivo_jax import status as st
 from bivo_jax.scene import DEFAULT_SCENE
 from bivo_jax.tasks import stack_tasks
@@ -20,7 +20,7 @@ def _through_a_run(sp, cfg, tasks, state, points=40, chunk=437):
     """(state, tasks) at the ends of `points` device calls of `chunk` iterations, each
     call's replans served by `retreat_straight`."""
     for _ in range(points):
-        state = sim.run_chunk(cfg, sp, tasks, state, chunk)
+        state = batch.run_chunk(cfg, sp, tasks, state, chunk)
         state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(state.t.shape[0]))
         yield state, tasks
 
@@ -33,10 +33,10 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
     import jax
     import jax.numpy as jnp
 
-    cfg = sim.SimConfig(model=sim.MODELS[model], max_skip=1)  # tick by tick: the 40 looks are spread over the run
+    cfg = batch.SimConfig(model=core.coordination.MODELS[model], max_skip=1)  # tick by tick: the 40 looks are spread over the run
     sp, tasks, cfg, state = _prepared(trials64[:32], cfg, jnp.float32)
-    book = jax.jit(jax.vmap(lambda s, t: sim.bookkeeping(s, t, sp, cfg.mode, cfg.model)))
-    due_fn = jax.jit(jax.vmap(lambda s: sim.booking_due(s, sp, cfg.model)))
+    book = jax.jit(jax.vmap(lambda s, t: core.bookkeeping.bookkeeping(cfg, sp, t, s)))
+    due_fn = jax.jit(jax.vmap(lambda s: batch.loop.booking_due(s, sp, cfg.model)))
     checked = events = 0
 
     def same_rows(a, b):  # field name -> per trial: is the field unchanged?
@@ -75,13 +75,13 @@ def test_state_invariants_the_tick_relies_on(trials64):
 
     off_v0_seen = estop_seen = 0
     with jax.enable_x64(True):  # the CPU's default precision, as `runner.simulate` runs it
-        sp, tasks, cfg, state = _prepared(trials64[:32], sim.SimConfig(max_skip=1), jnp.float64)
+        sp, tasks, cfg, state = _prepared(trials64[:32], batch.SimConfig(max_skip=1), jnp.float64)
         assert state.s.dtype == jnp.float64
         for state, _ in _through_a_run(sp, cfg, tasks, state):
             running = np.asarray(state.status) == st.RUNNING
             estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
             assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
-            off_v0 = np.asarray(state.mode) != sim.FREE
+            off_v0 = np.asarray(state.mode) != core.types.FREE
             is_slow = np.asarray(state.slow)[:, None] == np.arange(2)
             awaiting = np.asarray(state.pending)[:, None]
             assert not (off_v0 & ~is_slow & ~awaiting)[running].any(), "an arm off v0 that is neither slow nor re-anchored"
@@ -93,14 +93,14 @@ def test_state_invariants_the_tick_relies_on(trials64):
 @pytest.mark.parametrize("model,precision", [("vo", "float64"), ("vo", "float32"), ("independent", "float64"),
                                              ("hcsm", "float64"), ("sequential", "float64")])
 def test_fast_forward_changes_no_row(trials64, model, precision):
-    """Quiet ticks advanced at once (`sim.quiet_ticks`) give the rows of tick-by-tick
+    """Quiet ticks advanced at once (`batch.fast_forward.quiet_ticks`) give the rows of tick-by-tick
     stepping exactly, the separation minimum included; and the loop does skip."""
     import jax.numpy as jnp
 
     from bivo_jax import runner
 
     ids = np.arange(24)
-    cfg = lambda k: sim.SimConfig(model=sim.MODELS[model], max_skip=k)
+    cfg = lambda k: batch.SimConfig(model=core.coordination.MODELS[model], max_skip=k)
     stepped = run(trials64[:24], ids, cfg=cfg(1), precision=precision)
     skipped = run(trials64[:24], ids, cfg=cfg(512), precision=precision)
     for key, v in stepped.items():
@@ -111,7 +111,7 @@ def test_fast_forward_changes_no_row(trials64, model, precision):
         for k in (1, 512):
             sp, tasks, c, state = runner._prepare(stack_tasks(trials64[:24], 8), P, DEFAULT_SCENE.obstacles,
                                                   jnp.dtype(precision), cfg(k), 16)
-            clocks[k] = np.asarray(sim.run_chunk(c, sp, tasks, state, 1500).t).sum()
+            clocks[k] = np.asarray(batch.run_chunk(c, sp, tasks, state, 1500).t).sum()
     assert clocks[512] > 1.2 * clocks[1]
 
 
@@ -120,7 +120,7 @@ def test_quick_predictions_are_the_predictions_they_replace(trials64, dtype):
     """Wherever `_quick_run_start` holds, the search finds a run from k = 0 and `predict`
     gives the state `_predict_now` gives, field by field; it holds often along a run. In
     float32 too (the accelerators' precision), where the margins matter."""
-    cfg = sim.SimConfig()
+    cfg = batch.SimConfig()
     with runner._x64(dtype):
         _quick_predictions_match(trials64, cfg, np.dtype(dtype))
 
@@ -129,10 +129,10 @@ def _quick_predictions_match(trials64, cfg, dtype):
     import jax
 
     sp, tasks, cfg, state = _prepared(trials64, cfg, dtype)
-    quick_start = jax.jit(jax.vmap(sim._quick_run_start, in_axes=(0, None)))
-    search = jax.jit(jax.vmap(lambda x, t: sim.collision_run(sim._predict_setup(x), t, sp, cfg.arm_model)))
-    predict = jax.jit(jax.vmap(lambda x, t: sim.predict(x, t, sp, cfg.arm_model)))
-    predict_now = jax.jit(jax.vmap(sim._predict_now, in_axes=(0, None, 0, 0, 0)))
+    quick_start = jax.jit(jax.vmap(batch.quick._quick_run_start, in_axes=(0, None)))
+    search = jax.jit(jax.vmap(lambda x, t: core.predict.collision_run(core.predict.predict_setup(x), t, sp)))
+    predict = jax.jit(jax.vmap(lambda x, t: core.predict.predict(cfg, sp, t, x)))
+    predict_now = jax.jit(jax.vmap(batch.quick._predict_now, in_axes=(0, None, 0, 0, 0)))
     seen = 0
     for state, tasks in _through_a_run(sp, cfg, tasks, state, points=25, chunk=701):
         ok, slow = quick_start(state, sp)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from simkit import P, retreat_straight, run, straight_pick_and_place
 
-from bivo_jax import runner, sim
+from bivo_jax import batch, core, runner
 from bivo_jax import status as st
 from bivo_jax.runner import simulate
 from bivo_jax.scene import DEFAULT_SCENE
@@ -32,30 +32,30 @@ def test_same_rows_at_batch_sizes_1_7_64_and_two_chunk_lengths(trials64):
     other_chunk = run(trials64, ids, chunk=333)
     for key, v in whole.items():
         np.testing.assert_array_equal(other_chunk[key], v, err_msg=key)
-    few_slots = run(trials64, ids, cfg=sim.SimConfig(predict_slots=1))
+    few_slots = run(trials64, ids, cfg=batch.SimConfig(predict_slots=1))
     for key, v in whole.items():
         np.testing.assert_array_equal(few_slots[key], v, err_msg=f"{key} with one prediction slot")
-    tiers = run(trials64, ids, cfg=sim.SimConfig(predict_slots=1, slot_tiers=(1, 3, 50)))
+    tiers = run(trials64, ids, cfg=batch.SimConfig(predict_slots=1, slot_tiers=(1, 3, 50)))
     for key, v in whole.items():
         np.testing.assert_array_equal(tiers[key], v, err_msg=f"{key} with slot tiers 1, 3, 50")
-    never = run(trials64, ids, cfg=sim.SimConfig(skip_idle_slots=-1))  # the CPU skips idle slots by default
+    never = run(trials64, ids, cfg=batch.SimConfig(skip_idle_slots=-1))  # the CPU skips idle slots by default
     for key, v in whole.items():
         np.testing.assert_array_equal(never[key], v, err_msg=f"{key} with the slots' work in every iteration")
     for quick, what in ((-1, "without quick predictions"), (64, "with one quick-prediction slot")):
-        other = run(trials64, ids, cfg=sim.SimConfig(quick_divisor=quick))
+        other = run(trials64, ids, cfg=batch.SimConfig(quick_divisor=quick))
         for key, v in whole.items():
             np.testing.assert_array_equal(other[key], v, err_msg=f"{key} {what}")
     single = run(trials64, ids, precision="float32")  # the accelerators' precision, with and without quick slots
-    for key, v in run(trials64, ids, precision="float32", cfg=sim.SimConfig(quick_divisor=-1)).items():
+    for key, v in run(trials64, ids, precision="float32", cfg=batch.SimConfig(quick_divisor=-1)).items():
         np.testing.assert_array_equal(single[key], v, err_msg=f"{key} in float32 without quick predictions")
-    two_ticks = run(trials64, ids, cfg=sim.SimConfig(ticks_per_iteration=3))
+    two_ticks = run(trials64, ids, cfg=batch.SimConfig(ticks_per_iteration=3))
     for key, v in whole.items():
         np.testing.assert_array_equal(two_ticks[key], v, err_msg=f"{key} with 3 ticks per iteration")
     # the accelerators' automatic schedule (more slots, 4 motion ticks, later call ends), run here
-    acc = sim.auto_schedule("gpu")
+    acc = batch.auto_schedule("gpu")
     runner.SUSPEND_SHARE = acc["suspend_share"]
     try:
-        scheduled = run(trials64, ids, cfg=sim.SimConfig(slot_divisor=acc["slot_divisor"],
+        scheduled = run(trials64, ids, cfg=batch.SimConfig(slot_divisor=acc["slot_divisor"],
                                                          ticks_per_iteration=acc["ticks_per_iteration"]))
     finally:
         runner.SUSPEND_SHARE = None
@@ -79,21 +79,21 @@ def test_automatic_precision_is_the_backends_and_explicit_values_win(monkeypatch
 
 
 def test_automatic_schedule_is_the_backends_and_explicit_values_win():
-    cpu, acc = sim.auto_schedule("cpu"), sim.auto_schedule("gpu")
-    assert sim.auto_schedule("tpu") == acc != cpu
-    cfg = sim.SimConfig()
+    cpu, acc = batch.auto_schedule("cpu"), batch.auto_schedule("gpu")
+    assert batch.auto_schedule("tpu") == acc != cpu
+    cfg = batch.SimConfig()
     assert cfg.slot_divisor == 0 and cfg.ticks_per_iteration == 0  # automatic
     assert (cfg.divisor(), cfg.motion_ticks()) == (cpu["slot_divisor"], cpu["ticks_per_iteration"])  # tests run on CPU
     assert cfg.slots(1000) == -(-1000 // cpu["slot_divisor"]) and cfg.slots(3) == 1
-    mine = sim.SimConfig(slot_divisor=5, ticks_per_iteration=2)
+    mine = batch.SimConfig(slot_divisor=5, ticks_per_iteration=2)
     assert (mine.divisor(), mine.motion_ticks(), mine.slots(1000)) == (5, 2, 200)
-    assert sim.SimConfig(predict_slots=7).slots(1000) == 7
+    assert batch.SimConfig(predict_slots=7).slots(1000) == 7
     assert cfg.quick_slots(1000) == -(-1000 // cpu["quick_divisor"]) and cfg.quick_slots(3) == 1
-    assert sim.SimConfig(quick_divisor=-1).quick_slots(1000) == 0
-    assert sim.SimConfig(quick_divisor=10).quick_slots(95) == 10
+    assert batch.SimConfig(quick_divisor=-1).quick_slots(1000) == 0
+    assert batch.SimConfig(quick_divisor=10).quick_slots(95) == 10
     assert cfg.skips_idle_slots() is cpu["skip_idle_slots"] is True and acc["skip_idle_slots"] is False
-    assert sim.SimConfig(skip_idle_slots=-1).skips_idle_slots() is False
-    assert sim.SimConfig(skip_idle_slots=1).skips_idle_slots() is True
+    assert batch.SimConfig(skip_idle_slots=-1).skips_idle_slots() is False
+    assert batch.SimConfig(skip_idle_slots=1).skips_idle_slots() is True
 
 
 def test_idle_slots_are_skipped_by_a_branch_only_where_configured(trials64):
@@ -106,14 +106,14 @@ def test_idle_slots_are_skipped_by_a_branch_only_where_configured(trials64):
     def branches(cfg):
         sp, tasks, cfg, state = runner._prepare(stack_tasks(trials64[:16], 8), P, DEFAULT_SCENE.obstacles,
                                                 np.float32, cfg)
-        jaxpr = jax.make_jaxpr(lambda s: sim._iteration(cfg, sp, tasks, s))(state)
+        jaxpr = jax.make_jaxpr(lambda s: batch.loop._iteration(cfg, sp, tasks, s))(state)
         return sum(e.primitive.name == "cond" for e in jaxpr.jaxpr.eqns), jaxpr  # the iteration's own branches
 
-    off, _ = branches(sim.SimConfig(skip_idle_slots=-1))
-    on, jaxpr = branches(sim.SimConfig(skip_idle_slots=1))
+    off, _ = branches(batch.SimConfig(skip_idle_slots=-1))
+    on, jaxpr = branches(batch.SimConfig(skip_idle_slots=1))
     assert on == off + 2
-    tiers_off, _ = branches(sim.SimConfig(skip_idle_slots=-1, slot_tiers=(1, 4)))
-    tiers_on, _ = branches(sim.SimConfig(skip_idle_slots=1, slot_tiers=(1, 4)))
+    tiers_off, _ = branches(batch.SimConfig(skip_idle_slots=-1, slot_tiers=(1, 4)))
+    tiers_on, _ = branches(batch.SimConfig(skip_idle_slots=1, slot_tiers=(1, 4)))
     assert tiers_on == tiers_off + 1  # the quick slots' branch; each tier's own sits inside the tiers' switch
     idle = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "cond"
             and any(len(b.jaxpr.eqns) == 0 for b in e.params["branches"])]
@@ -123,11 +123,11 @@ def test_idle_slots_are_skipped_by_a_branch_only_where_configured(trials64):
 def test_second_call_does_not_recompile(trials64):
     tasks = trials64[:5]
     run(tasks, np.arange(5), chunk=500)
-    size = sim.run_chunk._cache_size()
+    size = batch.run_chunk._cache_size()
     # other parameter values, another chunk length: same compiled program
     simulate(stack_tasks(tasks, 8), P.replace(velocity_function="quadratic", reset_point="last", m=0.05),
              obstacles=DEFAULT_SCENE.obstacles, replanner=retreat_straight, chunk=700)
-    assert sim.run_chunk._cache_size() == size
+    assert batch.run_chunk._cache_size() == size
 
 
 def test_failed_leg_is_a_status_not_a_crash():
@@ -200,15 +200,15 @@ def test_straggler_compaction_changes_no_row(trials64, rows500, monkeypatch):
     monkeypatch.setattr(runner, "_take_rows", real_take)
     # the accelerators' stragglers: compacted batches fast-forward quiet ticks
     skips = []
-    real_chunk = sim.run_chunk
-    monkeypatch.setattr(sim, "run_chunk", lambda cfg, *a: (skips.append((a[2].t.shape[0], cfg.max_skip)),
+    real_chunk = batch.run_chunk
+    monkeypatch.setattr(batch, "run_chunk", lambda cfg, *a: (skips.append((a[2].t.shape[0], cfg.max_skip)),
                                                           real_chunk(cfg, *a))[1])
-    monkeypatch.setattr(runner, "STRAGGLER_MAX_SKIP", sim.FAST_FORWARD)
+    monkeypatch.setattr(runner, "STRAGGLER_MAX_SKIP", batch.FAST_FORWARD)
     fast = run(trials64, ids, chunk=500)
-    assert {k for b, k in skips if b == 64} == {1} and {k for b, k in skips if b < 64} == {sim.FAST_FORWARD}
+    assert {k for b, k in skips if b == 64} == {1} and {k for b, k in skips if b < 64} == {batch.FAST_FORWARD}
     for key, v in whole.items():
         np.testing.assert_array_equal(fast[key], v, err_msg=f"{key}, stragglers fast-forwarded")
-    assert runner._straggler_cfg(sim.SimConfig(max_skip=3)).max_skip == 3  # an explicit value wins
+    assert runner._straggler_cfg(batch.SimConfig(max_skip=3)).max_skip == 3  # an explicit value wins
 
 
 def test_stragglers_batch_compiled_ahead_in_the_background(trials64, monkeypatch):
@@ -228,7 +228,7 @@ def test_stragglers_batch_compiled_ahead_in_the_background(trials64, monkeypatch
 EXIT_SCRIPT = """
 import atexit, json, threading
 import jax
-from bivo_jax import runner, sim
+from bivo_jax import batch, core, runner
 from bivo_jax.params import Params
 from sweeps.gpu_throughput import RETREAT_STRAIGHT, vector_trials
 
@@ -238,7 +238,7 @@ jax.monitoring.register_event_duration_secs_listener(
     if name == "/jax/core/compile/backend_compile_duration" else None)
 
 
-class Gated:  # sim.run_chunk, whose compile ahead waits for the gate
+class Gated:  # batch.run_chunk, whose compile ahead waits for the gate
     def __init__(self, f):
         self.f = f
 
@@ -250,7 +250,7 @@ class Gated:  # sim.run_chunk, whose compile ahead waits for the gate
         return self.f.lower(*a, **k)
 
 
-sim.run_chunk = Gated(sim.run_chunk)
+batch.run_chunk = Gated(batch.run_chunk)
 runner.COMPACT_MIN, runner.PRECOMPILE_STRAGGLERS = 16, True
 arrs, scene = vector_trials(32, 2)
 fin = runner.simulate(arrs, Params(), obstacles=scene.obstacles, replanner=RETREAT_STRAIGHT, precision="float32")
@@ -309,7 +309,7 @@ def _precompiled_call_compiles_nothing(arrs, monkeypatch):
         rows = np.arange(0, 64, 64 // size).astype(np.int32)
         small_state, small_tasks = runner._take_rows(state, tasks, rows)
         del compiled[:]
-        out = sim.run_chunk(runner._straggler_cfg(cfg), sp, small_tasks, small_state, 7, np.int32(3))
+        out = batch.run_chunk(runner._straggler_cfg(cfg), sp, small_tasks, small_state, 7, np.int32(3))
         jax.block_until_ready(out)
         assert not [c for c in compiled if "run_chunk" in c[1]], compiled
     finally:
@@ -381,13 +381,13 @@ def test_rows_do_not_depend_on_the_device_count(trials64, rows500, monkeypatch):
     monkeypatch.setattr(runner, "COMPACT_MIN", 16)
     monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
     calls = []  # (rows, cfg.devices, devices holding the state) of every device call
-    real_chunk = sim.run_chunk
+    real_chunk = batch.run_chunk
 
     def chunk(cfg, sp, tasks, state, *a):
         calls.append((state.t.shape[0], cfg.devices, len(state.t.sharding.device_set)))
         return real_chunk(cfg, sp, tasks, state, *a)
 
-    monkeypatch.setattr(sim, "run_chunk", chunk)
+    monkeypatch.setattr(batch, "run_chunk", chunk)
     late = LateReplanner(seed=5)
     got = simulate(stack_tasks(trials64[:63], 8), P, obstacles=DEFAULT_SCENE.obstacles, replanner=late,
                    trial_ids=np.arange(63), chunk=500, devices=2)
@@ -411,15 +411,15 @@ def test_split_device_call_is_each_devices_rows_run_alone(trials64):
 
     def prepared(n):
         arrs = stack_tasks(trials64[:64] * n, 8)
-        return runner._prepare(arrs, P, DEFAULT_SCENE.obstacles, np.float32, sim.SimConfig())
+        return runner._prepare(arrs, P, DEFAULT_SCENE.obstacles, np.float32, batch.SimConfig())
 
     sp_h, tasks_h, cfg1, state_h = prepared(1)
     sp, tasks, _, state = prepared(2)
     cfg2 = dataclasses.replace(cfg1, devices=2)
     copy = lambda s: jax.tree.map(lambda x: x.copy(), s)
-    split = lambda: sim.place(copy(state), 2)
-    t2 = sim.place(tasks, 2)
-    alone = sim.run_chunk(cfg1, sp_h, tasks_h, copy(state_h), 300)
+    split = lambda: batch.place(copy(state), 2)
+    t2 = batch.place(tasks, 2)
+    alone = batch.run_chunk(cfg1, sp_h, tasks_h, copy(state_h), 300)
     assert int(np.sum(np.asarray(alone.t))) > 0
 
     def same(got):
@@ -427,15 +427,15 @@ def test_split_device_call_is_each_devices_rows_run_alone(trials64):
         for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(got)):
             np.testing.assert_array_equal(np.concatenate([np.asarray(a)] * 2), np.asarray(b))
 
-    same(sim.run_chunk(cfg2, sp, t2, split(), 300))
-    compiled = sim.run_chunk.lower(cfg2, sp, t2, split(), 300).compile()
+    same(batch.run_chunk(cfg2, sp, t2, split(), 300))
+    compiled = batch.run_chunk.lower(cfg2, sp, t2, split(), 300).compile()
     assert len(compiled.compiled) == 2 and compiled.cost_analysis() is not None
     same(compiled(sp, t2, split(), 300))
     # one limit per device: device 0's rows stop at their first suspension, device 1's run on
-    i_stop, stop = sim.run_chunk_counted(cfg1, sp_h, tasks_h, copy(state_h), 5000, np.int32(1))
-    i_on, on = sim.run_chunk_counted(cfg1, sp_h, tasks_h, copy(state_h), 5000, np.int32(10**6))
+    i_stop, stop = batch.run_chunk_counted(cfg1, sp_h, tasks_h, copy(state_h), 5000, np.int32(1))
+    i_on, on = batch.run_chunk_counted(cfg1, sp_h, tasks_h, copy(state_h), 5000, np.int32(10**6))
     assert int(i_stop) < int(i_on)
-    i2, c2 = sim.run_chunk_counted(cfg2, sp, t2, split(), 5000, np.array([1, 10**6], np.int32))
+    i2, c2 = batch.run_chunk_counted(cfg2, sp, t2, split(), 5000, np.array([1, 10**6], np.int32))
     assert int(i2) == int(i_on)  # the most any device ran
     np.testing.assert_array_equal(np.asarray(c2.t), np.concatenate([np.asarray(stop.t), np.asarray(on.t)]))
 
@@ -477,9 +477,9 @@ def test_slot_tiers_serve_every_due_trial_at_once(trials64):
     served = {}
     for tiers in ((1,), (1, 4, 16)):
         sp, tasks, cfg, state = runner._prepare(arrs, P, DEFAULT_SCENE.obstacles, np.float32,
-                                                sim.SimConfig(predict_slots=1, slot_tiers=tiers))
+                                                batch.SimConfig(predict_slots=1, slot_tiers=tiers))
         assert cfg.tiers(16) == tuple(sorted(set(min(16, m) for m in tiers)))
-        state = sim.run_chunk(cfg, sp, tasks, state, 1)
+        state = batch.run_chunk(cfg, sp, tasks, state, 1)
         served[tiers] = int(np.sum(np.asarray(state.predictions)))
     assert served[(1,)] == 1
     assert served[(1, 4, 16)] == 16
@@ -492,13 +492,13 @@ def test_early_stop_for_suspended_trials_changes_no_row(trials64, monkeypatch):
 
     ids = np.arange(64)
     calls = []
-    real = sim.run_chunk
+    real = batch.run_chunk
 
     def counting(*a):
         calls.append(a[-1])
         return real(*a)
 
-    monkeypatch.setattr(sim, "run_chunk", counting)
+    monkeypatch.setattr(batch, "run_chunk", counting)
     monkeypatch.setattr(runner, "SUSPEND_SHARE", 10**6)  # stop as soon as one trial waits
     eager = run(trials64, ids, chunk=5000)
     n_eager = len(calls)
@@ -512,7 +512,7 @@ def test_early_stop_for_suspended_trials_changes_no_row(trials64, monkeypatch):
 
 
 def test_device_path_table_is_the_padded_legs_then_the_replan_slots(trials64):
-    """`sim.to_device_tasks` pads on the device: each leg's own points then its last point
+    """`batch.to_device_tasks` pads on the device: each leg's own points then its last point
     repeated (arc lengths inf), then per arm a replan slot holding its start (0, 0, inf...),
     exactly as a NumPy fill of the table gives."""
     import jax
@@ -520,7 +520,7 @@ def test_device_path_table_is_the_padded_legs_then_the_replan_slots(trials64):
     arrs = stack_tasks(trials64[:5], 4)
     for w in (4, 8):
         with jax.enable_x64(True):
-            tasks = sim.to_device_tasks(arrs, np.float64, w)
+            tasks = batch.to_device_tasks(arrs, np.float64, w)
         b, n_leg, n = arrs.legs_pts.shape[:3]
         pts = np.empty((b, n_leg + 2, w, 3))
         pts[:, :n_leg, :n] = arrs.legs_pts
@@ -532,7 +532,7 @@ def test_device_path_table_is_the_padded_legs_then_the_replan_slots(trials64):
         np.testing.assert_array_equal(np.asarray(tasks.paths_pts), pts)
         np.testing.assert_array_equal(np.asarray(tasks.paths_cum), cum)
         assert np.asarray(tasks.paths_n)[:, n_leg:].tolist() == [[2, 2]] * b
-    assert sim.to_device_tasks(arrs, np.float32, 8).paths_pts.dtype == np.float32
+    assert batch.to_device_tasks(arrs, np.float32, 8).paths_pts.dtype == np.float32
 
 
 def test_padded_polylines_equal_one_by_one():
@@ -573,10 +573,10 @@ def test_serving_answers_each_suspended_trial():
     b = 40
     arrs, sc = vector_trials(b, P.n_objects, seed=2)
     sp, tasks, cfg, state = runner._prepare(arrs, P, sc.obstacles, np.dtype("float32"), None)
-    state = sim.run_chunk(cfg, sp, tasks, state, 50)
+    state = batch.run_chunk(cfg, sp, tasks, state, 50)
     rows = np.arange(b)
     asks = rows % 5 != 4
-    kind = np.where(rows % 3 == 0, sim.REQ_DONE_ARM, sim.REQ_DEADLOCK)
+    kind = np.where(rows % 3 == 0, core.types.REQ_DONE_ARM, core.types.REQ_DEADLOCK)
     arm = rows % 2
     state = state.replace(status=jnp.where(asks, st.SUSPENDED, state.status).astype(state.status.dtype),
                           req_kind=jnp.asarray(kind, state.req_kind.dtype), req_arm=jnp.asarray(arm, state.req_arm.dtype))
@@ -597,7 +597,7 @@ def test_serving_answers_each_suspended_trial():
         if not asks[i]:
             assert after.status[i] == before.status[i] and after.n_replans[i] == before.n_replans[i]
         elif (i + 100) % 7 == 0:
-            assert after.status[i] == (st.PLANNING_FAILED if kind[i] == sim.REQ_DONE_ARM else st.UNRESOLVED_DEADLOCK)
+            assert after.status[i] == (st.PLANNING_FAILED if kind[i] == core.types.REQ_DONE_ARM else st.UNRESOLVED_DEADLOCK)
             assert after.end_tick[i] == before.t[i]
         else:
             assert after.status[i] == st.RUNNING and after.path[i, arm[i]] == n_leg + arm[i]
@@ -623,9 +623,9 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
     b = 24
     arrs, sc = vector_trials(b, P.n_objects, seed=5)
     sp, tasks, cfg, state = runner._prepare(arrs, P, sc.obstacles, np.dtype("float32"), None)
-    state = sim.run_chunk(cfg, sp, tasks, state, 30)
+    state = batch.run_chunk(cfg, sp, tasks, state, 30)
     rows = np.arange(b)
-    kind = np.where(rows % 3 == 0, sim.REQ_DONE_ARM, sim.REQ_DEADLOCK)
+    kind = np.where(rows % 3 == 0, core.types.REQ_DONE_ARM, core.types.REQ_DEADLOCK)
     state = state.replace(status=jnp.where(rows % 4 != 1, st.SUSPENDED, state.status).astype(state.status.dtype),
                           req_kind=jnp.asarray(kind, state.req_kind.dtype),
                           req_arm=jnp.asarray(rows % 2, state.req_arm.dtype),
@@ -714,12 +714,12 @@ def test_batch_ranges_are_the_fewest_and_as_equal_as_can_be():
 
 def test_device_calls_take_the_backends_chunk_unless_given(trials64, monkeypatch):
     chunks = []
-    real_chunk = sim.run_chunk
-    monkeypatch.setattr(sim, "run_chunk", lambda cfg, sp, tasks, state, chunk, *a: (
+    real_chunk = batch.run_chunk
+    monkeypatch.setattr(batch, "run_chunk", lambda cfg, sp, tasks, state, chunk, *a: (
         chunks.append(int(chunk)), real_chunk(cfg, sp, tasks, state, chunk, *a))[1])
     ids = np.arange(2)
     default = run(trials64[:2], ids)
-    assert set(chunks) == {sim.auto_schedule("cpu")["chunk"]} and len(chunks) > 1
+    assert set(chunks) == {batch.auto_schedule("cpu")["chunk"]} and len(chunks) > 1
     chunks.clear()
     given = run(trials64[:2], ids, chunk=3000)
     assert set(chunks) == {3000}

@@ -1,0 +1,28 @@
+"""The one-trial core of the simulator (SPEC §3–§6): no batch axis anywhere.
+
+Every stage is a pure function `stage(structure, sp, task, state) -> state` of one
+trial (the MJX shape: static structure, traced parameters, data):
+
+| module        | owns                                                               |
+|---------------|--------------------------------------------------------------------|
+| `structure`   | `Structure`: the static mode, coordination model, DONE-arm replan    |
+| `types`       | `SimParams` (traced), `Task`, `State`; enums, tolerances             |
+| `coordination`| the coordination models (SPEC §7), a registry of hooks               |
+| `arms`        | the arm model interface (`ArmModel`) and SPEC's `PointArms`          |
+| `geometry`    | arc-length lookup on the padded path table; written-out norms        |
+| `velocity`    | the velocity functions d(x) (SPEC §6)                                |
+| `state`       | `init_state` and the masked updates the stages write with            |
+| `bookkeeping` | step (1): leg ends, pauses, leg starts, claims, completion, timeout  |
+| `predict`     | step (2): the collision run (SPEC §5) and the response to it         |
+| `advance`     | steps (3)–(8): e-stop, velocity, hold, move, metrics, reset, deadlock |
+| `step`        | `step`: one tick of one trial, the stages composed                   |
+| `rollout`     | `rollout`: a fixed horizon of `step`s that `jax.grad` passes through  |
+
+The batch layer (`bivo_jax.batch`) runs the same stages over a batch, with slots,
+quick predictions and fast-forwarding for speed; the core does not know it exists.
+"""
+
+from .rollout import rollout
+from .step import step
+
+__all__ = ["rollout", "step"]

@@ -1,0 +1,197 @@
+"""SPEC §6 steps (3)–(8): one tick's motion, then the clock moves on.
+
+| step | what `advance` does                                                        |
+|------|----------------------------------------------------------------------------|
+| (3)  | e-stop on the positions at the start of the tick (adjusted / proximity)   |
+| (4)  | step lengths from the velocity functions, then the fast-arm hold           |
+| (5)  | move                                                                       |
+| (6)  | metrics: collision onsets, separation minimum, NaN guard (`_metrics`)      |
+| (7)  | velocity reset: the fast arm reached its collision point                   |
+| (8)  | deadlock timer; a deadlock suspends the trial with a request to the host   |
+
+The motion never gathers from the path table: each arm keeps the segment it is on
+(`State.seg_*`); a step that would leave it is not taken, and the trial waits for
+`refresh_segments` to look up the segment at the arc length it wanted (`seg_want`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import status as st
+from .geometry import dist, on_segment, path_segment
+from .predict import choose_slow_arm
+from .state import finish, merge, pick
+from .structure import Structure
+from .types import ARRIVAL_TOL, MOVE, REQ_DEADLOCK, SimParams, State, Task
+from .velocity import arc_after
+
+
+def cached_points(st_: State, new_s: jax.Array, need: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Both arms' positions at arc lengths new_s from their cached segments, and
+    whether an arm that needs its position (`need`) is off its segment (a miss:
+    the tick waits for the lookup). A non-finite arc length is never a miss: its
+    NaN position ends the trial as a numerical error."""
+    seg = (st_.seg_a, st_.seg_b, st_.seg_c0, st_.seg_c1)
+    pos = jax.vmap(on_segment)(seg, new_s)
+    hit = (st_.seg_lo <= new_s) & (new_s < st_.seg_hi)
+    return pos, jnp.any(need & jnp.isfinite(new_s) & ~hit)
+
+
+def refresh_segments(st_: State, task: Task) -> State:
+    """The gathered step's lookup for a tick that missed: each arm's segment at seg_want."""
+    segs = [path_segment(task, st_.path[a], st_.seg_want[a]) for a in range(2)]
+    new = st_.replace(**{f"seg_{n}": jnp.stack([g[i] for g in segs]) for i, n in enumerate(("a", "b", "c0", "c1", "lo",
+                                                                                               "hi"))},
+                      seg_due=jnp.asarray(False))
+    return merge(st_.seg_due, new, st_)
+
+
+def _stop(st_: State, a, where) -> State:
+    """E-stop arm a (traced index) where `where`; count a new e-stop episode."""
+    hit = jnp.arange(2) == a
+    new_ep = where & ~pick(st_.estop, a) & ~pick(st_.estop_episode, a)
+    return st_.replace(
+        estop=st_.estop | (hit & where),
+        estop_episode=st_.estop_episode | (hit & where),
+        emergency_stops=st_.emergency_stops + new_ep,
+    )
+
+
+def _step_targets(st_: State, sp: SimParams, k: jax.Array, coordinate: bool, ready: jax.Array):
+    """Where each moving arm's velocity function puts it after k more ticks (arc
+    length, position from its cached segment), and whether the tick is taken
+    (`live`: ready, and no moving arm leaves its cached segment) or waits for the
+    lookup (`wait`). Steps (3)–(4) change none of the function's inputs, so an
+    arm's target is known before them; an arm they stop simply does not move."""
+    moving = st_.phase == MOVE
+    new_s = jnp.where(moving, arc_after(st_, st_.x + k, sp, coordinate), st_.s)
+    new_pos, miss = cached_points(st_, new_s, moving)
+    return new_s, new_pos, ready & ~miss, ready & miss
+
+
+def _taken(st_: State, new: State, live: jax.Array, wait: jax.Array, new_s: jax.Array, k: jax.Array) -> State:
+    """The end of a tick: the clock moves on by k where it was taken; a waiting
+    trial asks for the segments at its targets."""
+    return new.replace(t=st_.t + live * k, booked=st_.booked & ~live, seg_due=wait,
+                       seg_want=jnp.where(wait, new_s, st_.seg_want))
+
+
+def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None, window_min=None,
+            ready=True) -> State:
+    """SPEC §6 steps (3)–(8), then the clock moves on: by one tick, or by k ticks that
+    provably change nothing but the arms' positions (the batch layer's fast-forward,
+    `batch.fast_forward.quiet_ticks`, which also gives window_min, the smallest
+    separation of the ticks it skips).
+
+    Only where `ready` and no moving arm leaves its cached segment (`_step_targets`)
+    is the tick taken; elsewhere every update is masked out where it is made (a
+    select of the whole state afterwards would cost a third of the tick) and a
+    trial whose arm left its segment is marked `seg_due`.
+
+    The baselines of SPEC §7 (a model that does not `coordinate`): no e-stop, hold, reset or deadlock;
+    the arms only move and are measured.
+    """
+    with jax.named_scope("advance"):
+        coordinate = structure.model.coordinates
+        if k is None:
+            k, window_min = jnp.int32(1), jnp.asarray(jnp.inf, st_.s.dtype)
+        target_s, target_pos, live, wait = _step_targets(st_, sp, k, coordinate, ready)
+        if not coordinate:
+            return _advance_free(st_, sp, k, window_min, target_s, target_pos, live, wait)
+        st0 = st_
+        moving = st_.phase == MOVE
+        # (3) emergency stop on the positions at the start of the tick
+        sep = sp.arms.separation(st_.pos)
+        # the adjusted trials' rule (the slow arm stops within the safety radius) and the
+        # others' (a proximity release, then a proximity stop) never meet in one trial, so
+        # the two stops are one `_stop` of the arm each rule picks
+        adj = st_.slow >= 0
+        adj_stop = adj & (sep <= sp.safety_radius) & live
+        release = ~adj & (st_.prox_arm >= 0) & (sep > sp.detection_range) & live
+        st_ = st_.replace(
+            estop=jnp.where(release, st_.estop & (jnp.arange(2) != st_.prox_arm), st_.estop),
+            prox_arm=jnp.where(release, -1, st_.prox_arm),
+        )
+        cand = choose_slow_arm(st_)
+        prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & pick(moving, cand)
+        prox &= live
+        st_ = _stop(st_, jnp.where(adj, st_.slow, cand), adj_stop | prox)
+        st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=jnp.where(live, sep, st_.prev_sep))
+        # (4) step lengths from the velocity functions, then the fast-arm hold
+        # (an arm that cannot move is never held, so the hold reads its target only where it can)
+        can = moving & ~st_.estop & live
+        d_next, d_now = dist(target_pos, st_.pos[::-1]), dist(st_.pos[0], st_.pos[1])  # d_now: the same for both arms
+        held = can & st_.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
+        # (5) move
+        go = can & ~held
+        advanced = go & (target_s > st_.s)
+        st_ = st_.replace(
+            x=st_.x + go * k,
+            s=jnp.where(go, target_s, st_.s),
+            pos=jnp.where(go[:, None], target_pos, st_.pos),
+            held=jnp.where(live, held, st_.held),
+            estop_episode=st_.estop_episode & ~advanced,
+        )
+        # (6) metrics
+        st_ = _metrics(st_, sp, k, window_min, live)
+        # (7) velocity reset: the fast arm advanced to or past its collision point
+        slow = st_.slow
+        fast = jnp.clip(1 - slow, 0, 1)
+        reached = pick(st_.s, fast) >= st_.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
+        reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & pick(advanced, fast) & reached
+        safe_slow = jnp.clip(slow, 0, 1)
+        # The slow arm's return to v0 is not written here: the prediction the reset asks for
+        # (`pending`) re-anchors every arm not at v0 (`predict_setup`) before the trial moves
+        # again, with the same values, and nothing before it reads the anchor. Writing it here
+        # too would cost five selects over the whole batch on every tick.
+        st_ = st_.replace(
+            estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop),
+            slow=jnp.where(reset, -1, st_.slow),
+            c_fast=jnp.where(reset, jnp.inf, st_.c_fast),
+            pending=st_.pending | reset,
+        )
+        # (8) deadlock timer: one arm stopped by the safety rule, the other held by it
+        blocked = (st_.estop[0] & st_.held[1]) | (st_.estop[1] & st_.held[0])
+        dl = jnp.where(live, jnp.where(blocked, st_.deadlock_ticks + 1, 0), st_.deadlock_ticks)
+        deadlock = (dl >= sp.deadlock_ticks) & (st_.status == st.RUNNING) & live
+        stopped = jnp.where(st_.estop[0], 0, 1).astype(jnp.int32)
+        st_ = st_.replace(
+            deadlock_ticks=jnp.where(deadlock, 0, dl),
+            velocity_adjustments=st_.velocity_adjustments - (deadlock & (st_.episode_arm >= 0)),
+            episode_arm=jnp.where(deadlock, -1, st_.episode_arm),
+            status=jnp.where(deadlock, st.SUSPENDED, st_.status),
+            req_kind=jnp.where(deadlock, REQ_DEADLOCK, st_.req_kind),
+            req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
+        )
+        return _taken(st0, st_, live, wait, target_s, k)
+
+
+def _advance_free(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
+                  target_s: jax.Array, target_pos: jax.Array, live: jax.Array, wait: jax.Array) -> State:
+    go = (st_.phase == MOVE) & live
+    new = st_.replace(x=st_.x + go * k, s=jnp.where(go, target_s, st_.s),
+                      pos=jnp.where(go[:, None], target_pos, st_.pos))
+    new = _metrics(new, sp, k, window_min, live)
+    return _taken(st_, new, live, wait, target_s, k)
+
+
+def _metrics(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
+             live=True) -> State:
+    """SPEC §6 step (6) at the end of tick t+k-1: collision onsets, separation minimum
+    (window_min: that of the ticks a fast-forward skipped), NaN guard; only where
+    the tick is taken (`live`)."""
+    sep = sp.arms.separation(st_.pos)
+    finite = jnp.isfinite(sep)  # as the oracle: a NaN or infinite coordinate makes the separation so
+    st_ = finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite & live)
+    colliding = sep < sp.collision_distance
+    env = sp.arms.env_collision(st_.pos, sp)
+    return st_.replace(
+        min_separation=jnp.where(live, jnp.minimum(jnp.minimum(st_.min_separation, sep), window_min),
+                                 st_.min_separation),
+        collisions_arm_arm=st_.collisions_arm_arm + (colliding & ~st_.in_collision & live),
+        in_collision=jnp.where(live, colliding, st_.in_collision),
+        collisions_arm_env=st_.collisions_arm_env + jnp.sum(env & ~st_.in_env & live),
+        in_env=jnp.where(live, env, st_.in_env),
+    )

@@ -1,0 +1,136 @@
+"""SPEC §6 step (1): task bookkeeping — leg ends, pauses, leg starts, object claims,
+then trial completion and timeout.
+
+| function        | what it does                                                          |
+|-----------------|-----------------------------------------------------------------------|
+| `bookkeeping`   | the stage, arm 1 before arm 2 (one loop body with a traced arm index)  |
+
+The coordination model acts through its hooks (`coordination.CoordinationModel`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import status as st
+from ..tasks import KIND_TO_BOWL, KIND_TO_HOME, PICK_AND_PLACE
+from .geometry import dist
+from .state import anchor, finish, set_row
+from .coordination import CoordinationModel
+from .structure import Structure
+from .types import ARRIVAL_TOL, DONE, MOVE, PAUSE, SimParams, State, Task
+
+
+# ---- (1) bookkeeping ----------------------------------------------------------------
+
+
+def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mode: int,
+                  model: CoordinationModel) -> State:
+    t = st_.t
+    # every write below is masked by an event of a running trial not yet booked this tick
+    running = (st_.status == st.RUNNING) & ~st_.booked
+    p_steps = task.script_legs.shape[1]
+    n_obj = task.objects.shape[0]
+    # leg end
+    arrived = running & (st_.phase[a] == MOVE) & (st_.path_len[a] - st_.s[a] <= ARRIVAL_TOL)
+    last_pt = st_.goal[a]
+    st_ = st_.replace(
+        s=set_row(st_.s, a, st_.path_len[a], arrived),
+        pos=set_row(st_.pos, a, last_pt, arrived),
+        episode_arm=jnp.where(arrived & (st_.episode_arm == a), -1, st_.episode_arm),
+        c_fast=jnp.where(arrived & (st_.slow == a), jnp.inf, st_.c_fast),
+        slow=jnp.where(arrived & (st_.slow == a), -1, st_.slow),
+        estop=set_row(st_.estop, a, False, arrived),
+        prox_arm=jnp.where(arrived & (st_.prox_arm == a), -1, st_.prox_arm),
+        pending=st_.pending | arrived,
+    )
+    st_ = anchor(st_, a, arrived)
+    kind = st_.kind[a]
+    if mode == PICK_AND_PLACE:
+        # a model's cycles may end at home, where the arm waits for its next turn
+        to_done = (kind == KIND_TO_HOME) & model.ends_at_home
+        pause = jnp.where(kind == KIND_TO_HOME, 0, sp.pause_ticks)
+        st_ = st_.replace(carrying=set_row(st_.carrying, a, -1, arrived & (kind == KIND_TO_BOWL)))
+    else:
+        step = st_.script_step[a]
+        nxt = jnp.minimum(step + 1, p_steps - 1)
+        to_done = (step + 1 >= p_steps) | (task.script_legs[a, nxt] < 0)
+        pause = task.script_pauses[a, jnp.clip(step, 0, p_steps - 1)]
+    st_ = st_.replace(
+        phase=set_row(st_.phase, a, jnp.where(to_done, DONE, PAUSE), arrived),
+        pause_end=set_row(st_.pause_end, a, t + pause, arrived & ~to_done),
+    )
+    if model.on_arrival_home is not None:
+        st_ = model.on_arrival_home(st_, a, arrived & (kind == KIND_TO_HOME))
+    # pause end: start the next leg
+    begin = running & (st_.phase[a] == PAUSE) & (t >= st_.pause_end[a])
+    if mode == PICK_AND_PLACE:
+        carrying = st_.carrying[a]
+        dropped = begin & (st_.kind[a] == KIND_TO_BOWL) & (t == st_.pause_end[a])  # a drop ends now
+        if model.on_drop_end is not None:
+            st_ = model.on_drop_end(st_, a, dropped)
+        if model.start_blocked is not None:
+            begin = begin & ~model.start_blocked(st_)[a]
+        d_obj = dist(task.objects, st_.pos[a][None, :])
+        d_obj = jnp.where(st_.claimed, jnp.inf, d_obj)
+        if model.claimable is not None:
+            d_obj = jnp.where(model.claimable(task, a), d_obj, jnp.inf)
+        best = jnp.argmin(d_obj).astype(jnp.int32)
+        have = jnp.isfinite(d_obj[best])
+        at_home = (st_.leg[a] < 0) | (st_.kind[a] == KIND_TO_HOME)
+        if model.claims_only_at_home:
+            have = have & at_home  # after a drop it goes home first
+        claim = begin & (carrying < 0) & have
+        leg = jnp.where(
+            carrying >= 0,
+            2 * n_obj + carrying,
+            jnp.where(have, jnp.where(at_home, a * n_obj + best, 3 * n_obj + best), jnp.where(at_home, -1, 4 * n_obj + a)),
+        )
+        st_ = st_.replace(
+            claimed=st_.claimed.at[best].set(st_.claimed[best] | claim),
+            carrying=set_row(st_.carrying, a, best, claim),
+        )
+        if model.on_bowl_leg is not None:
+            st_ = model.on_bowl_leg(st_, a, begin & (carrying >= 0) & task.legs_ok[leg])
+    else:
+        step = st_.script_step[a] + 1
+        leg = jnp.where(step < p_steps, task.script_legs[a, jnp.minimum(step, p_steps - 1)], -1)
+        st_ = st_.replace(script_step=set_row(st_.script_step, a, step, begin))
+    leg = leg.astype(jnp.int32)
+    done = begin & (leg < 0)
+    safe_leg = jnp.maximum(leg, 0)
+    failed = begin & (leg >= 0) & ~task.legs_ok[safe_leg]
+    start = begin & (leg >= 0) & ~failed
+    st_ = finish(st_, st.PLANNING_FAILED, t, failed)
+    st_ = st_.replace(
+        phase=set_row(st_.phase, a, jnp.where(done, DONE, MOVE), done | start),
+        leg=set_row(st_.leg, a, leg, start),
+        path=set_row(st_.path, a, safe_leg, start),
+        path_len=set_row(st_.path_len, a, task.paths_len[safe_leg], start),
+        goal=set_row(st_.goal, a, task.paths_pts[safe_leg, task.paths_n[safe_leg] - 1], start),
+        kind=set_row(st_.kind, a, task.leg_kind[safe_leg], start),
+        s=set_row(st_.s, a, 0, start),
+        done_replanned=set_row(st_.done_replanned, a, False, start),
+        pos=set_row(st_.pos, a, task.paths_pts[safe_leg, 0], start),
+        pending=st_.pending | done | start,
+        seg_lo=set_row(st_.seg_lo, a, jnp.inf, start),
+        seg_hi=set_row(st_.seg_hi, a, -jnp.inf, start),
+    )
+    return anchor(st_, a, start)
+
+
+def bookkeeping(structure: Structure, sp: SimParams, task: Task, st_: State) -> State:
+    """SPEC §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
+    with jax.named_scope("bookkeeping"):
+        mode, model = structure.mode, structure.model
+        run_it = ~st_.booked & (st_.status == st.RUNNING)
+        # arm 1, then arm 2, as one loop body with a traced arm index: the state machine is
+        # compiled once instead of twice (a third of the loop's compile), and runs faster too.
+        # Every write is masked by `run_it` where it is made (`_bookkeep_arm`'s events), so a
+        # trial already booked or not running comes out unchanged without a select of every field.
+        new = jax.lax.fori_loop(0, 2, lambda a, s: _bookkeep_arm(s, a, task, sp, mode, model), st_)
+        both_done = jnp.all(new.phase == DONE)
+        new = finish(new, st.OK, new.t, both_done & run_it)
+        new = finish(new, st.TIMEOUT, new.t, (new.t >= sp.max_ticks) & run_it)
+        return new.replace(booked=st_.booked | run_it)

@@ -1,0 +1,135 @@
+"""A trial's initial state and the small masked updates every stage writes it with.
+
+| function  | what it does                                                        |
+|-----------|---------------------------------------------------------------------|
+| `init_state` | the state at tick 0 (SPEC §6: both arms paused at their starts)  |
+| `set_row`  | one arm's row of a per-arm field, as a select                      |
+| `anchor`   | an arm's new anchor (s = anchor_s + d(x)), mode and mu            |
+| `pick`     | one arm's row for a traced arm index, as a select                  |
+| `finish`   | the trial's status and end tick, once                              |
+| `merge`, `lanes` | `new` where a mask holds, leaf by leaf                       |
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import status as st
+from ..tasks import KIND_SCRIPTED, PICK_AND_PLACE
+from .geometry import dist
+from .types import COUNTERS, FREE, PAUSE, SimParams, State, Task
+
+
+# ---- state construction -----------------------------------------------------------
+
+
+def init_state(task: Task, sp: SimParams, mode: int) -> State:
+    dtype = task.paths_pts.dtype
+    n = task.objects.shape[0]
+    n_leg = task.legs_ok.shape[0]
+    z2f = jnp.zeros(2, dtype)
+    z2i = jnp.zeros(2, jnp.int32)
+    f2 = jnp.zeros(2, bool)
+    pause_end = task.initial_pause if mode != PICK_AND_PLACE else z2i
+    i0 = jnp.asarray(0, jnp.int32)
+    inf = jnp.asarray(jnp.inf, dtype)
+    return State(
+        phase=jnp.full(2, PAUSE, jnp.int32),
+        pause_end=pause_end.astype(jnp.int32),
+        leg=jnp.full(2, -1, jnp.int32),
+        path=jnp.asarray([n_leg, n_leg + 1], jnp.int32),  # the replan slots hold the starts
+        path_len=z2f,
+        goal=task.start,
+        kind=jnp.full(2, KIND_SCRIPTED, jnp.int32),
+        anchor_s=z2f,
+        x=z2i,
+        mode=z2i,
+        mu=z2f,
+        vf_aux=z2f,
+        s=z2f,
+        pos=task.start,
+        estop=f2,
+        estop_episode=f2,
+        held=f2,
+        script_step=jnp.full(2, -1, jnp.int32),
+        carrying=jnp.full(2, -1, jnp.int32),
+        done_replanned=f2,
+        claimed=jnp.zeros(n, bool),
+        bowl_lock=jnp.asarray(-1, jnp.int32),
+        turn=i0,
+        t=i0,
+        status=jnp.asarray(st.RUNNING, jnp.int32),
+        end_tick=i0,
+        slow=jnp.asarray(-1, jnp.int32),
+        c_fast=inf,
+        episode_arm=jnp.asarray(-1, jnp.int32),
+        prox_arm=jnp.asarray(-1, jnp.int32),
+        # the separation the tick-0 safety check compares against: arms that start within
+        # r_s have not come within it (SPEC §6), so they are not stopped for it
+        prev_sep=dist(task.start[0], task.start[1]),
+        deadlock_ticks=i0,
+        in_collision=jnp.asarray(False),
+        in_env=f2,
+        pending=jnp.asarray(False),
+        booked=jnp.asarray(False),
+        req_kind=i0,
+        req_arm=i0,
+        req_size=jnp.asarray(0, dtype),
+        n_replans=i0,
+        **{c: i0 for c in COUNTERS},
+        marks_hit=i0,
+        min_separation=dist(task.start[0], task.start[1]),
+        seg_a=jnp.zeros((2, 3), dtype),
+        seg_b=jnp.zeros((2, 3), dtype),
+        seg_c0=z2f,
+        seg_c1=z2f,
+        seg_lo=jnp.full(2, jnp.inf, dtype),
+        seg_hi=jnp.full(2, -jnp.inf, dtype),
+        seg_want=z2f,
+        seg_due=jnp.asarray(False),
+    )
+
+
+# ---- small state updates ------------------------------------------------------------
+
+
+def merge(mask, new, old):
+    """`new` where `mask` (a scalar, or one value per lane), else `old`, leaf by leaf. A
+    leaf that `new` did not touch (the same traced value) stays `old`'s, so that
+    `on_slots` writes nothing back for it."""
+    return jax.tree.map(lambda n, o: o if n is o else jnp.where(lanes(mask, n), n, o).astype(o.dtype), new, old)
+
+
+def set_row(arr, a, value, where=True):
+    """arr with row a (an arm index, static or traced) set to value where `where`: a select, not a
+    scatter (under vmap a scatter into a (B, 2) field is a separate, slow loop on the CPU)."""
+    hit = (jnp.arange(arr.shape[0]) == a) & where
+    return jnp.where(hit.reshape(hit.shape + (1,) * (arr.ndim - 1)), value, arr).astype(arr.dtype)
+
+
+def anchor(st_: State, a: int | jax.Array, where, mode=FREE, mu=None, aux=None) -> State:
+    zero = jnp.zeros((), st_.mu.dtype)
+    return st_.replace(
+        anchor_s=set_row(st_.anchor_s, a, st_.s[a], where),
+        x=set_row(st_.x, a, 0, where),
+        mode=set_row(st_.mode, a, mode, where),
+        mu=set_row(st_.mu, a, zero if mu is None else mu, where),
+        vf_aux=set_row(st_.vf_aux, a, zero if aux is None else aux, where),
+    )
+
+
+def pick(arr, a):
+    """arr[a] for a traced arm index a (0 or 1): a select of the two rows, which vectorises over
+    the batch, where the indexed read would be a gather under vmap."""
+    return jnp.where(a == 0, arr[0], arr[1])
+
+
+def finish(st_: State, status, tick, where) -> State:
+    where = where & (st_.status == st.RUNNING)
+    return st_.replace(status=jnp.where(where, status, st_.status), end_tick=jnp.where(where, tick, st_.end_tick))
+
+
+def lanes(mask: jax.Array, like: jax.Array) -> jax.Array:
+    """`mask` (a scalar, or one value per lane) shaped to broadcast against `like` (lanes first)."""
+    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))

@@ -1,0 +1,45 @@
+"""One tick of one trial: the SPEC §6 stages composed (`step`).
+
+    step = bookkeeping (1) → predict (2), where one is due → advance (3)–(8)
+
+This is the rule as the batch layer runs it (`bivo_jax.batch`), without its schedule:
+no slots, no quick predictions, no fast-forwarding. A trial that is not running (done,
+or suspended for the host) comes out unchanged.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import status as st
+from .advance import advance, refresh_segments
+from .bookkeeping import bookkeeping
+from .predict import predict
+from .structure import Structure
+from .types import SimParams, State, Task
+
+
+def step(structure: Structure, sp: SimParams, task: Task, state: State) -> State:
+    """SPEC §6 steps (1)–(8) for one tick of one trial, then t += 1."""
+    new = _tick(structure, sp, task, state)
+    return jax.tree.map(lambda n, o: n.astype(o.dtype), new, state)  # counters stay int32 under x64
+
+
+def _tick(structure: Structure, sp: SimParams, task: Task, state: State) -> State:
+    state = bookkeeping(structure, sp, task, state)
+    if structure.model.coordinates:
+        due = (state.status == st.RUNNING) & state.pending
+        # active=due: under vmap (a `select` of both branches) a trial not due adds no search trips
+        state = jax.lax.cond(due, lambda s: predict(structure, sp, task, s, active=due), lambda s: s, state)
+    else:  # the baselines never predict: a leg start's request is void
+        state = state.replace(pending=jnp.zeros_like(state.pending))
+    state = _move(structure, sp, task, refresh_segments(state, task))
+    # a step that left an arm's cached segment was not taken: look the segment up, and take it
+    return jax.lax.cond(state.seg_due, lambda s: _move(structure, sp, task, refresh_segments(s, task)),
+                        lambda s: s, state)
+
+
+def _move(structure: Structure, sp: SimParams, task: Task, state: State) -> State:
+    ready = (state.status == st.RUNNING) & state.booked & ~state.pending
+    return advance(structure, sp, task, state, ready=ready)
