@@ -12,23 +12,39 @@ Public API:
 | `build_pick_and_place`, `HostReplanner`, `run_pick_and_place` | end-to-end jobs (`bivo_jax.api`) |
 | `to_dataframe`, `summarize`, `status_counts`, `write_results` | result tables (`bivo_jax.results`) |
 
+Each name is imported from its module when it is first used, so importing the
+package, or a host-side module of it (`scene`, `params`, `io`, ...), does not
+import JAX: the planner's worker processes import `bivo_jax.scene` and never
+load JAX. `bivo_jax.runner` gives JAX's CPU backend one device per core when it
+is imported (`bivo_jax.cpu_devices`).
+
 Modules that jit (`sim`, `runner`) never import OMPL; `planners` is host-only.
 """
 
-from . import cpu_devices as _cpu_devices
+import importlib
 
-_cpu_devices.configure()  # before any JAX operation: one CPU device per core
+_EXPORTS = {
+    "Params": "params",
+    "Scene": "scene", "Box": "scene", "Sphere": "scene", "DEFAULT_SCENE": "scene",
+    "TrialTask": "tasks", "scripted_task": "tasks", "stack_tasks": "tasks",
+    "simulate_trial": "oracle",
+    "simulate": "runner", "trace": "runner",
+    "HostReplanner": "api", "build_pick_and_place": "api", "run_pick_and_place": "api",
+    "to_dataframe": "results", "summarize": "results", "status_counts": "results", "write_results": "results",
+}
 
-from .params import Params  # noqa: E402
-from .scene import DEFAULT_SCENE, Box, Scene, Sphere  # noqa: E402
-from .tasks import TrialTask, scripted_task, stack_tasks  # noqa: E402
-from .oracle import simulate_trial  # noqa: E402
-from .runner import simulate, trace  # noqa: E402
-from .api import HostReplanner, build_pick_and_place, run_pick_and_place  # noqa: E402
-from .results import status_counts, summarize, to_dataframe, write_results  # noqa: E402
+__all__ = list(_EXPORTS)
 
-__all__ = [
-    "Params", "Scene", "Box", "Sphere", "DEFAULT_SCENE", "TrialTask", "scripted_task", "stack_tasks",
-    "simulate", "trace", "simulate_trial", "HostReplanner", "build_pick_and_place", "run_pick_and_place",
-    "to_dataframe", "summarize", "status_counts", "write_results",
-]
+
+def __getattr__(name: str):
+    """A public name, imported from its module on first use (PEP 562)."""
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})

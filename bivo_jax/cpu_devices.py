@@ -5,13 +5,15 @@ simulator loop on one core. With one device per core, `runner.simulate` splits
 the batch over them (`sim.batch_sharding`), each core running its own loop on
 its own rows; no row depends on the split (SPEC §11).
 
-`bivo_jax` calls `configure()` on import, before it runs any JAX operation. It
-sets JAX's `jax_num_cpu_devices` to `$BIVO_CPU_DEVICES`, else to the cores this
-process may run on. It leaves JAX alone where the count is already chosen
+`bivo_jax.runner`, the module every simulator run goes through, calls
+`configure()` on import, before any JAX operation; the host-side modules
+(`scene`, `params`, `io`, ...) leave JAX unimported. It sets JAX's
+`jax_num_cpu_devices` to `$BIVO_CPU_DEVICES`, else to the cores this process may
+run on. It leaves JAX alone where the count is already chosen
 (`$JAX_NUM_CPU_DEVICES`, or `--xla_force_host_platform_device_count` in
 `$XLA_FLAGS`) or where JAX's backends are already running (JAX was used before
-`bivo_jax` was imported): the CPU then has the devices JAX gave it. GPU and TPU
-backends are not affected.
+`bivo_jax.runner` was imported): the CPU then has the devices JAX gave it. GPU
+and TPU backends are not affected.
 
 On a host with AVX-512, `configure()` also adds `--xla_cpu_prefer_vector_width=512` to
 `$XLA_FLAGS` (XLA's CPU compiler otherwise keeps to 256-bit vectors), unless `$XLA_FLAGS`

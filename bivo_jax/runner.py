@@ -22,11 +22,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import sim
+from . import cpu_devices, sim
 from . import status as st
 from .oracle import ReplanRequest
 from .params import Params
 from .tasks import TaskArrays, padded_polylines
+
+# Every device run goes through this module: JAX's CPU backend gets one device per core
+# here, before any JAX operation starts it (`bivo_jax.cpu_devices`).
+cpu_devices.configure()
 
 # replanner(request) -> (n, 3) path from the arm's position to its goal, or None
 # A replanner with `plan_many(batch)` gets each device call's requests at once: a

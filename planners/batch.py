@@ -45,8 +45,15 @@ def _as_request(i: int, req) -> PlanRequest:
     return PlanRequest(start, goal, tuple(obstacles), (low, high), seed)
 
 
-def _plan_worker(job: tuple) -> tuple[int, PlanResult]:
-    """Pool entry point (module level so that `spawn` children can import it)."""
+def worker_pool(processes: int):
+    """The pool that OMPL plans run in: `processes` worker processes started with `spawn`.
+    A worker imports `planners` and `bivo_jax.scene` only, never JAX."""
+    return multiprocessing.get_context("spawn").Pool(processes=processes)
+
+
+def plan_job(job: tuple) -> tuple[int, PlanResult]:
+    """One job of the pool, (index, request, settings) -> (index, result); module level so
+    that `spawn` children can import it."""
     from planners.ompl_backend import plan_path
 
     index, req, settings = job
@@ -105,12 +112,11 @@ def plan_batch(
             bar = tqdm(total=len(jobs), desc="planning (OMPL)", unit="leg")
         try:
             if n_workers == 1:
-                for n, res in map(_plan_worker, jobs):
+                for n, res in map(plan_job, jobs):
                     _deliver(n, res, pending, results, cache, bar)
             else:
-                ctx = multiprocessing.get_context("spawn")
-                with ctx.Pool(processes=n_workers) as pool:
-                    for n, res in pool.imap_unordered(_plan_worker, jobs, chunksize=1):
+                with worker_pool(n_workers) as pool:
+                    for n, res in pool.imap_unordered(plan_job, jobs, chunksize=1):
                         _deliver(n, res, pending, results, cache, bar)
         finally:
             if bar is not None:

@@ -94,7 +94,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.rounds < 1 or args.iters < 1:
         parser.error("--rounds and --iters must be positive")
-    from bivo_jax import bench
+    from bivo_jax import bench, cpu_devices
+
+    cpu_devices.configure()  # the versions' `sim` modules run without `bivo_jax.runner`
 
     with jax.enable_x64(args.precision == "float64"), tempfile.TemporaryDirectory() as tmp:
         _, arrs, _ = bench.build_trials(min(args.batch, args.unique))

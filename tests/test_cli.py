@@ -151,7 +151,7 @@ events = []
 jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
 arrs, scene = vector_trials(8, Params().n_objects, seed=4)
 fin = runner.simulate(arrs, Params(), obstacles=scene.obstacles, replanner=retreat_straight, precision="float32")
-print(json.dumps({"hits": events.count("/jax/compilation_cache/cache_hits"),
+print(json.dumps({"hits": events.count("/jax/compilation_cache/cache_hits"), "cpu_devices": jax.device_count("cpu"),
                   "rows": {k: np.asarray(v).tolist() for k, v in fin.items()}}))
 """
 
@@ -159,17 +159,19 @@ print(json.dumps({"hits": events.count("/jax/compilation_cache/cache_hits"),
 def test_compiled_simulator_comes_from_the_cache_in_a_second_process(tmp_path):
     """`xla_cache.enable()` (what `bivo run` and `bivo sweep` call): a second process
     loads the simulator's executables from the directory the first wrote, and its rows
-    are the first's."""
+    are the first's. The simulator gave the CPU the devices $BIVO_CPU_DEVICES asks for,
+    though the script imported JAX first (JAX starts with the first operation)."""
     import os
 
     directory = tmp_path / "xla"
-    env = dict(os.environ, BIVO_XLA_CACHE_DIR=str(directory))
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
+    env.update(BIVO_XLA_CACHE_DIR=str(directory), BIVO_CPU_DEVICES="3")
 
     def run():
         return run_script(CACHE_SCRIPT, env, str(directory))
 
     first = run()
-    assert first["hits"] == 0 and any(directory.iterdir())
+    assert first["hits"] == 0 and any(directory.iterdir()) and first["cpu_devices"] == 3
     second = run()
     assert second["hits"] >= 1
     assert second["rows"] == first["rows"]

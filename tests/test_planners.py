@@ -434,6 +434,27 @@ def test_plan_batch_is_independent_of_worker_count(tmp_path):
     assert all(a.same_answer(b) for a, b in zip(one, again))
 
 
+# Run in a worker of the pool: the top-level names of the modules it has imported.
+LOADED_PACKAGES = "sorted({m.split('.')[0] for m in __import__('sys').modules})"
+
+
+def test_an_ompl_worker_process_plans_without_jax():
+    """A worker of `plan_batch`'s pool plans a leg with OMPL and has imported the
+    planners and `bivo_jax.scene`, but not JAX (so it neither starts JAX's threads nor
+    pays its import)."""
+    from planners.batch import PlanRequest, plan_job, worker_pool
+
+    job = (0, PlanRequest(START, GOAL, (TABLE, WALL), (LO, HI), 1), FAST)
+    with worker_pool(1) as pool:  # one process: the job and the look at its modules run in it
+        [(index, result)] = pool.map(plan_job, [job])
+        loaded = pool.apply(eval, (LOADED_PACKAGES,))
+        scene_loaded = pool.apply(eval, ("'bivo_jax.scene' in __import__('sys').modules",))
+    assert index == 0 and result.planner == "RRTstar"
+    assert_valid_path(result, START, GOAL, [TABLE, WALL])
+    assert {"planners", "bivo_jax", "ompl"} <= set(loaded) and scene_loaded
+    assert "jax" not in loaded and "jaxlib" not in loaded
+
+
 def test_public_api_is_exported():
     for name in ["PlannerSettings", "PlanResult", "plan_leg", "plan_path", "plan_batch", "plan_escape",
                  "plan_around_sphere", "segment_free", "PlanCache"]:
