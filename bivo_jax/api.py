@@ -14,7 +14,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .oracle import ReplanRequest
+from .replan import ReplanRequest
 from .params import Params
 from .scene import DEFAULT_SCENE as DEFAULT_SCENE_, Scene, sample_objects, trial_rng
 from .tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, stack_tasks

@@ -17,12 +17,13 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import math
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 
 from . import status as st
 from .params import Params
+from .replan import Replanner, ReplanRequest
 from .tasks import (
     hcsm_sides,
     KIND_SCRIPTED,
@@ -106,29 +107,6 @@ class Arm:
 
     def remaining(self) -> float:
         return self.path.length - self.s
-
-
-@dataclasses.dataclass
-class ReplanRequest:
-    """What the host is asked to plan when a trial is suspended.
-
-    kind: "deadlock" (retreat around the temporary volume at the stopped arm)
-    or "done_arm" (around a sphere at an arm that is DONE).
-    """
-
-    kind: str
-    arm: int
-    start: np.ndarray
-    goal: np.ndarray
-    center: np.ndarray
-    shape: str
-    size: float
-    escape: str
-    seed_index: int  # how many replans this trial asked for before
-    trial: int = 0  # the trial's index in its sweep (seeds the planner)
-
-
-Replanner = Callable[[ReplanRequest], Optional[np.ndarray]]
 
 
 @dataclasses.dataclass

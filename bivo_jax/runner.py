@@ -12,11 +12,10 @@ trajectories for plots.
 
 from __future__ import annotations
 
-import collections.abc
 import dataclasses
 import functools
 import threading
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -24,19 +23,13 @@ import numpy as np
 
 from . import cpu_devices, sim
 from . import status as st
-from .oracle import ReplanRequest
 from .params import Params
+from .replan import ReplanBatch, Replanner, ReplanRequest
 from .tasks import TaskArrays, padded_polylines
 
 # Every device run goes through this module: JAX's CPU backend gets one device per core
 # here, before any JAX operation starts it (`bivo_jax.cpu_devices`).
 cpu_devices.configure()
-
-# replanner(request) -> (n, 3) path from the arm's position to its goal, or None
-# A replanner with `plan_many(batch)` gets each device call's requests at once: a
-# `ReplanBatch` (a sequence of requests that also holds their fields as arrays), and
-# returns one path or None per request, or one (m, n, 3) array of paths.
-HostReplanner = Callable[[ReplanRequest], Optional[np.ndarray]]
 
 FINAL_FIELDS = ("status", "end_tick", *sim.COUNTERS, "min_separation_m")
 PRECISIONS = ("auto", "float32", "float64")
@@ -74,45 +67,6 @@ def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: 
     return sp, tasks, cfg, state
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class ReplanBatch(collections.abc.Sequence):
-    """The requests of one device call's suspended trials, as arrays: a sequence of
-    `ReplanRequest` (each built when it is indexed), whose fields a replanner's
-    `plan_many` may read whole instead (`deadlock`, `arm`, `start`, `goal`, `center`,
-    `size`, `seed_index`, `trial`; one row per request)."""
-
-    deadlock: np.ndarray  # (m,) bool: a deadlock escape, else a detour around a DONE arm
-    arm: np.ndarray  # (m,) int
-    start: np.ndarray  # (m, 3) the arm's position
-    goal: np.ndarray  # (m, 3) the arm's goal
-    center: np.ndarray  # (m, 3) the volume's centre
-    size: np.ndarray  # (m,) the DONE-arm sphere's radius (deadlocks use params.deadlock_box)
-    seed_index: np.ndarray  # (m,) replans the trial asked for before
-    trial: np.ndarray  # (m,) the trials' indices in their sweep
-    params: Params
-
-    def __len__(self) -> int:
-        return len(self.arm)
-
-    def __getitem__(self, j):
-        if isinstance(j, slice):
-            return [self[i] for i in range(*j.indices(len(self)))]
-        j = range(len(self))[j]  # IndexError past the end; negative indices count from it
-        deadlock, p = bool(self.deadlock[j]), self.params
-        return ReplanRequest(
-            kind="deadlock" if deadlock else "done_arm",
-            arm=int(self.arm[j]),
-            start=self.start[j],
-            goal=self.goal[j],
-            center=self.center[j],
-            shape=p.deadlock_shape if deadlock else "sphere",
-            size=p.deadlock_box if deadlock else float(self.size[j]),
-            escape=p.deadlock_escape,
-            seed_index=int(self.seed_index[j]),
-            trial=int(self.trial[j]),
-        )
-
-
 def _read_requests(state: sim.State, rows: np.ndarray, params: Params,
                    trials: np.ndarray) -> tuple[Sequence[ReplanRequest], np.ndarray]:
     """The requests of suspended batch rows `rows` (trial ids `trials`), as a `ReplanBatch`
@@ -133,7 +87,7 @@ def _read_requests(state: sim.State, rows: np.ndarray, params: Params,
     return batch, host["t"].astype(np.int64)
 
 
-def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner: Optional[HostReplanner],
+def _serve_replans(state: sim.State, tasks: sim.Task, params: Params, replanner: Optional[Replanner],
                    trial_ids: np.ndarray) -> tuple[sim.State, sim.Task]:
     """Plan for every suspended trial on the host (and wait), then resume or end it."""
     idx = np.nonzero(np.asarray(state.status) == st.SUSPENDED)[0]
@@ -274,7 +228,7 @@ def simulate(
     params: Params,
     *,
     obstacles: Sequence = (),
-    replanner: Optional[HostReplanner] = None,
+    replanner: Optional[Replanner] = None,
     trial_ids: Optional[np.ndarray] = None,
     cfg: Optional[sim.SimConfig] = None,
     chunk: Optional[int] = None,
@@ -604,7 +558,7 @@ def trace(
     params: Params,
     *,
     obstacles: Sequence = (),
-    replanner: Optional[HostReplanner] = None,
+    replanner: Optional[Replanner] = None,
     trial_ids: Optional[np.ndarray] = None,
     cfg: Optional[sim.SimConfig] = None,
     chunk: int = 2048,

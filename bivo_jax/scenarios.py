@@ -14,13 +14,13 @@ Every trial draws from `trial_rng(seed, trial)` only (SPEC §11).
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from .params import Params
 from .scene import DEFAULT_SCENE, Scene, sample_objects, trial_rng
-from .tasks import TrialTask, scripted_task
+from .tasks import scripted_task
 
 SCENARIOS = ("pick_and_place", "double_intersection", "common_goal", "deadlock")
 

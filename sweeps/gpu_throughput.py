@@ -84,13 +84,13 @@ def retreat_straight(req):
 class RetreatStraight:
     """`retreat_straight` for every suspended trial of a device call at once
     (`runner._serve_replans` calls `plan_many`), with whole-array NumPy: from a
-    `runner.ReplanBatch`'s arrays where it is given one, and into one (m, 5, 3) array."""
+    `replan.ReplanBatch`'s arrays where it is given one, and into one (m, 5, 3) array."""
 
     def __call__(self, req):
         return self.plan_many([req])[0]
 
     def plan_many(self, reqs):
-        from bivo_jax.runner import ReplanBatch
+        from bivo_jax.replan import ReplanBatch
 
         if not len(reqs):
             return []

@@ -288,7 +288,7 @@ def test_stand_in_replanner_answers_many_as_one_by_one():
     the path the readable one-request version gives, including a start at the centre."""
     import numpy as np
 
-    from bivo_jax.oracle import ReplanRequest
+    from bivo_jax.replan import ReplanRequest
     from sweeps import gpu_throughput
 
     def readable(req):
