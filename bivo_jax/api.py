@@ -16,7 +16,7 @@ import numpy as np
 
 from .replan import ReplanRequest
 from .params import Params
-from .scene import DEFAULT_SCENE as DEFAULT_SCENE_, Scene, sample_objects, trial_rng
+from .scene import DEFAULT_SCENE as DEFAULT_SCENE_, Scene, leg_seed, replan_seed, sample_objects, trial_rng
 from .tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, stack_tasks
 
 # Requests are quantised before planning so that the float32 simulator and the
@@ -24,21 +24,9 @@ from .tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, stack_ta
 # the same question and get the same path (and so that the cache can hit).
 REQUEST_GRID = 1e-4  # m
 
-# Planner seed streams: legs planned up front, and replans (SPEC §11).
-STREAM_LEGS = 1
-STREAM_REPLANS = 2
-
 
 def _quantise(p) -> np.ndarray:
     return np.round(np.asarray(p, dtype=float) / REQUEST_GRID) * REQUEST_GRID
-
-
-def leg_seed(seed: int, trial: int, leg: int) -> int:
-    return int(np.random.SeedSequence([seed, trial, STREAM_LEGS, leg]).generate_state(1)[0])
-
-
-def replan_seed(seed: int, trial: int, index: int) -> int:
-    return int(np.random.SeedSequence([seed, trial, STREAM_REPLANS, index]).generate_state(1)[0])
 
 
 def build_pick_and_place(

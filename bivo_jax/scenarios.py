@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from .params import Params
-from .scene import DEFAULT_SCENE, Scene, sample_objects, trial_rng
+from .scene import DEFAULT_SCENE, Scene, leg_seed, sample_objects, trial_rng
 from .tasks import scripted_task
 
 SCENARIOS = ("pick_and_place", "double_intersection", "common_goal", "deadlock")
@@ -204,8 +204,6 @@ def _plan_scripted(scene: Scene, p: Params, seed: int, trials, programs_of, plan
     points become planned legs.
     """
     from planners import PlannerSettings, plan_batch
-
-    from .api import leg_seed
 
     planner = planner if planner is not None else PlannerSettings()
     specs, requests = [], []

@@ -148,9 +148,25 @@ class Scene:
 DEFAULT_SCENE = Scene()
 
 
+# A trial's random streams (SPEC §11): its scene (`trial_rng`'s default stream), the planner
+# seeds of its legs, planned before it runs, and of its replans.
+STREAM_LEGS = 1
+STREAM_REPLANS = 2
+
+
 def trial_rng(seed: int, trial_index: int, stream: int = 0) -> np.random.Generator:
     """The random stream of one trial: depends on (seed, trial index) only (SPEC §11)."""
     return np.random.default_rng([int(seed), int(trial_index), int(stream)])
+
+
+def leg_seed(seed: int, trial: int, leg: int) -> int:
+    """The planner seed of leg `leg` of trial `trial`."""
+    return int(np.random.SeedSequence([seed, trial, STREAM_LEGS, leg]).generate_state(1)[0])
+
+
+def replan_seed(seed: int, trial: int, index: int) -> int:
+    """The planner seed of the `index`-th replan trial `trial` asks for."""
+    return int(np.random.SeedSequence([seed, trial, STREAM_REPLANS, index]).generate_state(1)[0])
 
 
 def sample_objects(scene: Scene, n: int, rng: np.random.Generator, max_tries: int = 100_000) -> np.ndarray:
