@@ -11,7 +11,6 @@ imports JAX.
 | `status_counts`   | how many trials ended in each final status                     |
 | `format_summary`  | both of the above as a plain-text terminal table               |
 | `write_results`   | Parquet + CSV, each written atomically                          |
-| `t_quantile`      | Student t quantile without SciPy                               |
 
 Row layout (`COLUMNS` then every `Params` field then any extra columns):
 `trial, seed, scene, model, status, completion_time_s, velocity_adjustments,
@@ -25,13 +24,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import statistics
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
+from bivo_jax import stats
 from bivo_jax.io import atomic_write
 from bivo_jax.params import Params
 from bivo_jax.status import FINAL_STATUSES, STATUS_NAMES
@@ -204,76 +203,13 @@ def to_dataframe(
 # ---- statistics -----------------------------------------------------------------
 
 
-def _t_cdf_abs(theta: float, dof: int) -> float:
-    """P(|T| < sqrt(dof) tan(theta)) for integer dof (Abramowitz & Stegun 26.7.3-4)."""
-    s, c = math.sin(theta), math.cos(theta)
-    c2 = c * c
-    if dof % 2 == 0:
-        term, total = 1.0, 1.0
-        for j in range(1, dof // 2):
-            term *= c2 * (2 * j - 1) / (2 * j)
-            total += term
-        return s * total
-    if dof == 1:
-        return 2.0 * theta / math.pi
-    term, total = 1.0, 1.0
-    for j in range(1, (dof - 1) // 2):
-        term *= c2 * (2 * j) / (2 * j + 1)
-        total += term
-    return 2.0 / math.pi * (theta + s * c * total)
-
-
-# Above this many degrees of freedom the Cornish-Fisher series is used; its
-# error there is far below 1e-9, and the exact series would cost O(dof).
-_EXACT_DOF_MAX = 1000
-
-
-def t_quantile(p: float, dof: int) -> float:
-    """Quantile of Student's t distribution with integer `dof` >= 1.
-
-    Exact (to ~1e-12) for dof <= 1000: bisection on the closed-form CDF of
-    integer degrees of freedom (A&S 26.7.3-4). Above that, the Cornish-Fisher
-    expansion about the normal quantile (A&S 26.7.5), whose error is O(dof^-5).
-
-    >>> round(t_quantile(0.975, 9), 3)
-    2.262
-    """
-    if isinstance(dof, bool) or int(dof) != dof or dof < 1:
-        raise ValueError(f"dof = {dof!r}: must be an integer >= 1")
-    if not 0.0 < p < 1.0:
-        raise ValueError(f"p = {p!r}: must be in (0, 1)")
-    dof = int(dof)
-    if p < 0.5:
-        return -t_quantile(1.0 - p, dof)
-    if p == 0.5:
-        return 0.0
-    if dof > _EXACT_DOF_MAX:
-        z = statistics.NormalDist().inv_cdf(p)
-        g1 = (z**3 + z) / 4
-        g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
-        g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
-        g4 = (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / 92160
-        return z + g1 / dof + g2 / dof**2 + g3 / dof**3 + g4 / dof**4
-    target = 2.0 * p - 1.0  # P(|T| < t)
-    lo, hi = 0.0, math.pi / 2
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if mid in (lo, hi):
-            break
-        if _t_cdf_abs(mid, dof) < target:
-            lo = mid
-        else:
-            hi = mid
-    return math.sqrt(dof) * math.tan(0.5 * (lo + hi))
-
-
 def _describe(x: np.ndarray) -> dict[str, float]:
     x = x[~np.isnan(x)]
     n = int(x.size)
     nan = float("nan")
     mean = float(x.mean()) if n else nan
     sd = float(x.std(ddof=1)) if n >= 2 else nan
-    half = t_quantile(0.975, n - 1) * sd / math.sqrt(n) if n >= 2 else nan
+    half = stats.t_half_width(sd, n, 0.95)
     return {
         "n": n,
         "mean": mean,

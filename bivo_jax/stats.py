@@ -1,16 +1,17 @@
-"""Statistics for sweep reports: bootstrap intervals and paired model comparisons.
+"""The project's statistics: t intervals, bootstrap intervals and paired model comparisons.
 
-Host-side NumPy only (no SciPy, no JAX). Everything that draws random numbers
-takes a `seed`, so a report is the same every time it is regenerated.
+Host-side NumPy and SciPy (`scipy.stats` gives the distributions and the ranks; no
+JAX). Everything that draws random numbers takes a `seed`, so a report is the same
+every time it is regenerated.
 
 | function                 | does                                                            |
 |--------------------------|-----------------------------------------------------------------|
+| `t_half_width`           | half width of the Student t CI of a mean (`results.summarize`)  |
 | `bootstrap_mean_ci`      | percentile bootstrap CI of the mean (vectorised, seeded)        |
 | `describe`               | n, mean, sd, bootstrap CI of one sample                         |
 | `summarize_bootstrap`    | `describe` per group and metric, as a long table                |
 | `wilcoxon_signed_rank`   | paired rank test, normal approximation with tie correction      |
 | `paired_t_test`          | paired (one-sample) Student t test, exact p from the t CDF      |
-| `normal_sf`, `t_sf`      | survival functions used for the p-values                        |
 | `pair_samples`           | align two conditions on the same (seed, trial)                  |
 | `paired_difference`      | the whole comparison of two conditions on one metric            |
 | `paired_table`           | `paired_difference` for several pairs and metrics               |
@@ -30,6 +31,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 import pandas as pd
+import scipy.stats
 
 DEFAULT_RESAMPLES = 2000
 DEFAULT_CONFIDENCE = 0.95
@@ -158,65 +160,19 @@ def summarize_bootstrap(
     return out.astype({"n": np.int64})
 
 
-# ---- distributions ----------------------------------------------------------------
+# ---- t interval ------------------------------------------------------------------
 
 
-def normal_sf(z: float) -> float:
-    """P(Z > z) for a standard normal Z (erfc keeps the tail accurate)."""
-    return 0.5 * math.erfc(z / math.sqrt(2.0))
+def t_half_width(sd: float, n: int, confidence: float = DEFAULT_CONFIDENCE) -> float:
+    """Half width of the Student t confidence interval of a mean: t_{(1+c)/2, n−1} · sd / √n.
 
-
-def _betacf(a: float, b: float, x: float) -> float:
-    """Continued fraction of the incomplete beta function (modified Lentz)."""
-    tiny, eps = 1e-300, 1e-15
-    qab, qap, qam = a + b, a + 1.0, a - 1.0
-    c, d = 1.0, 1.0 - qab * x / qap
-    d = 1.0 / (d if abs(d) > tiny else tiny)
-    h = d
-    for m in range(1, 10_000):
-        m2 = 2 * m
-        aa = m * (b - m) * x / ((qam + m2) * (a + m2))
-        d = 1.0 + aa * d
-        d = 1.0 / (d if abs(d) > tiny else tiny)
-        c = 1.0 + aa / c
-        c = c if abs(c) > tiny else tiny
-        h *= d * c
-        aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))
-        d = 1.0 + aa * d
-        d = 1.0 / (d if abs(d) > tiny else tiny)
-        c = 1.0 + aa / c
-        c = c if abs(c) > tiny else tiny
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < eps:
-            break
-    return h
-
-
-def betainc(a: float, b: float, x: float) -> float:
-    """Regularised incomplete beta function I_x(a, b), a, b > 0, 0 <= x <= 1."""
-    if not (a > 0 and b > 0):
-        raise ValueError(f"betainc: a = {a!r}, b = {b!r} must be > 0")
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    if x < (a + 1.0) / (a + b + 2.0):
-        return math.exp(log_front) * _betacf(a, b, x) / a
-    return 1.0 - math.exp(log_front) * _betacf(b, a, 1.0 - x) / b
-
-
-def t_sf(t: float, dof: float) -> float:
-    """P(T > t) for Student's t with `dof` > 0 degrees of freedom."""
-    if not dof > 0:
-        raise ValueError(f"dof = {dof!r}: must be > 0")
-    if math.isnan(t):
+    NaN where n < 2 (no sd). A sample of 10 with sd 1: 2.262 / √10.
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence = {confidence!r}: must be in (0, 1)")
+    if n < 2:
         return math.nan
-    if math.isinf(t):
-        return 0.0 if t > 0 else 1.0
-    tail = 0.5 * betainc(dof / 2.0, 0.5, dof / (dof + t * t))  # P(T > |t|)
-    return tail if t >= 0 else 1.0 - tail
+    return float(scipy.stats.t.ppf((1.0 + confidence) / 2.0, n - 1)) * sd / math.sqrt(n)
 
 
 # ---- paired tests ---------------------------------------------------------------------
@@ -241,23 +197,6 @@ class WilcoxonResult:
     rank_biserial: float
 
 
-def rank_average(x) -> np.ndarray:
-    """Ranks 1..n of x, ties given the average of the ranks they span."""
-    x = np.asarray(x, dtype=np.float64)
-    order = np.argsort(x, kind="mergesort")
-    sx = x[order]
-    n = sx.size
-    if n == 0:
-        return np.empty(0)
-    # Start index of each run of equal values, and its length.
-    starts = np.flatnonzero(np.r_[True, sx[1:] != sx[:-1]])
-    lengths = np.diff(np.r_[starts, n])
-    avg = starts + (lengths + 1) / 2.0  # 1-based average rank of each run
-    ranks = np.empty(n)
-    ranks[order] = np.repeat(avg, lengths)
-    return ranks
-
-
 def wilcoxon_signed_rank(d, *, continuity: bool = False) -> WilcoxonResult:
     """Wilcoxon signed-rank test that the paired differences d are centred on 0.
 
@@ -273,7 +212,7 @@ def wilcoxon_signed_rank(d, *, continuity: bool = False) -> WilcoxonResult:
     if n == 0:
         return WilcoxonResult(0.0, 0.0, 0, n_zero, 0.0, 1.0, 0.0)
     absd = np.abs(nonzero)
-    ranks = rank_average(absd)
+    ranks = scipy.stats.rankdata(absd, method="average")
     w_plus = float(ranks[nonzero > 0].sum())
     w_minus = float(ranks[nonzero < 0].sum())
     _, counts = np.unique(absd, return_counts=True)
@@ -284,7 +223,7 @@ def wilcoxon_signed_rank(d, *, continuity: bool = False) -> WilcoxonResult:
     if continuity and diff != 0.0:
         diff -= 0.5 * math.copysign(1.0, diff)
     z = diff / math.sqrt(var)  # var > 0 for n >= 1, even when every |d| ties
-    p = min(1.0, 2.0 * normal_sf(abs(z)))
+    p = min(1.0, 2.0 * float(scipy.stats.norm.sf(abs(z))))
     r = (w_plus - w_minus) / (w_plus + w_minus)
     return WilcoxonResult(w_plus, w_minus, n, n_zero, float(z), float(p), float(r))
 
@@ -317,7 +256,7 @@ def paired_t_test(d) -> TTestResult:
         t = 0.0 if mean == 0.0 else math.copysign(math.inf, mean)
     else:
         t = mean / (sd / math.sqrt(n))
-    p = 1.0 if t == 0.0 else min(1.0, 2.0 * t_sf(abs(t), n - 1))
+    p = 1.0 if t == 0.0 else min(1.0, 2.0 * float(scipy.stats.t.sf(abs(t), n - 1)))
     return TTestResult(mean, sd, n, float(t), n - 1, float(p))
 
 

@@ -18,7 +18,6 @@ from bivo_jax.results import (
     format_summary,
     status_counts,
     summarize,
-    t_quantile,
     to_dataframe,
     write_results,
 )
@@ -135,40 +134,6 @@ def test_empty_batch():
 
 
 # ---- statistics -----------------------------------------------------------------
-
-
-@pytest.mark.parametrize(
-    "p, dof, expected",
-    [
-        (0.975, 1, 12.706205),
-        (0.975, 2, 4.302653),
-        (0.975, 4, 2.776445),
-        (0.975, 9, 2.262157),
-        (0.975, 19, 2.093024),
-        (0.975, 29, 2.045230),
-        (0.975, 999, 1.962341),
-        (0.975, 5000, 1.960439),
-        (0.95, 10, 1.812461),
-        (0.995, 3, 5.840909),
-        (0.025, 9, -2.262157),
-    ],
-)
-def test_t_quantile_known_values(p, dof, expected):
-    assert t_quantile(p, dof) == pytest.approx(expected, abs=2e-6)
-
-
-def test_t_quantile_matches_scipy_when_present():
-    stats = pytest.importorskip("scipy.stats")
-    for dof in [1, 2, 3, 5, 8, 13, 50, 120, 1000, 1001, 20_000]:
-        for p in [0.6, 0.9, 0.975, 0.999]:
-            assert t_quantile(p, dof) == pytest.approx(stats.t.ppf(p, dof), rel=1e-9)
-
-
-def test_t_quantile_rejects_bad_input():
-    with pytest.raises(ValueError, match="dof"):
-        t_quantile(0.975, 0)
-    with pytest.raises(ValueError, match="p"):
-        t_quantile(1.0, 5)
 
 
 def ten_trials() -> pd.DataFrame:

@@ -73,34 +73,20 @@ def test_summarize_bootstrap_groups_and_columns():
         stats.summarize_bootstrap(df, ["nope"], ["g"])
 
 
-# ---- distributions ---------------------------------------------------------------------------
+# ---- t interval ---------------------------------------------------------------------------------
 
 
-def test_betainc_closed_forms():
-    assert stats.betainc(3.0, 3.0, 0.5) == pytest.approx(0.5, abs=1e-14)
-    assert stats.betainc(1.0, 1.0, 0.3) == pytest.approx(0.3, abs=1e-14)
-    assert stats.betainc(2.5, 1.0, 0.4) == pytest.approx(0.4**2.5, rel=1e-12)  # I_x(a, 1) = x^a
-    assert stats.betainc(1.0, 4.0, 0.2) == pytest.approx(1 - 0.8**4, rel=1e-12)  # I_x(1, b) = 1 - (1-x)^b
-    assert stats.betainc(2.0, 2.0, 0.0) == 0.0 and stats.betainc(2.0, 2.0, 1.0) == 1.0
-
-
-def test_t_sf_closed_forms():
-    # dof = 1 (Cauchy): P(T > t) = 1/2 - atan(t)/pi.  dof = 2: P(T > t) = (1 - t/sqrt(t^2 + 2)) / 2.
-    for t in (0.3, 1.0, 4.0):
-        assert stats.t_sf(t, 1) == pytest.approx(0.5 - math.atan(t) / math.pi, rel=1e-12)
-        assert stats.t_sf(t, 2) == pytest.approx(0.5 * (1 - t / math.sqrt(t * t + 2)), rel=1e-12)
-    assert stats.t_sf(0.0, 7) == pytest.approx(0.5)
-    assert stats.t_sf(-1.5, 7) == pytest.approx(1 - stats.t_sf(1.5, 7), rel=1e-12)
-    assert stats.t_sf(2.0, 1e7) == pytest.approx(stats.normal_sf(2.0), rel=1e-5)
-    assert stats.normal_sf(1.959963984540054) == pytest.approx(0.025, rel=1e-12)
+def test_t_half_width_by_hand():
+    # t quantiles: t_{0.975, 9} = 2.262157, t_{0.975, 1} = 12.706205, t_{0.95, 4} = 2.131847.
+    assert stats.t_half_width(1.0, 10) == pytest.approx(2.262157 / math.sqrt(10), rel=1e-6)
+    assert stats.t_half_width(3.0, 2) == pytest.approx(12.706205 * 3.0 / math.sqrt(2), rel=1e-6)
+    assert stats.t_half_width(2.0, 5, confidence=0.90) == pytest.approx(2.131847 * 2.0 / math.sqrt(5), rel=1e-6)
+    assert math.isnan(stats.t_half_width(1.0, 1)) and math.isnan(stats.t_half_width(math.nan, 0))
+    with pytest.raises(ValueError, match="confidence"):
+        stats.t_half_width(1.0, 10, confidence=95)
 
 
 # ---- Wilcoxon signed rank --------------------------------------------------------------------
-
-
-def test_rank_average_ties():
-    assert stats.rank_average([10, 20, 20, 5, 20]).tolist() == [2.0, 4.0, 4.0, 1.0, 4.0]
-    assert stats.rank_average([]).size == 0
 
 
 def test_wilcoxon_no_ties_by_hand():
