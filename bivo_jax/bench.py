@@ -1287,27 +1287,19 @@ def upsert_markdown(text: str, report: dict) -> str:
 
 
 def write_markdown(report: dict, path: str | os.PathLike = DEFAULT_DOC) -> Path:
+    from .io import atomic_write_text
+
     path = Path(path)
     text = path.read_text() if path.exists() else "# Benchmarks\n"
-    _atomic_write_text(path, upsert_markdown(text, report))
+    atomic_write_text(path, upsert_markdown(text, report), make_parents=True)
     return path
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_json(report: dict, path: str | os.PathLike) -> Path:
+    from .io import atomic_write_text
+
     path = Path(path)
-    _atomic_write_text(path, json.dumps(report, indent=1, default=_json_default) + "\n")
+    atomic_write_text(path, json.dumps(report, indent=1, default=_json_default) + "\n", make_parents=True)
     return path
 
 

@@ -1,4 +1,6 @@
-"""Small file helpers shared by `bivo_jax` and `sweeps`: atomic writes and TOML reading."""
+"""Small file helpers shared by `bivo_jax`, `planners` and `sweeps`: atomic writes and TOML reading.
+
+Host-side standard library only: the planner's worker processes import it."""
 
 from __future__ import annotations
 
@@ -34,6 +36,11 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None], *, make
         tmp_path.unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, *, make_parents: bool = False) -> Path:
+    """`atomic_write` of a UTF-8 text file."""
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), make_parents=make_parents)
 
 
 def load_toml(path: str | os.PathLike, what: str = "file") -> dict[str, Any]:

@@ -45,6 +45,7 @@ import numpy as np
 import pandas as pd
 
 from bivo_jax import stats
+from bivo_jax.io import atomic_write_text
 from bivo_jax.params import Params
 
 # ---- the thesis' numbers (SPEC §9, §10; thesis tables 4.2.4, 4.3.2, 4.3.4, 4.3.6, 4.4.1) ----------
@@ -1240,12 +1241,6 @@ SECTIONS = (
 # ---- entry points ---------------------------------------------------------------------------------
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    from bivo_jax.results import _atomic_write
-
-    _atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
-
-
 def build_report(
     results_dir: str | Path,
     out: str | Path = "docs/report",
@@ -1275,8 +1270,8 @@ def build_report(
     for section in SECTIONS:
         section(ctx)
     md, htm = out / "report.md", out / "report.html"
-    _atomic_text(md, ctx.doc.markdown())
-    _atomic_text(htm, ctx.doc.html())
+    atomic_write_text(md, ctx.doc.markdown())
+    atomic_write_text(htm, ctx.doc.html())
     return {"markdown": md, "html": htm, "figures": list(ctx.figures)}
 
 

@@ -25,7 +25,7 @@ import dataclasses
 import math
 import os
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -318,16 +318,11 @@ def format_summary(summary: pd.DataFrame, counts: pd.DataFrame | None = None) ->
 # ---- files ----------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
-    """Write through a temporary file in the same directory, then os.replace it into place."""
-    return atomic_write(path, write)
-
-
 def write_csv(df: pd.DataFrame, path: str | os.PathLike) -> Path:
     """One table as CSV (no index), written atomically; the parent directory is created."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return _atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
+    return atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
 
 
 def write_results(df: pd.DataFrame, out_dir: str | os.PathLike, stem: str = "trials") -> dict[str, Path]:
@@ -340,6 +335,6 @@ def write_results(df: pd.DataFrame, out_dir: str | os.PathLike, stem: str = "tri
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    parquet = _atomic_write(out / f"{stem}.parquet", lambda tmp: df.to_parquet(tmp, engine="pyarrow", index=False))
+    parquet = atomic_write(out / f"{stem}.parquet", lambda tmp: df.to_parquet(tmp, engine="pyarrow", index=False))
     csv = write_csv(df, out / f"{stem}.csv")
     return {"parquet": parquet, "csv": csv}

@@ -11,7 +11,7 @@ Failures are cached like successes (a `no_path` is as deterministic as a
 path) except `timeout`, which depends on the machine's speed.
 
 Files are written to a temporary name in the same directory and moved into
-place with `os.replace`, so concurrent writers (pool workers, parallel
+place with `os.replace` (`bivo_jax.io.atomic_write`), so concurrent writers (pool workers, parallel
 sweeps) never leave a half-written entry; the last writer wins, and all
 writers write the same bytes. A hit returns the stored float64 array, bit for
 bit.
@@ -27,11 +27,11 @@ import hashlib
 import importlib.metadata
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from bivo_jax.io import atomic_write
 from bivo_jax.scene import Box, Sphere
 from planners.settings import PlannerSettings, PlanResult
 
@@ -125,8 +125,6 @@ class PlanCache:
         """Store `result` atomically; returns False (storing nothing) for a timeout."""
         if result.status == "timeout":
             return False
-        path = self._file(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
             "status": result.status,
             "wall_s": float(result.wall_s),
@@ -134,14 +132,11 @@ class PlanCache:
             "iterations": int(result.iterations),
             "message": result.message,
         }
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{key[:8]}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
+
+        def write(tmp: Path):
+            with open(tmp, "wb") as f:
                 np.savez(f, path=np.asarray(result.path, dtype=np.float64), meta=np.array(json.dumps(meta)))
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+
+        atomic_write(self._file(key), write, make_parents=True)
         self.writes += 1
         return True

@@ -84,7 +84,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from bivo_jax.io import atomic_write, load_toml
+from bivo_jax.io import atomic_write, atomic_write_text, load_toml
 from bivo_jax.params import Params
 
 TABLES = ("sweep", "grid", "params", "planner")
@@ -381,14 +381,9 @@ def load_sweep(
 # ---- files ----------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
-    """Write through a temporary file in the same directory, fsync, then os.replace it into place."""
-    return atomic_write(path, write, make_parents=True)
-
-
 def _write_json(path: Path, obj: Any) -> Path:
     text = json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n"
-    return _atomic_write(path, lambda tmp: tmp.write_text(text))
+    return atomic_write_text(path, text, make_parents=True)
 
 
 def _read_json(path: Path) -> dict | None:
@@ -410,7 +405,7 @@ def _write_parquet(path: Path, df: pd.DataFrame, meta: Mapping[str, Any] | None 
             table = table.replace_schema_metadata(schema_meta)
         pq.write_table(table, tmp)
 
-    return _atomic_write(path, write)
+    return atomic_write(path, write, make_parents=True)
 
 
 def part_metadata(path: str | os.PathLike) -> dict:

@@ -122,17 +122,14 @@ def record_trial(trial: int, *, seed: int = 0, model: str = "vo", params: Params
 
 
 def write_trace(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
-    """Write a trace file atomically (temporary file + os.replace)."""
-    from bivo_jax.results import _atomic_write
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write a trace file atomically (`bivo_jax.io.atomic_write`)."""
+    from bivo_jax.io import atomic_write
 
     def write(tmp: Path):
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)
 
-    return _atomic_write(path, write)
+    return atomic_write(path, write, make_parents=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
