@@ -61,7 +61,6 @@ import json
 import math
 import os
 import platform
-import re
 import resource
 import shlex
 import subprocess
@@ -240,14 +239,6 @@ def _git(*args: str) -> Optional[str]:
     return out.stdout.rstrip("\n") if out.returncode == 0 else None
 
 
-def machine_label(device_kind: str, backend: str, cpu_count: int) -> str:
-    """The docs section a run belongs to: "CPU (2 cores)", "GPU (H100)", ..."""
-    if backend == "cpu":
-        return f"CPU ({cpu_count} cores)"
-    m = re.search(r"\b([A-Z]\d{2,4}[A-Za-z]?)\b", device_kind or "")
-    return f"GPU ({m.group(1) if m else device_kind})"
-
-
 def command_line(argv: Optional[Sequence[str]] = None) -> str:
     """This process's command line, as the user would retype it."""
     argv = list(sys.argv if argv is None else argv)
@@ -260,6 +251,8 @@ def environment() -> dict[str, Any]:
     """Machine, software and code identity of this run."""
     import jax
     import numpy as np
+
+    from .machine import machine_label
 
     dev = jax.devices()[0]
     backend = jax.default_backend()

@@ -96,16 +96,6 @@ def _check_run_values(values: Mapping[str, Any], where: str) -> None:
         raise ValueError(f"{where}: out = {values['out']!r}: must be a directory path")
 
 
-def _coerce_params(values: Mapping[str, Any]) -> dict[str, Any]:
-    """TOML writes 1 for 1.0: make integers of float fields floats, leave the rest to validate()."""
-    kinds = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "") for f in dataclasses.fields(Params)}
-    out = dict(values)
-    for key, value in out.items():
-        if kinds.get(key) == "float" and isinstance(value, int) and not isinstance(value, bool):
-            out[key] = float(value)
-    return out
-
-
 def _check_planner(planner: Mapping[str, Any], where: str) -> None:
     """Check [planner] against `planners.PlannerSettings` when that is importable.
 
@@ -181,7 +171,7 @@ def load_config(
     run_values["out"] = Path(run_values["out"])
 
     try:
-        built_params = Params.from_mapping(_coerce_params(merged("params", params)))
+        built_params = Params.from_mapping(merged("params", params))
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{where}: [params] {exc}") from None
 

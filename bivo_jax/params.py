@@ -81,7 +81,8 @@ class Params:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> "Params":
-        """Build from a mapping (a TOML table), rejecting unknown keys by name."""
+        """Build from a mapping (a TOML table), rejecting unknown keys by name; integers
+        given for float fields become floats (`coerce_value`)."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
@@ -89,7 +90,7 @@ class Params:
                 f"unknown parameter(s) {', '.join(unknown)}; "
                 f"known parameters: {', '.join(sorted(known))}"
             )
-        return cls(**dict(values)).validate()
+        return cls(**{key: coerce_value(key, value) for key, value in values.items()}).validate()
 
     # ---- validation ---------------------------------------------------------
     def validate(self) -> "Params":
@@ -146,3 +147,15 @@ class Params:
         if self.max_ticks < 1:
             raise ValueError(f"max_time = {self.max_time!r}: shorter than one tick (tau = {self.tau!r})")
         return self
+
+
+# Each field's kind as its annotation names it: "float", "int" or "str".
+FIELD_KINDS = {f.name: f.type if isinstance(f.type, str) else f.type.__name__ for f in dataclasses.fields(Params)}
+
+
+def coerce_value(name: str, value: Any) -> Any:
+    """TOML writes 1 for 1.0: an integer given for a float field, as a float; any other
+    value as it is (`Params.validate` judges it)."""
+    if FIELD_KINDS.get(name) == "float" and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value

@@ -21,7 +21,6 @@ planning_time_s`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from pathlib import Path
@@ -32,7 +31,7 @@ import pandas as pd
 
 from bivo_jax import stats
 from bivo_jax.io import atomic_write
-from bivo_jax.params import Params
+from bivo_jax.params import FIELD_KINDS, Params
 from bivo_jax.status import FINAL_STATUSES, STATUS_NAMES
 
 # Keys `to_dataframe` needs in `final`, with the dtype of their column.
@@ -96,17 +95,16 @@ def _constant_str(value: str, n: int) -> pd.Series:
 def _params_columns(params: Params, n: int) -> dict[str, Any]:
     """Every Params field as a constant column; float fields as float64 even if given as int."""
     out: dict[str, Any] = {}
-    for field in dataclasses.fields(params):
-        value = getattr(params, field.name)
-        kind = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", "")
+    for name, kind in FIELD_KINDS.items():
+        value = getattr(params, name)
         if kind == "float":
-            out[field.name] = np.full(n, float(value), dtype=np.float64)
+            out[name] = np.full(n, float(value), dtype=np.float64)
         elif kind == "int":
-            out[field.name] = np.full(n, int(value), dtype=np.int64)
+            out[name] = np.full(n, int(value), dtype=np.int64)
         elif kind == "bool":
-            out[field.name] = np.full(n, bool(value), dtype=bool)
+            out[name] = np.full(n, bool(value), dtype=bool)
         else:
-            out[field.name] = _constant_str(str(value), n)
+            out[name] = _constant_str(str(value), n)
     return out
 
 

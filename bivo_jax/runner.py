@@ -31,7 +31,6 @@ from .tasks import TaskArrays, padded_polylines
 # here, before any JAX operation starts it (`bivo_jax.cpu_devices`).
 cpu_devices.configure()
 
-FINAL_FIELDS = ("status", "end_tick", *sim.COUNTERS, "min_separation_m")
 PRECISIONS = ("auto", "float32", "float64")
 
 

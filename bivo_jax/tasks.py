@@ -40,10 +40,6 @@ KIND_TO_HOME = 2  # done
 KIND_SCRIPTED = 3  # pause given by the script
 
 
-def n_legs(n_objects: int) -> int:
-    return 4 * n_objects + 2
-
-
 def leg_home_to_object(arm: int, obj: int, n: int) -> int:
     return arm * n + obj
 

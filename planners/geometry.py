@@ -106,15 +106,6 @@ def point_in_bounds(x: float, y: float, z: float, low, high) -> bool:
     return low[0] < x < high[0] and low[1] < y < high[1] and low[2] < z < high[2]
 
 
-def point_free(p, obstacles, bounds_low=None, bounds_high=None) -> bool:
-    """True when p is outside every obstacle (and strictly inside the bounds, if given)."""
-    packed = pack_obstacles(obstacles)
-    x, y, z = _xyz(p)
-    if bounds_low is not None and not point_in_bounds(x, y, z, _xyz(bounds_low), _xyz(bounds_high)):
-        return False
-    return not point_in_obstacles(x, y, z, packed)
-
-
 # ---- segments -----------------------------------------------------------------
 
 

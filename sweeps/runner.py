@@ -85,7 +85,7 @@ import numpy as np
 import pandas as pd
 
 from bivo_jax.io import atomic_write, atomic_write_text, load_toml
-from bivo_jax.params import Params
+from bivo_jax.params import FIELD_KINDS, Params, coerce_value
 
 TABLES = ("sweep", "grid", "params", "planner")
 SWEEP_KEYS = ("name", "description", "trials", "chunk", "out")
@@ -112,21 +112,7 @@ class SweepError(RuntimeError):
 # ---- Params fields --------------------------------------------------------------------------
 
 
-def _field_kinds() -> dict[str, str]:
-    return {
-        f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
-        for f in dataclasses.fields(Params)
-    }
-
-
-PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
-
-
-def _coerce_param(name: str, value: Any) -> Any:
-    """TOML writes 1 for 1.0: make the integers of float fields floats."""
-    if _field_kinds().get(name) == "float" and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    return value
+PARAM_FIELDS = tuple(FIELD_KINDS)
 
 
 # ---- cells ----------------------------------------------------------------------------------
@@ -186,7 +172,7 @@ def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], p
     the spec holds the result, every field. Raises ValueError (naming the
     field) when the parameters are invalid.
     """
-    params = {**scenario_defaults(scenario), **{k: _coerce_param(k, v) for k, v in params.items()}}
+    params = {**scenario_defaults(scenario), **params}
     full = Params.from_mapping(params).to_dict()
     defaults = Params().to_dict()
     changed = {k: full[k] for k in PARAM_FIELDS if full[k] != defaults[k]}
@@ -323,7 +309,7 @@ def sweep_from_mapping(
         values = list(values) if isinstance(values, list) else [values]
         if not values:
             raise ValueError(f"{where}: grid {key} = []: needs at least one value")
-        values = [_coerce_param(key, v) for v in values]
+        values = [coerce_value(key, v) for v in values]  # so that 1 and 1.0 are one value
         if len({_canonical_json(v) for v in values}) != len(values):
             raise ValueError(f"{where}: grid {key} = {values!r}: repeated value")
         axes[key] = values
@@ -593,19 +579,17 @@ def compute_cell(
         if on_part is not None:
             on_part(hi - lo)
     extra = {"sweep": sweep} if sweep else {}
-    consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": machine_label()})
+    consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": computed_on()})
     return "computed"
 
 
-def machine_label() -> str:
-    """Where a cell was computed: JAX's default device and the simulator's precision
-    there (`precision = "auto"`), and the host's CPU count (planner processes)."""
-    import jax
-
+def computed_on() -> str:
+    """Where a cell was computed: the machine (`bivo_jax.machine.machine_label`) and the
+    simulator's precision there (`precision = "auto"`), e.g. "CPU (2 cores), float64"."""
+    from bivo_jax.machine import machine_label
     from bivo_jax.runner import resolve_precision
 
-    dev = jax.devices()[0]
-    return f"{dev.platform} ({dev.device_kind}), {resolve_precision('auto')}, {os.cpu_count()} CPU cores"
+    return f"{machine_label()}, {resolve_precision('auto')}"
 
 
 # ---- sweeps ---------------------------------------------------------------------------------

@@ -208,9 +208,12 @@ def test_e2e_part_splits_the_cell(tmp_path, monkeypatch):
 
 
 def test_machine_labels():
-    assert bench.machine_label("cpu", "cpu", 2) == "CPU (2 cores)"
-    assert bench.machine_label("NVIDIA H100 80GB HBM3", "gpu", 16) == "GPU (H100)"
-    assert bench.machine_label("NVIDIA H200", "gpu", 16) == "GPU (H200)"
+    from bivo_jax.machine import machine_label
+
+    assert machine_label("cpu", "cpu", 2) == "CPU (2 cores)"
+    assert machine_label("NVIDIA H100 80GB HBM3", "gpu", 16) == "GPU (H100)"
+    assert machine_label("NVIDIA H200", "gpu", 16) == "GPU (H200)"
+    assert machine_label("cpu", "cpu") == f"CPU ({os.cpu_count()} cores)"
 
 
 def test_profile_ops_attributes_op_time_to_source_lines():

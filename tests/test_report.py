@@ -249,7 +249,7 @@ def test_discussion_file_becomes_a_section_and_cells_say_where_they_ran(results,
     assert "<li>one <code>code</code> point continued</li>" in html_text
     # every cell's manifest names the machine it was computed on, and the cell table shows it
     cells = runner.load_cells(results)
-    label = runner.machine_label()
+    label = runner.computed_on()
     assert cells and all(c["machine"] == label for c in cells)
     assert f"| {label} |" in md
     assert report.report_main([str(results), "--out", str(out), "--discussion", str(tmp_path / "absent.md")]) == 2
