@@ -96,8 +96,9 @@ def _check_run_values(values: Mapping[str, Any], where: str) -> None:
         raise ValueError(f"{where}: out = {values['out']!r}: must be a directory path")
 
 
-def _check_planner(planner: Mapping[str, Any], where: str) -> None:
-    """Check [planner] against `planners.PlannerSettings` when that is importable.
+def check_planner(planner: Mapping[str, Any], where: str) -> None:
+    """Check a [planner] table (of a config or a sweep file) against `planners.PlannerSettings`
+    when that is importable.
 
     Unknown keys and values that PlannerSettings rejects (ValueError/TypeError)
     become a ValueError naming the file; without OMPL the check is skipped and
@@ -107,11 +108,8 @@ def _check_planner(planner: Mapping[str, Any], where: str) -> None:
         from planners import PlannerSettings
     except ImportError:
         return
-    if dataclasses.is_dataclass(PlannerSettings):
-        known = {f.name for f in dataclasses.fields(PlannerSettings)}
-    else:
-        known = set(getattr(PlannerSettings, "_fields", ()))  # a NamedTuple
-    unknown = sorted(set(planner) - known) if known else []
+    known = {f.name for f in dataclasses.fields(PlannerSettings)}
+    unknown = sorted(set(planner) - known)
     if unknown:
         raise ValueError(f"{where}: unknown key {unknown[0]!r} in [planner]; known keys: {', '.join(sorted(known))}")
     try:
@@ -182,6 +180,6 @@ def load_config(
         raise ValueError(f"{where}: [scene] {exc}") from None
 
     planner_values = merged("planner", planner)
-    _check_planner(planner_values, where)
+    check_planner(planner_values, where)
 
     return RunConfig(params=built_params, scene=built_scene, planner=planner_values, **run_values)

@@ -84,6 +84,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from bivo_jax.config import check_planner
 from bivo_jax.io import atomic_write, atomic_write_text, load_toml
 from bivo_jax.params import FIELD_KINDS, Params, coerce_value
 
@@ -232,22 +233,6 @@ def scenario_defaults(scenario: str) -> dict[str, Any]:
     return dict(SCENARIO_PARAMS.get(scenario, {}))
 
 
-def _check_planner(planner: Mapping[str, Any], where: str) -> None:
-    try:
-        from planners import PlannerSettings
-    except ImportError:
-        return
-    if dataclasses.is_dataclass(PlannerSettings):
-        known = {f.name for f in dataclasses.fields(PlannerSettings)}
-        unknown = sorted(set(planner) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key {unknown[0]!r} in [planner]; known keys: {', '.join(sorted(known))}")
-    try:
-        PlannerSettings(**planner)
-    except (ValueError, TypeError) as exc:
-        raise ValueError(f"{where}: [planner] {exc}") from None
-
-
 def _int_option(where: str, name: str, value: Any, lo: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < lo:
         raise ValueError(f"{where}: {name} = {value!r}: must be an integer >= {lo}")
@@ -327,7 +312,7 @@ def sweep_from_mapping(
                 if value not in known:
                     raise ValueError(f"{where}: {key} = {value!r}: known {key}s are {', '.join(known)}")
     if planner:
-        _check_planner(planner, where)
+        check_planner(planner, where)
 
     keys = list(axes)
     cells: list[Cell] = []

@@ -53,7 +53,7 @@ def no_planner_check(monkeypatch):
     """Config tests must not depend on the planners package, which another module owns."""
     import bivo_jax.config as config
 
-    monkeypatch.setattr(config, "_check_planner", lambda planner, where: None)
+    monkeypatch.setattr(config, "check_planner", lambda planner, where: None)
 
 
 def test_defaults_without_file():
