@@ -121,6 +121,9 @@ def test_part_ranges():
         ({"sweep": {"chunks": 5}}, "unknown key 'chunks' in \\[sweep\\]"),
         ({"params": {"model": "vo"}}, "belongs in \\[grid\\]"),
         ({"run": {}}, "unknown table 'run'"),
+        ({"grid": {"max_time": [60, 60.0]}}, "repeated value"),  # TOML's 1 for 1.0 is the same value
+        ({"planner": {"iterations": 3}}, "unknown key 'iterations' in \\[planner\\]"),
+        ({"planner": {"max_iterations": 0}}, "\\[planner\\] max_iterations = 0"),
     ],
 )
 def test_bad_sweep_files_name_the_problem(doc, message):
