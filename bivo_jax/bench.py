@@ -61,7 +61,6 @@ import json
 import math
 import os
 import platform
-import re
 import resource
 import shlex
 import subprocess
@@ -240,14 +239,6 @@ def _git(*args: str) -> Optional[str]:
     return out.stdout.rstrip("\n") if out.returncode == 0 else None
 
 
-def machine_label(device_kind: str, backend: str, cpu_count: int) -> str:
-    """The docs section a run belongs to: "CPU (2 cores)", "GPU (H100)", ..."""
-    if backend == "cpu":
-        return f"CPU ({cpu_count} cores)"
-    m = re.search(r"\b([A-Z]\d{2,4}[A-Za-z]?)\b", device_kind or "")
-    return f"GPU ({m.group(1) if m else device_kind})"
-
-
 def command_line(argv: Optional[Sequence[str]] = None) -> str:
     """This process's command line, as the user would retype it."""
     argv = list(sys.argv if argv is None else argv)
@@ -260,6 +251,8 @@ def environment() -> dict[str, Any]:
     """Machine, software and code identity of this run."""
     import jax
     import numpy as np
+
+    from .machine import machine_label
 
     dev = jax.devices()[0]
     backend = jax.default_backend()
@@ -1287,27 +1280,19 @@ def upsert_markdown(text: str, report: dict) -> str:
 
 
 def write_markdown(report: dict, path: str | os.PathLike = DEFAULT_DOC) -> Path:
+    from .io import atomic_write_text
+
     path = Path(path)
     text = path.read_text() if path.exists() else "# Benchmarks\n"
-    _atomic_write_text(path, upsert_markdown(text, report))
+    atomic_write_text(path, upsert_markdown(text, report), make_parents=True)
     return path
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_json(report: dict, path: str | os.PathLike) -> Path:
+    from .io import atomic_write_text
+
     path = Path(path)
-    _atomic_write_text(path, json.dumps(report, indent=1, default=_json_default) + "\n")
+    atomic_write_text(path, json.dumps(report, indent=1, default=_json_default) + "\n", make_parents=True)
     return path
 
 

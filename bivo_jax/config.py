@@ -96,18 +96,9 @@ def _check_run_values(values: Mapping[str, Any], where: str) -> None:
         raise ValueError(f"{where}: out = {values['out']!r}: must be a directory path")
 
 
-def _coerce_params(values: Mapping[str, Any]) -> dict[str, Any]:
-    """TOML writes 1 for 1.0: make integers of float fields floats, leave the rest to validate()."""
-    kinds = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "") for f in dataclasses.fields(Params)}
-    out = dict(values)
-    for key, value in out.items():
-        if kinds.get(key) == "float" and isinstance(value, int) and not isinstance(value, bool):
-            out[key] = float(value)
-    return out
-
-
-def _check_planner(planner: Mapping[str, Any], where: str) -> None:
-    """Check [planner] against `planners.PlannerSettings` when that is importable.
+def check_planner(planner: Mapping[str, Any], where: str) -> None:
+    """Check a [planner] table (of a config or a sweep file) against `planners.PlannerSettings`
+    when that is importable.
 
     Unknown keys and values that PlannerSettings rejects (ValueError/TypeError)
     become a ValueError naming the file; without OMPL the check is skipped and
@@ -117,11 +108,8 @@ def _check_planner(planner: Mapping[str, Any], where: str) -> None:
         from planners import PlannerSettings
     except ImportError:
         return
-    if dataclasses.is_dataclass(PlannerSettings):
-        known = {f.name for f in dataclasses.fields(PlannerSettings)}
-    else:
-        known = set(getattr(PlannerSettings, "_fields", ()))  # a NamedTuple
-    unknown = sorted(set(planner) - known) if known else []
+    known = {f.name for f in dataclasses.fields(PlannerSettings)}
+    unknown = sorted(set(planner) - known)
     if unknown:
         raise ValueError(f"{where}: unknown key {unknown[0]!r} in [planner]; known keys: {', '.join(sorted(known))}")
     try:
@@ -181,7 +169,7 @@ def load_config(
     run_values["out"] = Path(run_values["out"])
 
     try:
-        built_params = Params.from_mapping(_coerce_params(merged("params", params)))
+        built_params = Params.from_mapping(merged("params", params))
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{where}: [params] {exc}") from None
 
@@ -192,6 +180,6 @@ def load_config(
         raise ValueError(f"{where}: [scene] {exc}") from None
 
     planner_values = merged("planner", planner)
-    _check_planner(planner_values, where)
+    check_planner(planner_values, where)
 
     return RunConfig(params=built_params, scene=built_scene, planner=planner_values, **run_values)

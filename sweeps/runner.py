@@ -84,8 +84,9 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from bivo_jax.io import atomic_write, load_toml
-from bivo_jax.params import Params
+from bivo_jax.config import check_planner
+from bivo_jax.io import atomic_write, atomic_write_text, load_toml
+from bivo_jax.params import FIELD_KINDS, Params, coerce_value
 
 TABLES = ("sweep", "grid", "params", "planner")
 SWEEP_KEYS = ("name", "description", "trials", "chunk", "out")
@@ -112,21 +113,7 @@ class SweepError(RuntimeError):
 # ---- Params fields --------------------------------------------------------------------------
 
 
-def _field_kinds() -> dict[str, str]:
-    return {
-        f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
-        for f in dataclasses.fields(Params)
-    }
-
-
-PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(Params))
-
-
-def _coerce_param(name: str, value: Any) -> Any:
-    """TOML writes 1 for 1.0: make the integers of float fields floats."""
-    if _field_kinds().get(name) == "float" and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    return value
+PARAM_FIELDS = tuple(FIELD_KINDS)
 
 
 # ---- cells ----------------------------------------------------------------------------------
@@ -186,7 +173,7 @@ def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], p
     the spec holds the result, every field. Raises ValueError (naming the
     field) when the parameters are invalid.
     """
-    params = {**scenario_defaults(scenario), **{k: _coerce_param(k, v) for k, v in params.items()}}
+    params = {**scenario_defaults(scenario), **params}
     full = Params.from_mapping(params).to_dict()
     defaults = Params().to_dict()
     changed = {k: full[k] for k in PARAM_FIELDS if full[k] != defaults[k]}
@@ -244,22 +231,6 @@ def scenario_defaults(scenario: str) -> dict[str, Any]:
     except Exception:
         return {}
     return dict(SCENARIO_PARAMS.get(scenario, {}))
-
-
-def _check_planner(planner: Mapping[str, Any], where: str) -> None:
-    try:
-        from planners import PlannerSettings
-    except ImportError:
-        return
-    if dataclasses.is_dataclass(PlannerSettings):
-        known = {f.name for f in dataclasses.fields(PlannerSettings)}
-        unknown = sorted(set(planner) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key {unknown[0]!r} in [planner]; known keys: {', '.join(sorted(known))}")
-    try:
-        PlannerSettings(**planner)
-    except (ValueError, TypeError) as exc:
-        raise ValueError(f"{where}: [planner] {exc}") from None
 
 
 def _int_option(where: str, name: str, value: Any, lo: int = 1) -> int:
@@ -323,7 +294,7 @@ def sweep_from_mapping(
         values = list(values) if isinstance(values, list) else [values]
         if not values:
             raise ValueError(f"{where}: grid {key} = []: needs at least one value")
-        values = [_coerce_param(key, v) for v in values]
+        values = [coerce_value(key, v) for v in values]  # so that 1 and 1.0 are one value
         if len({_canonical_json(v) for v in values}) != len(values):
             raise ValueError(f"{where}: grid {key} = {values!r}: repeated value")
         axes[key] = values
@@ -341,7 +312,7 @@ def sweep_from_mapping(
                 if value not in known:
                     raise ValueError(f"{where}: {key} = {value!r}: known {key}s are {', '.join(known)}")
     if planner:
-        _check_planner(planner, where)
+        check_planner(planner, where)
 
     keys = list(axes)
     cells: list[Cell] = []
@@ -381,14 +352,9 @@ def load_sweep(
 # ---- files ----------------------------------------------------------------------------------
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
-    """Write through a temporary file in the same directory, fsync, then os.replace it into place."""
-    return atomic_write(path, write, make_parents=True)
-
-
 def _write_json(path: Path, obj: Any) -> Path:
     text = json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n"
-    return _atomic_write(path, lambda tmp: tmp.write_text(text))
+    return atomic_write_text(path, text, make_parents=True)
 
 
 def _read_json(path: Path) -> dict | None:
@@ -410,7 +376,7 @@ def _write_parquet(path: Path, df: pd.DataFrame, meta: Mapping[str, Any] | None 
             table = table.replace_schema_metadata(schema_meta)
         pq.write_table(table, tmp)
 
-    return _atomic_write(path, write)
+    return atomic_write(path, write, make_parents=True)
 
 
 def part_metadata(path: str | os.PathLike) -> dict:
@@ -598,19 +564,17 @@ def compute_cell(
         if on_part is not None:
             on_part(hi - lo)
     extra = {"sweep": sweep} if sweep else {}
-    consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": machine_label()})
+    consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": computed_on()})
     return "computed"
 
 
-def machine_label() -> str:
-    """Where a cell was computed: JAX's default device and the simulator's precision
-    there (`precision = "auto"`), and the host's CPU count (planner processes)."""
-    import jax
-
+def computed_on() -> str:
+    """Where a cell was computed: the machine (`bivo_jax.machine.machine_label`) and the
+    simulator's precision there (`precision = "auto"`), e.g. "CPU (2 cores), float64"."""
+    from bivo_jax.machine import machine_label
     from bivo_jax.runner import resolve_precision
 
-    dev = jax.devices()[0]
-    return f"{dev.platform} ({dev.device_kind}), {resolve_precision('auto')}, {os.cpu_count()} CPU cores"
+    return f"{machine_label()}, {resolve_precision('auto')}"
 
 
 # ---- sweeps ---------------------------------------------------------------------------------
