@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Sequence
 
 from bivo_jax.config import RunConfig, load_config
-from bivo_jax.core.velocity import VELOCITY_FUNCTIONS
+from bivo_jax.core.registry import VELOCITY_FUNCTIONS
 from bivo_jax.params import RESET_POINTS
 
 

@@ -109,7 +109,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.rounds < 1 or args.iters < 1:
         parser.error("--rounds and --iters must be positive")
-    from bivo_jax import bench
+    from bivo_jax import bench, cpu_devices
+
+    cpu_devices.configure()  # the versions are loaded without `bivo_jax.runner`, which configures it
 
     with jax.enable_x64(args.precision == "float64"), tempfile.TemporaryDirectory() as tmp:
         _, arrs, _ = bench.build_trials(min(args.batch, args.unique))

@@ -22,15 +22,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import TYPE_CHECKING, ClassVar, Protocol
+from typing import ClassVar, Protocol
 
 import jax
 import jax.numpy as jnp
 
 from .geometry import norm
-
-if TYPE_CHECKING:
-    from .types import SimParams
 
 
 class ArmModel(Protocol):
@@ -41,10 +38,10 @@ class ArmModel(Protocol):
     def separation(self, pos: jax.Array) -> jax.Array:
         """(2, 3) tool tips -> scalar distance between the arms, m."""
 
-    def env_collision(self, pos: jax.Array, sp: SimParams) -> jax.Array:
+    def env_collision(self, pos: jax.Array, sp) -> jax.Array:
         """(2, 3) tool tips -> (2,) bool: arm touches a static obstacle."""
 
-    def env_clearance(self, pos: jax.Array, sp: SimParams) -> jax.Array:
+    def env_clearance(self, pos: jax.Array, sp) -> jax.Array:
         """(2, 3) tool tips -> (2,) lower bound of each arm's distance to the static
         obstacles, m (0 inside one). The fast-forward (`quiet_ticks`) relies on
         `separation` and `env_clearance` changing by at most the tips' travel; a

@@ -28,6 +28,7 @@ from typing import Callable, Optional
 import jax
 import jax.numpy as jnp
 
+from .registry import MODELS
 from .types import DONE, State
 
 
@@ -65,9 +66,6 @@ class CoordinationModel:
     claimable: Optional[Callable] = None
     on_bowl_leg: Optional[Callable] = None
     oracle: OracleHooks = OracleHooks()
-
-
-MODELS: dict[str, CoordinationModel] = {}
 
 
 def register_model(model: CoordinationModel) -> CoordinationModel:

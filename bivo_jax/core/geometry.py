@@ -11,13 +11,8 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import jax
 import jax.numpy as jnp
-
-if TYPE_CHECKING:
-    from .types import Task
 
 
 # ---- geometry ---------------------------------------------------------------------
@@ -34,12 +29,12 @@ def point_at(pts: jax.Array, cum: jax.Array, n: jax.Array, s: jax.Array) -> jax.
     return on_segment((pts[i], pts[i + 1], cum[i], cum[i + 1]), s)
 
 
-def path_row(task: Task, row: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def path_row(task, row: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(pts, cum, n) of row `row` of the task's paths (a leg, or replan slot row - L)."""
     return task.paths_pts[row], task.paths_cum[row], task.paths_n[row]
 
 
-def path_segment(task: Task, path: jax.Array, s: jax.Array):
+def path_segment(task, path: jax.Array, s: jax.Array):
     """The segment of row `path` that `point_at` uses at arc length s: its end points
     a, b, their arc lengths c0, c1, and the range [lo, hi) of arc lengths that
     use this segment too (-inf / +inf at the path's first / last segment).
@@ -64,7 +59,7 @@ def on_segment(seg, s: jax.Array) -> jax.Array:
     return a + (b - a) * f
 
 
-def arm_point(task: Task, path: jax.Array, s: jax.Array) -> jax.Array:
+def arm_point(task, path: jax.Array, s: jax.Array) -> jax.Array:
     """Position at arc length s along row `path` of the task's paths (= `point_at`
     of `path_row`, without materialising the row)."""
     return on_segment(path_segment(task, path, s), s)

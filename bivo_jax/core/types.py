@@ -20,6 +20,7 @@ import numpy as np
 
 from ..params import RESET_POINTS, Params
 from .arms import ArmModel, PointArms
+from .registry import VELOCITY_FUNCTIONS
 
 ARRIVAL_TOL = 1e-6  # m: an arm within 1 µm of its leg end has arrived (SPEC §6)
 GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (SPEC §5)
@@ -62,14 +63,12 @@ class SimParams:
     boxes: jax.Array
     spheres: jax.Array
     arms: ArmModel = PointArms()
-    # the velocity functions (`velocity.VELOCITY_FUNCTIONS` when built), in the order
+    # the velocity functions (`registry.VELOCITY_FUNCTIONS` when built), in the order
     # `velocity_function` indexes: static, so a function registered later is a new program
     velocity_functions: tuple = dataclasses.field(default=(), metadata=dict(static=True))
 
     @staticmethod
     def build(p: Params, boxes=(), spheres=(), dtype=jnp.float32, arms: ArmModel = PointArms()) -> "SimParams":
-        from .velocity import VELOCITY_FUNCTIONS
-
         p.validate()
         f = lambda v: jnp.asarray(v, dtype)
         i = lambda v: jnp.asarray(v, jnp.int32)

@@ -31,6 +31,7 @@ from typing import Callable, Optional
 import jax
 import jax.numpy as jnp
 
+from .registry import VELOCITY_FUNCTIONS
 from .types import FREE, SimParams, State
 
 
@@ -48,9 +49,6 @@ class VelocityFunction:
     max_speed: float
     oracle: Callable
     aux: Optional[Callable] = None
-
-
-VELOCITY_FUNCTIONS: dict[str, VelocityFunction] = {}
 
 
 def register_velocity_function(entry: VelocityFunction) -> VelocityFunction:
