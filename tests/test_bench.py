@@ -279,7 +279,8 @@ def test_profile_by_scope_gives_op_time_to_the_stages_named_scopes():
 
     hlo = jax.jit(f).lower(jnp.arange(64.0)).compile().as_text()
     scopes = profiling.scope_map(hlo)
-    sorts = {name: path for name, path in scopes.items() if name.startswith("sort")}
+    # the three sorts (not the ops of their comparators, which are named by the primitive alone)
+    sorts = {name: path for name, path in scopes.items() if name.startswith("sort") and path[0] == "jit(f)"}
     assert len(sorts) == 3
     events = [{"ph": "X", "name": n, "dur": 2000.0} for n in sorts] + [{"ph": "X", "name": "unknown", "dur": 1e6}]
     got = profiling.by_scope(hlo, events, iters=2)

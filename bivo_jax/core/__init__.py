@@ -7,10 +7,11 @@ trial (the MJX shape: static structure, traced parameters, data):
 |---------------|--------------------------------------------------------------------|
 | `structure`   | `Structure`: the static mode, coordination model, DONE-arm replan    |
 | `types`       | `SimParams` (traced), `Task`, `State`; enums, tolerances             |
-| `coordination`| the coordination models (SPEC §7), a registry of hooks               |
+| `registry`    | the variants by name: `VELOCITY_FUNCTIONS`, `MODELS`                 |
+| `coordination`| the coordination models (SPEC §7): entries of hooks                  |
 | `arms`        | the arm model interface (`ArmModel`) and SPEC's `PointArms`          |
-| `geometry`    | arc-length lookup on the padded path table; written-out norms        |
-| `velocity`    | the velocity functions d(x) (SPEC §6)                                |
+| `geometry`    | arc-length lookup on the padded path table; written-out (safe) norms |
+| `velocity`    | the velocity functions d(x) (SPEC §6): entries of laws               |
 | `state`       | `init_state` and the masked updates the stages write with            |
 | `bookkeeping` | step (1): leg ends, pauses, leg starts, claims, completion, timeout  |
 | `predict`     | step (2): the collision run (SPEC §5) and the response to it         |

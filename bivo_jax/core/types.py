@@ -2,7 +2,7 @@
 
 | name        | kind                 | what it holds                                             |
 |-------------|----------------------|-----------------------------------------------------------|
-| `SimParams` | traced parameters    | SPEC §2 lengths, tick counts, obstacles                   |
+| `SimParams` | traced parameters    | SPEC §2 lengths, tick counts, obstacles, the arm model; the velocity functions (static) |
 | `Task`      | traced, one trial    | the planned legs as a padded path table, objects, script  |
 | `State`     | traced, one trial    | arm FSMs, the active adjustment, counters, motion cache   |
 
