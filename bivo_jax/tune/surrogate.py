@@ -1,0 +1,181 @@
+"""A differentiable surrogate of one trial: `core.step` over a fixed horizon, with the
+events the tuning objective counts relaxed by an explicit temperature (docs/tune.md).
+
+The arms move exactly as in the simulator (every decision of docs/model.md §5–§6 is the
+rule's own: the same `core.step`, unchanged); beside the state, a `Tally` accumulates
+the objective's terms tick by tick, each in an exact form and a relaxed form:
+
+| term              | exact (per trial)                          | relaxed (temperature T, metres)              |
+|-------------------|--------------------------------------------|----------------------------------------------|
+| completion time   | end tick · τ                               | + each leg's continuous arrival: the last partial step's fraction (L − s) / S0 |
+| e-stops           | `emergency_stops` (episodes)               | onsets of σ((r_s − d) / T): Σ max(0, σ_t − σ_{t−1}) |
+| separation short  | max(0, r_s − min d) / r_s                  | T-softplus of r_s − (T-softmin of d over the ticks) |
+| deadlock          | the trial stopped at a deadlock (0/1)       | as exact (no gradient)                        |
+
+d is the arms' separation at the end of each tick. As T → 0 the relaxed terms tend to
+the exact ones (`tests/test_tune.py`; the measured curve in docs/tune.md).
+
+Two estimators read the tally (`ESTIMATORS`):
+
+* `relaxed`: the relaxed terms' values and gradients;
+* `straight_through` (the default): the exact values, the relaxed terms' gradients
+  (stop_gradient(v − r) + r), so the loss an optimiser reports is the simulator's.
+
+The gradient passes through the arms' arc lengths, which the velocity function sets
+(natlog: K = k_scale · μ · (1 + m), docs/model.md §6); the collision-run search and the
+other discrete decisions are piecewise constant in the parameters and contribute none.
+Memory is one state and tally per `checkpoint_every` ticks (`jax.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .. import status as st
+from ..core.step import step
+from ..core.structure import Structure
+from ..core.types import DONE, MOVE, REQ_DEADLOCK, SimParams, State, Task
+
+ESTIMATORS = ("straight_through", "relaxed")
+TERMS = ("time_s", "emergency_stops", "deadlock", "separation_short")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Tally:
+    """The objective's running terms for one trial.
+
+    s_prev (2,): each arm's arc length at the start of the previous tick (its last step's base).
+    arrival (2,): Σ over each arm's arrivals of the continuous correction (L − s_prev) / S0 − 1, ticks.
+    done_tick (2,): the tick each arm became DONE (-1: not yet).
+    soft_prev: σ((r_s − d) / T) of the previous tick; onsets: Σ of its rises.
+    lse_min, lse_sum: the T-softmin of d as a running log-sum-exp (min, Σ exp(−(d − min) / T)).
+    """
+
+    s_prev: jax.Array
+    arrival: jax.Array
+    done_tick: jax.Array
+    soft_prev: jax.Array
+    onsets: jax.Array
+    lse_min: jax.Array
+    lse_sum: jax.Array
+
+
+def _sigma(sep, sp: SimParams, temperature):
+    return jax.nn.sigmoid((sp.safety_radius - sep) / temperature)
+
+
+def init_tally(sp: SimParams, state: State, temperature) -> Tally:
+    sep = sp.arms.separation(state.pos)
+    return Tally(
+        s_prev=state.s,
+        arrival=jnp.zeros(2, state.s.dtype),
+        done_tick=jnp.full(2, -1, jnp.int32),
+        soft_prev=_sigma(sep, sp, temperature),  # arms that start within r_s have not come within it
+        onsets=jnp.zeros((), state.s.dtype),
+        lse_min=sep,
+        lse_sum=jnp.ones((), state.s.dtype),
+    )
+
+
+def tally_tick(sp: SimParams, before: State, after: State, tally: Tally, temperature) -> Tally:
+    """The tally after one tick from `before` to `after` (both states of one trial)."""
+    running = before.status == st.RUNNING
+    # an arrival: the arm was moving and this tick's bookkeeping ended its leg
+    arrived = running & (before.phase == MOVE) & ((after.phase != MOVE) | (after.path != before.path))
+    # continuous arrival time: the last step covered (L − s_prev) of S0 (docs/tune.md)
+    frac = (before.path_len - tally.s_prev) / sp.s0 - 1
+    arrival = tally.arrival + jnp.where(arrived, frac, 0)
+    done_tick = jnp.where(arrived & (after.phase == DONE) & (tally.done_tick < 0),
+                          before.t, tally.done_tick)
+    # the base of this tick's step, for the next tick's arrival
+    s_prev = jnp.where(after.path == before.path, before.s, 0)
+    sep = sp.arms.separation(after.pos)
+    soft = _sigma(sep, sp, temperature)
+    live = running & (after.t > before.t)
+    onsets = tally.onsets + jnp.where(live, jnp.maximum(soft - tally.soft_prev, 0), 0)
+    soft_prev = jnp.where(live, soft, tally.soft_prev)
+    new_min = jnp.where(live, jnp.minimum(tally.lse_min, sep), tally.lse_min)
+    lse_sum = jnp.where(live, tally.lse_sum * jnp.exp((new_min - tally.lse_min) / temperature)
+                        + jnp.exp((new_min - sep) / temperature), tally.lse_sum)
+    return Tally(s_prev=s_prev, arrival=arrival, done_tick=done_tick, soft_prev=soft_prev, onsets=onsets,
+                 lse_min=new_min, lse_sum=lse_sum)
+
+
+def surrogate_rollout(structure: Structure, sp: SimParams, task: Task, state: State, ticks: int,
+                      temperature, checkpoint_every: int = 256) -> tuple[State, Tally]:
+    """`ticks` (static) ticks of `core.step` from `state`, and the tally beside them.
+
+    The states are exactly `core.rollout`'s; memory is bounded by checkpointing
+    each chunk of `checkpoint_every` ticks."""
+
+    def tick(carry, _):
+        s, t = carry
+        new = step(structure, sp, task, s)
+        return (new, tally_tick(sp, s, new, t, temperature)), None
+
+    @jax.checkpoint
+    def chunk(carry, _):
+        return jax.lax.scan(tick, carry, None, length=checkpoint_every)[0], None
+
+    carry = (state, init_tally(sp, state, temperature))
+    carry = jax.lax.scan(chunk, carry, None, length=ticks // checkpoint_every)[0]
+    return jax.lax.scan(tick, carry, None, length=ticks % checkpoint_every)[0]
+
+
+def _soft_shortfall(sp: SimParams, tally: Tally, temperature):
+    """T-softplus(r_s − T-softmin d) / r_s: tends to max(0, r_s − min d) / r_s."""
+    soft_min = tally.lse_min - temperature * jnp.log(tally.lse_sum)
+    return temperature * jax.nn.softplus((sp.safety_radius - soft_min) / temperature) / sp.safety_radius
+
+
+def trial_terms(sp: SimParams, state: State, tally: Tally, tau: float, temperature,
+                estimator: str = "straight_through") -> dict[str, jax.Array]:
+    """One trial's objective terms (`TERMS`) from its final state and tally.
+
+    time_s: the end tick · τ of a finished trial, else the tick it stopped at (a deadlock)
+    or reached (the horizon); its gradient is that of the last arm's continuous arrivals.
+    """
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator = {estimator!r}: must be one of {', '.join(ESTIMATORS)}")
+    exact = exact_terms(sp, state, tau)
+    last = jnp.argmax(tally.done_tick + tally.arrival)  # the arm that arrived last
+    shift = jnp.where(state.status == st.OK, tally.arrival[last], 0)
+    relaxed = dict(
+        time_s=exact["time_s"] + shift * tau,
+        emergency_stops=tally.onsets,
+        deadlock=exact["deadlock"],
+        separation_short=_soft_shortfall(sp, tally, temperature),
+    )
+    if estimator == "relaxed":
+        return relaxed
+    # the exact values carry no gradient of their own (min_separation would: it is a position)
+    return {k: jax.lax.stop_gradient(exact[k] - relaxed[k]) + relaxed[k] for k in TERMS}
+
+
+def exact_terms(sp: SimParams, state: State, tau: float) -> dict[str, jax.Array]:
+    """The exact terms of a final state alone: the simulator's row, read as the objective
+    reads it (`tuner.terms_of_rows`), where the rollout served no replan (a deadlock stops
+    the trial: `deadlock` is 1)."""
+    dtype = state.s.dtype
+    finished = state.status != st.RUNNING
+    tick = jnp.where(finished & (state.status != st.SUSPENDED), state.end_tick, state.t)
+    return dict(
+        time_s=tick.astype(dtype) * tau,
+        emergency_stops=state.emergency_stops.astype(dtype),
+        deadlock=((state.status == st.SUSPENDED) & (state.req_kind == REQ_DEADLOCK)).astype(dtype),
+        separation_short=jnp.maximum(sp.safety_radius - state.min_separation, 0) / sp.safety_radius,
+    )
+
+
+def penalty(terms: dict[str, jax.Array]) -> jax.Array:
+    """The safety penalty of one trial: e-stops + deadlock + separation shortfall (docs/tune.md)."""
+    return terms["emergency_stops"] + terms["deadlock"] + terms["separation_short"]
+
+
+def objective(terms: dict[str, jax.Array], lam) -> jax.Array:
+    """Completion time + λ × safety penalty (per trial; the tuner averages over trials)."""
+    return terms["time_s"] + lam * penalty(terms)
