@@ -10,6 +10,16 @@ status counts, and writes `trials.parquet`, `trials.csv`, `summary.csv` and
 `status_counts.csv` into the output directory. A bad configuration exits with
 status 2 and a one-line `error: ...` on stderr.
 
+    bivo tune [--config FILE.toml] [--steps N] [--batch-trials N] [--eval-trials N]
+              [--optimizer NAME] [--learning-rate LR] [--safety-weight L] [--scenario S]
+              [--seed S] [--out DIR] [--workers N] [--no-progress]
+
+`bivo tune` tunes natlog's m and k_scale by gradient through the differentiable
+surrogate (`bivo_jax.tune`, docs/tune.md): the config file's `[tune]` table, then
+the options given; it writes `trajectory.*`, `evaluation.*`, `comparison.csv` and
+`tuned.toml` into the output directory. Bad input exits with status 2 and one
+`error: ...` line naming the field, before anything is computed.
+
     bivo bench [--sizes B,B,...] [--precision {auto,float32,float64}] [--quick]
                [--out FILE.json] [--markdown [FILE.md]] [--skip-planning] [--skip-e2e]
                [--oracle-trials K] [--e2e-trials N] ...
@@ -63,6 +73,26 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Measure simulator, oracle, planning and end-to-end throughput (docs/benchmarks.md).",
     )
     importlib.import_module("bivo_jax.bench").add_arguments(bench)
+    tune = commands.add_parser(
+        "tune",
+        help="tune natlog's m and k_scale by gradient, then check them with the exact simulator",
+        description="Tune natlog's m and k_scale by gradient through a differentiable surrogate (docs/tune.md). "
+                    "Options given here override the config file's [tune] table.",
+    )
+    tune.add_argument("--config", metavar="FILE.toml", help="TOML config file ([params], [scene], [planner], [tune])")
+    tune.add_argument("--steps", type=int, metavar="N", help="optimizer steps (default 40)")
+    tune.add_argument("--batch-trials", type=int, metavar="N", help="fresh trials per step (default 32)")
+    tune.add_argument("--eval-trials", type=int, metavar="N", help="held-out trials per setting (default 1000)")
+    tune.add_argument("--optimizer", metavar="NAME", help="an optax optimizer (default adam)")
+    tune.add_argument("--learning-rate", type=float, metavar="LR", help="the optimizer's learning_rate")
+    tune.add_argument("--safety-weight", type=float, metavar="L", help="lambda of time + lambda x penalty (default 1)")
+    tune.add_argument("--scenario", metavar="S", help="pick_and_place (default), double_intersection, ...")
+    tune.add_argument("--horizon", type=float, metavar="SECONDS", help="the surrogate's horizon (default 15 s)")
+    tune.add_argument("--seed", type=int, metavar="S", help="training trials' seed (default 0)")
+    tune.add_argument("--eval-seed", type=int, metavar="S", help="held-out trials' seed (default 1)")
+    tune.add_argument("--out", metavar="DIR", help="output directory (default runs/tune)")
+    tune.add_argument("--workers", type=int, metavar="N", help="host planning processes (default: automatic)")
+    tune.add_argument("--no-progress", action="store_true", help="no progress bar")
     commands.add_parser("sweep", help="run a TOML sweep grid (bivo sweep FILE.toml --help)", add_help=False)
     commands.add_parser("report", help="Markdown/HTML report from sweep results (bivo report DIR --help)",
                         add_help=False)
@@ -130,6 +160,31 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _tune(args: argparse.Namespace) -> int:
+    start = time.perf_counter()
+    run_mod = importlib.import_module("bivo_jax.tune.run")
+    overrides = {"steps": args.steps, "batch_trials": args.batch_trials, "eval_trials": args.eval_trials,
+                 "optimizer": args.optimizer, "safety_weight": args.safety_weight, "scenario": args.scenario,
+                 "horizon_s": args.horizon, "seed": args.seed, "eval_seed": args.eval_seed, "out": args.out}
+    try:
+        if args.workers is not None and args.workers < 1:
+            raise ValueError(f"--workers = {args.workers!r}: must be an integer >= 1")
+        data = importlib.import_module("bivo_jax.config").read_toml(args.config) if args.config else {}
+        if args.learning_rate is not None:
+            overrides["hyper"] = {**data.get("tune", {}).get("hyper", {"learning_rate": 0.2}),
+                                  "learning_rate": args.learning_rate}
+        run, cfg, given = run_mod.load_tune_config(args.config, tune=overrides)
+    except ValueError as exc:
+        return _error(exc)
+    print(f"bivo tune: {cfg.steps} steps x {cfg.batch_trials} trials of {cfg.scenario} (seed {cfg.seed}), "
+          f"{cfg.optimizer} {cfg.hyper}, lambda {cfg.safety_weight}, then {cfg.eval_trials} held-out trials "
+          f"(seed {cfg.eval_seed}) -> {cfg.out}", flush=True)
+    importlib.import_module("bivo_jax.xla_cache").enable()
+    run_mod.tune(run, cfg, given, progress=not args.no_progress, workers=args.workers)
+    print(f"wall time {time.perf_counter() - start:.1f} s")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -143,6 +198,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "run":
         return _run(args)
+    if args.command == "tune":
+        return _tune(args)
     if args.command == "bench":
         args.invocation = ["bivo", *argv]
         return importlib.import_module("bivo_jax.bench").run_from_args(args)

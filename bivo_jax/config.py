@@ -1,6 +1,6 @@
 """Run configuration: a TOML file, overridden by command-line options.
 
-A config file has up to four tables, each optional:
+A config file has up to five tables, each optional:
 
 | table       | becomes                        | keys                                   |
 |-------------|--------------------------------|----------------------------------------|
@@ -9,6 +9,7 @@ A config file has up to four tables, each optional:
 | `[planner]` | `planners.PlannerSettings`     | passed through as a dict               |
 | `[run]`     | the remaining `RunConfig` keys | n_trials, seed, out, workers,          |
 |             |                                | batch_size, chunk_ticks, devices       |
+| `[tune]`    | `bivo_jax.tune.run.TuneConfig` | read by `bivo tune` only               |
 
 Everything is validated here, on the host, before anything compiles: an unknown
 table or key, or a bad value, raises a `ValueError` that names it and the file.
@@ -26,7 +27,7 @@ from bivo_jax.io import load_toml
 from bivo_jax.params import Params
 from bivo_jax.scene import DEFAULT_SCENE, Scene
 
-TABLES = ("params", "scene", "planner", "run")
+TABLES = ("params", "scene", "planner", "run", "tune")
 RUN_KEYS = ("n_trials", "seed", "out", "workers", "batch_size", "chunk_ticks", "devices")
 
 

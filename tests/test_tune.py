@@ -118,3 +118,24 @@ def test_make_optimizer_names_a_bad_name_or_hyper_parameter():
         make_optimizer("apply_updates")
     with pytest.raises(ValueError, match="bad hyper-parameters"):
         make_optimizer("adam", {"learning_rate": 0.1, "momentum": 0.9})
+
+
+@pytest.mark.parametrize("args, toml, field", [
+    (["--optimizer", "adamm"], None, "optimizer = 'adamm'"),
+    (["--safety-weight", "-1"], None, "safety_weight = -1.0"),
+    ([], "[tune]\nstart_k_scale = 0.5\n", "start_k_scale = 0.5"),
+    ([], "[params]\nk_scale = 0.5\n", "k_scale = 0.5"),
+    ([], "[tune]\noptimizer = 'sgd'\n[tune.hyper]\nlearning_rate = 0.1\nbeta = 3\n", "optimizer = 'sgd'"),
+    ([], "[tune]\nlambda = 3\n", "unknown key 'lambda' in [tune]"),
+    ([], "[tune]\neval_seed = 0\n", "eval_seed = 0"),
+])
+def test_bivo_tune_rejects_bad_input_with_one_line_naming_the_field(args, toml, field, tmp_path, capsys):
+    from bivo_jax import cli
+
+    if toml is not None:
+        (tmp_path / "tune.toml").write_text(toml)
+        args = [*args, "--config", str(tmp_path / "tune.toml")]
+    assert cli.main(["tune", *args, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and field in err[0], err
+    assert not (tmp_path / "out").exists()  # nothing was computed
