@@ -141,6 +141,16 @@ class Surrogate:
 
         return jax.jit(forward)
 
+    @functools.cached_property
+    def _values(self) -> Callable:
+        return jax.jit(lambda z, b, lam, t: self.loss(z, b, lam, t))
+
+    def values(self, z, batch: TrialBatch, lam, temperature):
+        """(loss, terms) without the gradient: a forward pass only (its own compiled program)."""
+        z = jnp.asarray(z, batch.sp.m.dtype)
+        loss, terms = self._values(z, batch, jnp.asarray(lam, z.dtype), jnp.asarray(temperature, z.dtype))
+        return float(loss), {k: np.asarray(v) for k, v in terms.items()}
+
     def __call__(self, z, batch: TrialBatch, lam, temperature):
         z = jnp.asarray(z, batch.sp.m.dtype)
         loss, grad, terms = self._compiled(z, batch, jnp.asarray(lam, z.dtype), jnp.asarray(temperature, z.dtype))
