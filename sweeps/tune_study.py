@@ -74,6 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = Params()
     run = load_config(None)
     ticks = int(round(args.horizon / p.tau))
+    previous = json.load(open(out / "study.json")) if (out / "study.json").exists() else {}
     study: dict = dict(machine=_machine(), horizon_s=args.horizon, lam=LAM)
     z0 = to_unconstrained(p.m, p.k_scale)
     clock = time.perf_counter()
@@ -184,6 +185,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         study["grid_trials_total"] = int(len(df[df["setting"].str.startswith("gain=")]))
         print(land, flush=True)
         stamp("landscape")
+    elif (out / "landscape.csv").exists():  # skipped: the landscape of an earlier run (the exact simulator's)
+        study["landscape"] = pd.read_csv(out / "landscape.csv").to_dict("records")
+        study["grid_trials_total"] = int(sum(r["n"] for r in study["landscape"] if r["setting"].startswith("gain=")))
+        if "same_gain_vs_defaults" in previous:
+            study["same_gain_vs_defaults"] = previous["same_gain_vs_defaults"]
     # 5. held-out comparison
     if 5 not in skip and "landscape" in study and "tuning" in study:
         land = pd.DataFrame(study["landscape"])

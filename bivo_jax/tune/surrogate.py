@@ -8,12 +8,17 @@ the objective's terms tick by tick, each in an exact form and a relaxed form:
 | term              | exact (per trial)                          | relaxed (temperature T, metres)              |
 |-------------------|--------------------------------------------|----------------------------------------------|
 | completion time   | end tick · τ                               | + each leg's continuous arrival: the last partial step's fraction (L − s) / S0 |
-| e-stops           | `emergency_stops` (episodes)               | onsets of σ((r_s − d) / T): Σ max(0, σ_t − σ_{t−1}) |
+| e-stops           | `emergency_stops` (episodes)               | + near misses: Σ max(0, σ_t − σ_{t−1}) over ticks that end with no arm stopped, σ = σ((r_s − d) / T) |
 | separation short  | max(0, r_s − min d) / r_s                  | T-softplus of r_s − (T-softmin of d over the ticks) |
 | deadlock          | the trial stopped at a deadlock (0/1)       | as exact (no gradient)                        |
 
 d is the arms' separation at the end of each tick. As T → 0 the relaxed terms tend to
 the exact ones (`tests/test_tune.py`; the measured curve in docs/tune.md).
+
+The e-stops' relaxation counts near misses only: an e-stop leaves the arms just inside r_s
+whatever the gain, so a sigmoid of the stopped separation would weigh how deep inside r_s
+an arm stops, not whether it stops; a near miss (the arms coming within a few T of r_s
+with no arm stopped) is how a larger gain makes a new e-stop (docs/tune.md measures both).
 
 Two estimators read the tally (`ESTIMATORS`):
 
@@ -51,7 +56,8 @@ class Tally:
     s_prev (2,): each arm's arc length at the start of the previous tick (its last step's base).
     arrival (2,): Σ over each arm's arrivals of the continuous correction (L − s_prev) / S0 − 1, ticks.
     done_tick (2,): the tick each arm became DONE (-1: not yet).
-    soft_prev: σ((r_s − d) / T) of the previous tick; onsets: Σ of its rises.
+    soft_prev: σ((r_s − d) / T) of the previous tick; near_misses: Σ of its rises on ticks
+    that end with no arm stopped.
     lse_min, lse_sum: the T-softmin of d as a running log-sum-exp (min, Σ exp(−(d − min) / T)).
     """
 
@@ -59,7 +65,7 @@ class Tally:
     arrival: jax.Array
     done_tick: jax.Array
     soft_prev: jax.Array
-    onsets: jax.Array
+    near_misses: jax.Array
     lse_min: jax.Array
     lse_sum: jax.Array
 
@@ -75,7 +81,7 @@ def init_tally(sp: SimParams, state: State, temperature) -> Tally:
         arrival=jnp.zeros(2, state.s.dtype),
         done_tick=jnp.full(2, -1, jnp.int32),
         soft_prev=_sigma(sep, sp, temperature),  # arms that start within r_s have not come within it
-        onsets=jnp.zeros((), state.s.dtype),
+        near_misses=jnp.zeros((), state.s.dtype),
         lse_min=sep,
         lse_sum=jnp.ones((), state.s.dtype),
     )
@@ -94,14 +100,17 @@ def tally_tick(sp: SimParams, before: State, after: State, tally: Tally, tempera
     # the base of this tick's step, for the next tick's arrival
     s_prev = jnp.where(after.path == before.path, before.s, 0)
     sep = sp.arms.separation(after.pos)
-    soft = _sigma(sep, sp, temperature)
+    # the e-stop rule reads the positions at the start of the tick (docs/model.md §6): so does
+    # its near miss, so that a tick whose start is within r_s, and stops an arm, is no miss
+    soft = _sigma(sp.arms.separation(before.pos), sp, temperature)
     live = running & (after.t > before.t)
-    onsets = tally.onsets + jnp.where(live, jnp.maximum(soft - tally.soft_prev, 0), 0)
+    near = live & ~jnp.any(after.estop)
+    near_misses = tally.near_misses + jnp.where(near, jnp.maximum(soft - tally.soft_prev, 0), 0)
     soft_prev = jnp.where(live, soft, tally.soft_prev)
     new_min = jnp.where(live, jnp.minimum(tally.lse_min, sep), tally.lse_min)
     lse_sum = jnp.where(live, tally.lse_sum * jnp.exp((new_min - tally.lse_min) / temperature)
                         + jnp.exp((new_min - sep) / temperature), tally.lse_sum)
-    return Tally(s_prev=s_prev, arrival=arrival, done_tick=done_tick, soft_prev=soft_prev, onsets=onsets,
+    return Tally(s_prev=s_prev, arrival=arrival, done_tick=done_tick, soft_prev=soft_prev, near_misses=near_misses,
                  lse_min=new_min, lse_sum=lse_sum)
 
 
@@ -146,7 +155,7 @@ def trial_terms(sp: SimParams, state: State, tally: Tally, tau: float, temperatu
     shift = jnp.where(state.status == st.OK, tally.arrival[last], 0)
     relaxed = dict(
         time_s=exact["time_s"] + shift * tau,
-        emergency_stops=tally.onsets,
+        emergency_stops=exact["emergency_stops"] + tally.near_misses,
         deadlock=exact["deadlock"],
         separation_short=_soft_shortfall(sp, tally, temperature),
     )
