@@ -75,7 +75,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     run = load_config(None)
     ticks = int(round(args.horizon / p.tau))
     previous = json.load(open(out / "study.json")) if (out / "study.json").exists() else {}
-    study: dict = dict(machine=_machine(), horizon_s=args.horizon, lam=LAM)
+    # a stage skipped keeps an earlier run's results
+    study: dict = {**previous, **dict(machine=_machine(), horizon_s=args.horizon, lam=LAM)}
     z0 = to_unconstrained(p.m, p.k_scale)
     clock = time.perf_counter()
 
@@ -171,6 +172,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                      emergency_stops=("emergency_stops", "mean"),
                                                      n=("objective", "size")).reset_index()
         land["objective_ci"] = 1.96 * land["objective_sd"] / np.sqrt(land["n"])
+        # each grid point against the defaults on the same trials: the landscape's shape, without the
+        # trials' own spread
+        from bivo_jax.stats import paired_difference
+
+        paired = [paired_difference(df, "setting", name, "defaults", "objective") for name in land["setting"]]
+        land["diff_vs_defaults"] = [r["mean_diff"] for r in paired]
+        land["diff_ci_low"] = [r["ci_low"] for r in paired]
+        land["diff_ci_high"] = [r["ci_high"] for r in paired]
         results.write_csv(land, out / "landscape.csv")
         same = df[df["setting"].isin(["defaults", "same gain m=0.2", "same gain m=0.002"])]
         cols = ["status", "completion_time_s", "emergency_stops", "unresolved_deadlocks", "min_separation_m"]
@@ -258,32 +267,45 @@ def _plot_landscape(land, traj, path):
     import matplotlib.pyplot as plt
 
     grid = land[land["setting"].str.startswith("gain=")].sort_values("gain_ratio")
+    paired = "diff_vs_defaults" in grid.columns
     x = np.log(grid["gain_ratio"].to_numpy() - 1)
-    y = grid["objective"].to_numpy()
-    ms = np.geomspace(1e-3, 1.0, 200)
-    ks = np.linspace(0.5, 3.0, 200)
+    y = grid["diff_vs_defaults" if paired else "objective"].to_numpy()
+    label = "exact objective − defaults', s (paired)" if paired else "exact objective, s"
+    ms = np.geomspace(1e-3, 1.0, 300)
+    ks = np.geomspace(0.5, 3.0, 300)
     mm, kk = np.meshgrid(ms, ks)
     gain = kk * (1 + mm)
     zz = np.where(gain > 1, np.interp(np.log(np.maximum(gain - 1, 1e-12)), x, y, left=np.nan, right=np.nan), np.nan)
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.6))
     pcm = ax[0].pcolormesh(mm, kk, zz, shading="auto", cmap="viridis")
-    fig.colorbar(pcm, ax=ax[0], label="exact objective (mean per trial)")
+    fig.colorbar(pcm, ax=ax[0], label=label)
     ax[0].contour(mm, kk, gain, levels=sorted(set(np.round(grid["gain_ratio"], 4))), colors="w", linewidths=0.4)
-    ax[0].plot(0.02, 1.0, "r*", ms=12, label="thesis (m = 0.02, k_scale = 1)")
+    ax[0].contour(mm, kk, gain, levels=[1.0], colors="k", linewidths=1.5)
+    ax[0].plot(0.02, 1.0, "r*", ms=14, label="thesis (m = 0.02, k_scale = 1)")
     if traj is not None:
-        ax[0].plot(traj["m"], traj["k_scale"], "w.-", label="optimiser path")
+        ax[0].plot(traj["m"], traj["k_scale"], "o-", color="orange", ms=4, lw=1.5, label="optimiser path")
+        ax[0].plot(traj["m"].iloc[-1], traj["k_scale"].iloc[-1], "s", color="orange", ms=8)
+    best = grid.loc[grid["objective"].idxmin()]
+    ax[0].plot(best["m"], best["k_scale"], "wD", ms=7, label="grid's best")
     ax[0].set_xscale("log")
+    ax[0].set_yscale("log")
     ax[0].set_xlabel("m")
     ax[0].set_ylabel("k_scale")
-    ax[0].set_title("exact objective over (m, k_scale): constant along k_scale(1+m) = const")
+    ax[0].set_title("over (m, k_scale): constant along k_scale (1 + m) = K/μ\n(white: the grid's gains; black: K/μ = 1)",
+                    fontsize=9)
     ax[0].legend(loc="upper right", fontsize=7)
-    ax[1].errorbar(grid["gain_ratio"] - 1, y, yerr=grid["objective_ci"], fmt="o-", label="grid (exact simulator)")
+    if paired:
+        ax[1].errorbar(grid["gain_ratio"] - 1, y, yerr=[y - grid["diff_ci_low"], grid["diff_ci_high"] - y], fmt="o-",
+                       label="grid − defaults (95 % bootstrap CI)")
+        ax[1].axhline(0, color="gray", lw=0.8)
+    else:
+        ax[1].errorbar(grid["gain_ratio"] - 1, y, yerr=grid["objective_ci"], fmt="o-", label="grid (exact simulator)")
     if traj is not None:
-        ax[1].axvline(traj["gain_ratio"].iloc[-1] - 1, color="C1", label="tuned")
+        ax[1].axvline(traj["gain_ratio"].iloc[-1] - 1, color="orange", label="tuned")
     ax[1].axvline(0.02, color="r", ls=":", label="thesis")
     ax[1].set_xscale("log")
     ax[1].set_xlabel("K/μ − 1 = k_scale (1 + m) − 1")
-    ax[1].set_ylabel("objective, s")
+    ax[1].set_ylabel(label)
     ax[1].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

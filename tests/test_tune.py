@@ -91,8 +91,8 @@ def test_the_relaxed_terms_tend_to_the_exact_ones_as_the_temperature_goes_to_0(s
     assert np.sum(terms["exact.emergency_stops"]) >= 1  # the shallow crossing's e-stop is counted
     # an e-stop leaves the arms just inside r_s (within a step): it counts once T is well below a step
     assert errors[-1]["emergency_stops"] < 1e-6
-    # the softmin of n ticks' separations is within T log n of their minimum
-    assert errors[-1]["separation_short"] <= 1e-6 * np.log(TICKS) / P.safety_radius
+    # T-softplus(x) is within T log 2 of max(0, x)
+    assert errors[-1]["separation_short"] <= 1e-6 * np.log(2) / P.safety_radius * (1 + 1e-9)
     for k in ("emergency_stops", "separation_short"):
         assert errors[0][k] > 100 * errors[-1][k], k
     # the continuous arrival is within one tick of the discrete one on the last leg

@@ -9,11 +9,15 @@ the objective's terms tick by tick, each in an exact form and a relaxed form:
 |-------------------|--------------------------------------------|----------------------------------------------|
 | completion time   | end tick · τ                               | + each leg's continuous arrival: the last partial step's fraction (L − s) / S0 |
 | e-stops           | `emergency_stops` (episodes)               | + near misses: Σ max(0, σ_t − σ_{t−1}) over ticks that end with no arm stopped, σ = σ((r_s − d) / T) |
-| separation short  | max(0, r_s − min d) / r_s                  | T-softplus of r_s − (T-softmin of d over the ticks) |
+| separation short  | max(0, r_s − min d) / r_s                  | T-softplus(r_s − min d) / r_s                 |
 | deadlock          | the trial stopped at a deadlock (0/1)       | as exact (no gradient)                        |
 
 d is the arms' separation at the end of each tick. As T → 0 the relaxed terms tend to
 the exact ones (`tests/test_tune.py`; the measured curve in docs/tune.md).
+
+min d is already continuous in the parameters (the arms' positions at its tick), so only
+its hinge is smoothed: a T-softmin over the ticks would be biased by T log n, n the ticks
+near the minimum (thousands while arms wait stopped: 3 cm at T = 3 mm, measured).
 
 The e-stops' relaxation counts near misses only: an e-stop leaves the arms just inside r_s
 whatever the gain, so a sigmoid of the stopped separation would weigh how deep inside r_s
@@ -58,7 +62,6 @@ class Tally:
     done_tick (2,): the tick each arm became DONE (-1: not yet).
     soft_prev: σ((r_s − d) / T) of the previous tick; near_misses: Σ of its rises on ticks
     that end with no arm stopped.
-    lse_min, lse_sum: the T-softmin of d as a running log-sum-exp (min, Σ exp(−(d − min) / T)).
     """
 
     s_prev: jax.Array
@@ -66,8 +69,6 @@ class Tally:
     done_tick: jax.Array
     soft_prev: jax.Array
     near_misses: jax.Array
-    lse_min: jax.Array
-    lse_sum: jax.Array
 
 
 def _sigma(sep, sp: SimParams, temperature):
@@ -75,15 +76,13 @@ def _sigma(sep, sp: SimParams, temperature):
 
 
 def init_tally(sp: SimParams, state: State, temperature) -> Tally:
-    sep = sp.arms.separation(state.pos)
     return Tally(
         s_prev=state.s,
         arrival=jnp.zeros(2, state.s.dtype),
         done_tick=jnp.full(2, -1, jnp.int32),
-        soft_prev=_sigma(sep, sp, temperature),  # arms that start within r_s have not come within it
+        # arms that start within r_s have not come within it
+        soft_prev=_sigma(sp.arms.separation(state.pos), sp, temperature),
         near_misses=jnp.zeros((), state.s.dtype),
-        lse_min=sep,
-        lse_sum=jnp.ones((), state.s.dtype),
     )
 
 
@@ -99,7 +98,6 @@ def tally_tick(sp: SimParams, before: State, after: State, tally: Tally, tempera
                           before.t, tally.done_tick)
     # the base of this tick's step, for the next tick's arrival
     s_prev = jnp.where(after.path == before.path, before.s, 0)
-    sep = sp.arms.separation(after.pos)
     # the e-stop rule reads the positions at the start of the tick (docs/model.md §6): so does
     # its near miss, so that a tick whose start is within r_s, and stops an arm, is no miss
     soft = _sigma(sp.arms.separation(before.pos), sp, temperature)
@@ -107,11 +105,7 @@ def tally_tick(sp: SimParams, before: State, after: State, tally: Tally, tempera
     near = live & ~jnp.any(after.estop)
     near_misses = tally.near_misses + jnp.where(near, jnp.maximum(soft - tally.soft_prev, 0), 0)
     soft_prev = jnp.where(live, soft, tally.soft_prev)
-    new_min = jnp.where(live, jnp.minimum(tally.lse_min, sep), tally.lse_min)
-    lse_sum = jnp.where(live, tally.lse_sum * jnp.exp((new_min - tally.lse_min) / temperature)
-                        + jnp.exp((new_min - sep) / temperature), tally.lse_sum)
-    return Tally(s_prev=s_prev, arrival=arrival, done_tick=done_tick, soft_prev=soft_prev, near_misses=near_misses,
-                 lse_min=new_min, lse_sum=lse_sum)
+    return Tally(s_prev=s_prev, arrival=arrival, done_tick=done_tick, soft_prev=soft_prev, near_misses=near_misses)
 
 
 def surrogate_rollout(structure: Structure, sp: SimParams, task: Task, state: State, ticks: int,
@@ -135,10 +129,9 @@ def surrogate_rollout(structure: Structure, sp: SimParams, task: Task, state: St
     return jax.lax.scan(tick, carry, None, length=ticks % checkpoint_every)[0]
 
 
-def _soft_shortfall(sp: SimParams, tally: Tally, temperature):
-    """T-softplus(r_s − T-softmin d) / r_s: tends to max(0, r_s − min d) / r_s."""
-    soft_min = tally.lse_min - temperature * jnp.log(tally.lse_sum)
-    return temperature * jax.nn.softplus((sp.safety_radius - soft_min) / temperature) / sp.safety_radius
+def _soft_shortfall(sp: SimParams, state: State, temperature):
+    """T-softplus(r_s − min d) / r_s: within T log 2 / r_s of max(0, r_s − min d) / r_s."""
+    return temperature * jax.nn.softplus((sp.safety_radius - state.min_separation) / temperature) / sp.safety_radius
 
 
 def trial_terms(sp: SimParams, state: State, tally: Tally, tau: float, temperature,
@@ -157,11 +150,12 @@ def trial_terms(sp: SimParams, state: State, tally: Tally, tau: float, temperatu
         time_s=exact["time_s"] + shift * tau,
         emergency_stops=exact["emergency_stops"] + tally.near_misses,
         deadlock=exact["deadlock"],
-        separation_short=_soft_shortfall(sp, tally, temperature),
+        separation_short=_soft_shortfall(sp, state, temperature),
     )
     if estimator == "relaxed":
         return relaxed
-    # the exact values carry no gradient of their own (min_separation would: it is a position)
+    # the exact values carry no gradient of their own (min_separation would: it is a position;
+    # its gradient is the relaxed hinge's)
     return {k: jax.lax.stop_gradient(exact[k] - relaxed[k]) + relaxed[k] for k in TERMS}
 
 
