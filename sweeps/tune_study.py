@@ -18,8 +18,10 @@ Stages, each written to DIR (default docs/tune):
 3. `landscape.csv`: the exact simulator (`api.run_cell`, real replans) at `--grid` gains
    K/μ, `--grid-trials` trials each (seed 2); and at three (m, k_scale) pairs of one gain,
    to show that the rows depend on the gain only.
-4. `trajectory.csv`: `bivo tune`'s loop (`--steps` × `--step-trials` fresh trials, seed 0).
-5. `comparison.csv`, `evaluation.parquet`: tuned, defaults and the grid's best on
+4. `trajectory.csv`: `bivo tune`'s loop (`--steps` × `--step-trials` fresh trials, seed 0);
+   stage 6, `trajectory_smoothing.csv`: the same loop with Gaussian smoothing of the exact
+   objective (`tuner.Smoothing`, 2 antithetic pairs, σ = 0.25) as its gradient.
+5. `comparison.csv`, `evaluation.parquet`: tuned (both ways), defaults and the grid's best on
    `--eval-trials` held-out trials (seed 1), paired.
 6. `fig_landscape.png`: the exact objective over (m, k_scale) (it is the landscape over
    the gain, drawn on the plane) with the optimiser's path; `study.json`: the figures.
@@ -153,6 +155,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             study["tuning"] = dict(steps=args.steps, step_trials=args.step_trials, wall_s=time.perf_counter() - t0,
                                    hyper=cfg.hyper, tuned=rows[-1])
             stamp("tuning")
+        # 6. the same loop with the baseline estimator: Gaussian smoothing of the exact objective
+        if 6 not in skip:
+            from bivo_jax.tune.tuner import Smoothing
+
+            t0 = time.perf_counter()
+            cfg = check_tune(dict(steps=args.steps, batch_trials=args.step_trials, horizon_s=args.horizon,
+                                  hyper={"learning_rate": args.learning_rate}), p, "study")
+            smooth = Smoothing(sur, sigma=0.25, pairs=2)
+            rows = descend(smooth, lambda i: batch_of(0, range(i * args.step_trials, (i + 1) * args.step_trials)),
+                           z0, args.steps, make_optimizer(cfg.optimizer, cfg.hyper), LAM, cfg.temperature,
+                           lambda r: print({k: r[k] for k in ("step", "gain_ratio", "loss", "grad_log_gain_excess")},
+                                           flush=True))
+            results.write_csv(pd.DataFrame(rows), out / "trajectory_smoothing.csv")
+            study["tuning_smoothing"] = dict(steps=args.steps, step_trials=args.step_trials, sigma=0.25, pairs=2,
+                                             wall_s=time.perf_counter() - t0, tuned=rows[-1])
+            stamp("tuning by smoothing")
     # 3. the exact landscape (real replans)
     if 3 not in skip:
         gains = 1 + np.exp(np.linspace(math.log(0.002), math.log(2.0), args.grid))
@@ -208,10 +226,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = check_tune(dict(eval_seed=1, eval_trials=args.eval_trials), p, "study")
         settings = {"tuned": (tuned["m"], min(tuned["k_scale"], 100.0)), "grid_best": (best["m"], best["k_scale"]),
                     "defaults": (p.m, p.k_scale)}
+        if "tuning_smoothing" in study:
+            ts = study["tuning_smoothing"]["tuned"]
+            settings["tuned_smoothing"] = (ts["m"], min(ts["k_scale"], 100.0))
         df, comparison = evaluate(run, cfg, {}, settings, workers=args.workers)
         from bivo_jax.stats import paired_table
 
-        comparison = pd.concat([comparison, paired_table(df, "setting", [("tuned", "grid_best")],
+        comparison = pd.concat([comparison, paired_table(df, "setting", [("tuned", "grid_best"),
+                                                                         ("tuned_smoothing", "grid_best")],
                                                          ["objective", "completion_time_s", "task_error"])])
         results.write_results(df, out, stem="evaluation")
         results.write_csv(comparison, out / "comparison.csv")

@@ -7,6 +7,7 @@ and its gradient through the surrogate, and the optax loop.
 | `from_unconstrained` | z -> (m, k_scale); every z is feasible: k_scale · (1 + m) = 1 + e^z₁ > 1 |
 | `TrialBatch`         | one batch of trials on the device: parameters, tasks, initial states  |
 | `Surrogate`          | the jitted loss, per-trial terms and gradient of a batch at z          |
+| `Smoothing`          | the baseline: Gaussian smoothing of the exact objective, antithetic   |
 | `make_optimizer`     | an optax optimizer by name, with its hyper-parameters                  |
 | `descend`            | the optax loop: a fresh batch per step, the trajectory as rows         |
 
@@ -157,6 +158,28 @@ class Surrogate:
         return float(loss), np.asarray(grad), {k: np.asarray(v) for k, v in terms.items()}
 
 
+@dataclasses.dataclass(frozen=True)
+class Smoothing:
+    """Gaussian smoothing of the exact objective (the baseline of docs/tune.md): the gradient
+    of E[J(z + σ ε)], ε ~ N(0, I), estimated from `pairs` antithetic pairs on the same trials,
+    g = Σ (J(z + σ ε) − J(z − σ ε)) / (2 σ) ε / pairs. It needs no relaxation and costs
+    2 · pairs forward passes of `surrogate` (its exact terms). Called as a `Surrogate` is."""
+
+    surrogate: Surrogate
+    sigma: float = 0.25
+    pairs: int = 2
+    seed: int = 0
+
+    def __call__(self, z, batch: TrialBatch, lam, temperature, step: int = 0):
+        z = np.asarray(z, float)
+        loss, terms = self.surrogate.values(z, batch, lam, temperature)
+        exact = lambda z_: mean_objective(self.surrogate.values(z_, batch, lam, temperature)[1], lam, "exact")
+        eps = np.random.default_rng([self.seed, step]).normal(size=(self.pairs, z.size))
+        grad = np.mean([(exact(z + self.sigma * e) - exact(z - self.sigma * e)) / (2 * self.sigma) * e for e in eps],
+                       axis=0)
+        return mean_objective(terms, lam, "exact"), grad, terms
+
+
 def _reorder(out):
     (loss, terms), grad = out
     return loss, grad, terms
@@ -199,7 +222,8 @@ def descend(surrogate: Surrogate, batches: Callable[[int], TrialBatch], z0, step
     opt_state = optimizer.init(z)
     rows = []
     for i in range(steps):
-        loss, grad, terms = surrogate(z, batches(i), lam, temperature)
+        kw = {"step": i} if isinstance(surrogate, Smoothing) else {}
+        loss, grad, terms = surrogate(z, batches(i), lam, temperature, **kw)
         rows.append(_row(i, z, loss, grad, terms, lam))
         updates, opt_state = optimizer.update(jnp.asarray(grad, z.dtype), opt_state, z)
         z = optax.apply_updates(z, updates)
