@@ -128,6 +128,8 @@ def test_make_optimizer_names_a_bad_name_or_hyper_parameter():
     ([], "[tune]\noptimizer = 'sgd'\n[tune.hyper]\nlearning_rate = 0.1\nbeta = 3\n", "optimizer = 'sgd'"),
     ([], "[tune]\nlambda = 3\n", "unknown key 'lambda' in [tune]"),
     ([], "[tune]\neval_seed = 0\n", "eval_seed = 0"),
+    ([], "[tune]\nestimator = 'smoothing'\nsmoothing_sigma = 0\n", "smoothing_sigma = 0"),
+    ([], "[tune]\nestimator = 'finite_differences'\n", "estimator = 'finite_differences'"),
 ])
 def test_bivo_tune_rejects_bad_input_with_one_line_naming_the_field(args, toml, field, tmp_path, capsys):
     from bivo_jax import cli

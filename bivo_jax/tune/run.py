@@ -28,7 +28,8 @@ from ..config import RunConfig, load_config, read_toml
 from ..params import Params
 
 SCENARIOS = ("pick_and_place", "double_intersection", "common_goal", "deadlock")
-ESTIMATOR_NAMES = ("straight_through", "relaxed")  # surrogate.ESTIMATORS, without importing JAX
+# surrogate.ESTIMATORS (without importing JAX), and tuner.Smoothing's Gaussian smoothing
+ESTIMATOR_NAMES = ("straight_through", "relaxed", "smoothing")
 THESIS = Params()  # the thesis' m = 0.02 and k_scale = 1.0 (docs/model.md §2)
 
 
@@ -40,7 +41,9 @@ class TuneConfig:
     trials per step. horizon_s: the surrogate's fixed horizon, s (a trial still running then
     counts the horizon as its time). optimizer: an optax optimizer's name; hyper: its keyword
     arguments ([tune.hyper]). safety_weight: λ of time + λ × penalty (≥ 0). temperature: the
-    relaxation's length scale, m (> 0). estimator: `surrogate.ESTIMATORS`. start_m,
+    relaxation's length scale, m (> 0). estimator: `surrogate.ESTIMATORS`, or "smoothing"
+    (`tuner.Smoothing`: Gaussian smoothing of the exact objective, `smoothing_pairs`
+    antithetic pairs of width `smoothing_sigma` in z, on each step's trials). start_m,
     start_k_scale: the start (default: [params]' m and k_scale); k_scale · (1 + m) > 1.
     seed: the training trials' seed; eval_seed: the held-out trials' (≠ seed);
     eval_trials: held-out trials per setting. out: output directory.
@@ -55,6 +58,8 @@ class TuneConfig:
     safety_weight: float = 1.0
     temperature: float = 0.002
     estimator: str = "straight_through"
+    smoothing_sigma: float = 0.25
+    smoothing_pairs: int = 2
     start_m: Optional[float] = None
     start_k_scale: Optional[float] = None
     seed: int = 0
@@ -86,7 +91,7 @@ def check_tune(values: Mapping[str, Any], params: Params, where: str) -> TuneCon
     w = f"{where}: [tune]"
     if v["scenario"] not in SCENARIOS:
         raise ValueError(f"{w} scenario = {v['scenario']!r}: must be one of {', '.join(SCENARIOS)}")
-    for name in ("steps", "batch_trials", "eval_trials", "checkpoint_every"):
+    for name in ("steps", "batch_trials", "eval_trials", "checkpoint_every", "smoothing_pairs"):
         _number(w, name, v[name], 1, integer=True)
     for name in ("seed", "eval_seed"):
         _number(w, name, v[name], 0, integer=True)
@@ -95,6 +100,7 @@ def check_tune(values: Mapping[str, Any], params: Params, where: str) -> TuneCon
     _number(w, "horizon_s", v["horizon_s"], 0, open_lo=True)
     _number(w, "safety_weight", v["safety_weight"], 0)
     _number(w, "temperature", v["temperature"], 0, open_lo=True)
+    _number(w, "smoothing_sigma", v["smoothing_sigma"], 0, open_lo=True)
     if v["estimator"] not in ESTIMATOR_NAMES:
         raise ValueError(f"{w} estimator = {v['estimator']!r}: must be one of {', '.join(ESTIMATOR_NAMES)}")
     if not isinstance(v["hyper"], Mapping):
@@ -184,7 +190,7 @@ def tune(run: RunConfig, cfg: TuneConfig, given: Mapping[str, Any], progress: bo
     from ..batch import SimConfig
     from ..scenarios import scenario_scene
     from ..tasks import stack_tasks
-    from .tuner import Surrogate, descend, make_optimizer, prepare_batch, to_unconstrained
+    from .tuner import Smoothing, Surrogate, descend, make_optimizer, prepare_batch, to_unconstrained
 
     p = _scenario_params(cfg.scenario, given, "config")
     world = scenario_scene(cfg.scenario, run.scene)
@@ -212,8 +218,11 @@ def tune(run: RunConfig, cfg: TuneConfig, given: Mapping[str, Any], progress: bo
             bar.update()
 
     with jax.enable_x64(precision == "float64"):
+        smoothing = cfg.estimator == "smoothing"
         surrogate = Surrogate(SimConfig(mode=_mode(cfg.scenario)), ticks, p.tau,
-                              cfg.estimator, checkpoint_every=cfg.checkpoint_every)
+                              "straight_through" if smoothing else cfg.estimator, checkpoint_every=cfg.checkpoint_every)
+        if smoothing:
+            surrogate = Smoothing(surrogate, cfg.smoothing_sigma, cfg.smoothing_pairs, cfg.seed)
         rows = descend(surrogate, batch_of, to_unconstrained(cfg.start_m, cfg.start_k_scale), cfg.steps,
                        make_optimizer(cfg.optimizer, cfg.hyper), cfg.safety_weight, cfg.temperature, report)
     if bar is not None:
