@@ -14,8 +14,9 @@ status 2 and a one-line `error: ...` on stderr.
               [--optimizer NAME] [--learning-rate LR] [--safety-weight L] [--scenario S]
               [--seed S] [--out DIR] [--workers N] [--no-progress]
 
-`bivo tune` tunes natlog's m and k_scale by gradient through the differentiable
-surrogate (`bivo_jax.tune`, docs/tune.md): the config file's `[tune]` table, then
+`bivo tune` tunes natlog's m and k_scale by gradient descent over fresh trials, the
+gradient from the surrogate of `bivo_jax.tune` (docs/tune.md; by default Gaussian
+smoothing of its exact objective): the config file's `[tune]` table, then
 the options given; it writes `trajectory.*`, `evaluation.*`, `comparison.csv` and
 `tuned.toml` into the output directory. Bad input exits with status 2 and one
 `error: ...` line naming the field, before anything is computed.
@@ -76,7 +77,8 @@ def _build_parser() -> argparse.ArgumentParser:
     tune = commands.add_parser(
         "tune",
         help="tune natlog's m and k_scale by gradient, then check them with the exact simulator",
-        description="Tune natlog's m and k_scale by gradient through a differentiable surrogate (docs/tune.md). "
+        description="Tune natlog's m and k_scale by gradient descent over fresh trials of the surrogate "
+                    "(docs/tune.md). "
                     "Options given here override the config file's [tune] table.",
     )
     tune.add_argument("--config", metavar="FILE.toml", help="TOML config file ([params], [scene], [planner], [tune])")

@@ -284,6 +284,7 @@ def _plot_temperature(df, path):
 
 def _plot_landscape(land, traj, path):
     import matplotlib
+    from pandas import read_csv as pd_read
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -304,9 +305,12 @@ def _plot_landscape(land, traj, path):
     ax[0].contour(mm, kk, gain, levels=sorted(set(np.round(grid["gain_ratio"], 4))), colors="w", linewidths=0.4)
     ax[0].contour(mm, kk, gain, levels=[1.0], colors="k", linewidths=1.5)
     ax[0].plot(0.02, 1.0, "r*", ms=14, label="thesis (m = 0.02, k_scale = 1)")
-    if traj is not None:
-        ax[0].plot(traj["m"], traj["k_scale"], "o-", color="orange", ms=4, lw=1.5, label="optimiser path")
-        ax[0].plot(traj["m"].iloc[-1], traj["k_scale"].iloc[-1], "s", color="orange", ms=8)
+    smooth = path.parent / "trajectory_smoothing.csv"
+    smooth = pd_read(smooth) if smooth.exists() else None
+    for t, color, name in ((traj, "orange", "straight-through"), (smooth, "magenta", "smoothing")):
+        if t is not None:
+            ax[0].plot(t["m"], t["k_scale"], "o-", color=color, ms=4, lw=1.5, label=f"optimiser path ({name})")
+            ax[0].plot(t["m"].iloc[-1], t["k_scale"].iloc[-1], "s", color=color, ms=8)
     best = grid.loc[grid["objective"].idxmin()]
     ax[0].plot(best["m"], best["k_scale"], "wD", ms=7, label="grid's best")
     ax[0].set_xscale("log")
@@ -322,8 +326,9 @@ def _plot_landscape(land, traj, path):
         ax[1].axhline(0, color="gray", lw=0.8)
     else:
         ax[1].errorbar(grid["gain_ratio"] - 1, y, yerr=grid["objective_ci"], fmt="o-", label="grid (exact simulator)")
-    if traj is not None:
-        ax[1].axvline(traj["gain_ratio"].iloc[-1] - 1, color="orange", label="tuned")
+    for t, color, name in ((traj, "orange", "straight-through"), (smooth, "magenta", "smoothing")):
+        if t is not None:
+            ax[1].axvline(t["gain_ratio"].iloc[-1] - 1, color=color, label=f"tuned ({name})")
     ax[1].axvline(0.02, color="r", ls=":", label="thesis")
     ax[1].set_xscale("log")
     ax[1].set_xlabel("K/μ − 1 = k_scale (1 + m) − 1")

@@ -57,7 +57,7 @@ class TuneConfig:
     hyper: Mapping[str, Any] = dataclasses.field(default_factory=lambda: {"learning_rate": 0.2})
     safety_weight: float = 1.0
     temperature: float = 0.002
-    estimator: str = "straight_through"
+    estimator: str = "smoothing"  # measured in docs/tune.md: the straight-through gradient misleads here
     smoothing_sigma: float = 0.25
     smoothing_pairs: int = 2
     start_m: Optional[float] = None
