@@ -23,7 +23,9 @@ Stages, each written to DIR (default docs/tune):
    objective (`tuner.Smoothing`, 2 antithetic pairs, σ = 0.25) as its gradient.
 5. `comparison.csv`, `evaluation.parquet`: tuned (both ways), defaults and the grid's best on
    `--eval-trials` held-out trials (seed 1), paired.
-6. `fig_landscape.png`: the exact objective over (m, k_scale) (it is the landscape over
+7. with `--final-trials N`, `final_summary.csv`, `final_comparison.csv`: smoothing's tuned
+   point, the grid's best and the defaults on N held-out trials each (seed 1), paired.
+8. `fig_landscape.png`: the exact objective over (m, k_scale) (it is the landscape over
    the gain, drawn on the plane) with the optimiser's path; `study.json`: the figures.
 """
 
@@ -54,7 +56,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--horizon", type=float, default=10.0, help="the surrogate's horizon, s")
     ap.add_argument("--learning-rate", type=float, default=0.3, help="Adam's learning rate")
     ap.add_argument("--workers", type=int, default=None)
-    ap.add_argument("--skip", default="", help="comma-separated stages to skip (1-5)")
+    ap.add_argument("--final-trials", type=int, default=0,
+                    help="stage 7: held-out trials per setting of the final check (0: none)")
+    ap.add_argument("--skip", default="", help="comma-separated stages to skip (1-6)")
     args = ap.parse_args(argv)
 
     import jax
@@ -247,6 +251,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(summary, flush=True)
         print(comparison, flush=True)
         stamp("held-out comparison")
+    # 7. the final check at the issue's size: smoothing's tuned point, the grid's best, the defaults
+    if args.final_trials and "tuning_smoothing" in study and "landscape" in study:
+        from bivo_jax.stats import paired_table
+
+        land = pd.DataFrame(study["landscape"])
+        grid = land[land["setting"].str.startswith("gain=")]
+        best = grid.loc[grid["objective"].idxmin()]
+        ts = study["tuning_smoothing"]["tuned"]
+        cfg = check_tune(dict(eval_seed=1, eval_trials=args.final_trials), p, "study")
+        settings = {"tuned_smoothing": (ts["m"], ts["k_scale"]), "grid_best": (best["m"], best["k_scale"]),
+                    "defaults": (p.m, p.k_scale)}
+        df, comparison = evaluate(run, cfg, {}, settings, workers=args.workers)
+        metrics = ["objective", "completion_time_s", "task_error", "emergency_stops", "unresolved_deadlocks"]
+        comparison = pd.concat([comparison, paired_table(df, "setting", [("tuned_smoothing", "grid_best")], metrics)])
+        results.write_csv(comparison, out / "final_comparison.csv")
+        summary = df.groupby("setting").agg(objective=("objective", "mean"), sd=("objective", "std"),
+                                            n=("objective", "size"), task_error=("task_error", "mean"),
+                                            completion_time_s=("completion_time_s", "mean")).reset_index()
+        summary["ci"] = 1.96 * summary["sd"] / np.sqrt(summary["n"])
+        results.write_csv(summary, out / "final_summary.csv")
+        study["final"] = dict(summary=summary.to_dict("records"), comparison=comparison.to_dict("records"))
+        print(summary, flush=True)
+        stamp("final check")
     if "landscape" in study:
         traj = pd.read_csv(out / "trajectory.csv") if (out / "trajectory.csv").exists() else None
         _plot_landscape(pd.DataFrame(study["landscape"]), traj, out / "fig_landscape.png")
