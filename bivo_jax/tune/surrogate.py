@@ -8,12 +8,13 @@ the objective's terms tick by tick, each in an exact form and a relaxed form:
 | term              | exact (per trial)                          | relaxed (temperature T, metres)              |
 |-------------------|--------------------------------------------|----------------------------------------------|
 | completion time   | end tick · τ                               | + each leg's continuous arrival: the last partial step's fraction (L − s) / S0 |
-| e-stops           | `emergency_stops` (episodes)               | + near misses: Σ max(0, σ_t − σ_{t−1}) over ticks that end with no arm stopped, σ = σ((r_s − d) / T) |
+| e-stops           | `emergency_stops` (episodes)               | + near misses: Σ max(0, σ_t − σ_{t−1}) over ticks that end with no arm stopped, σ_t = σ((r_s − d_t) / T) |
 | separation short  | max(0, r_s − min d) / r_s                  | T-softplus(r_s − min d) / r_s                 |
 | deadlock          | the trial stopped at a deadlock (0/1)       | as exact (no gradient)                        |
 
-d is the arms' separation at the end of each tick. As T → 0 the relaxed terms tend to
-the exact ones (`tests/test_tune.py`; the measured curve in docs/tune.md).
+d is the arms' separation at the start of a tick (where the e-stop rule reads it); min d
+is the simulator's `min_separation`. As T → 0 the relaxed terms tend to the exact ones
+(`tests/test_tune.py`; the measured curve in docs/tune.md).
 
 min d is already continuous in the parameters (the arms' positions at its tick), so only
 its hinge is smoothed: a T-softmin over the ticks would be biased by T log n, n the ticks
@@ -29,6 +30,9 @@ Two estimators read the tally (`ESTIMATORS`):
 * `relaxed`: the relaxed terms' values and gradients;
 * `straight_through` (the default): the exact values, the relaxed terms' gradients
   (stop_gradient(v − r) + r), so the loss an optimiser reports is the simulator's.
+
+`bivo tune` itself defaults to a third, `tuner.Smoothing` (Gaussian smoothing of the exact
+values), which docs/tune.md measured to point the right way where this gradient does not.
 
 The gradient passes through the arms' arc lengths, which the velocity function sets
 (natlog: K = k_scale · μ · (1 + m), docs/model.md §6); the collision-run search and the
