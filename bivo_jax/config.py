@@ -1,12 +1,14 @@
 """Run configuration: a TOML file, overridden by command-line options.
 
-A config file has up to four tables, each optional:
+A config file has up to five tables, each optional:
 
 | table       | becomes                        | keys                                   |
 |-------------|--------------------------------|----------------------------------------|
 | `[params]`  | `bivo_jax.params.Params`       | any `Params` field (SPEC §2)           |
 | `[scene]`   | `bivo_jax.scene.Scene`         | see `Scene.from_mapping`               |
 | `[planner]` | `planners.PlannerSettings`     | passed through as a dict               |
+| `[arms]`    | `arms_config.ArmsConfig`       | model, file, ports, prediction,        |
+|             |                                | sample_every (docs/arms.md)            |
 | `[run]`     | the remaining `RunConfig` keys | n_trials, seed, out, workers,          |
 |             |                                | batch_size, chunk_ticks, devices       |
 
@@ -22,11 +24,12 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Mapping
 
+from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.io import load_toml
 from bivo_jax.params import Params
 from bivo_jax.scene import DEFAULT_SCENE, Scene
 
-TABLES = ("params", "scene", "planner", "run")
+TABLES = ("params", "scene", "planner", "run", "arms")
 RUN_KEYS = ("n_trials", "seed", "out", "workers", "batch_size", "chunk_ticks", "devices")
 
 
@@ -38,6 +41,7 @@ class RunConfig:
       params: validated algorithm parameters.
       scene: the workspace.
       planner: keyword arguments for `planners.PlannerSettings` (may be empty).
+      arms: the arm model (`[arms]`; default point arms).
       n_trials: number of trials, indices 0 … n_trials-1 (SPEC §11).
       seed: sweep seed; every random draw derives from (seed, trial index).
       out: output directory.
@@ -55,6 +59,7 @@ class RunConfig:
     params: Params = dataclasses.field(default_factory=Params)
     scene: Scene = DEFAULT_SCENE
     planner: dict[str, Any] = dataclasses.field(default_factory=dict)
+    arms: ArmsConfig = ArmsConfig()
     n_trials: int = 1000
     seed: int = 0
     out: Path = Path("runs/latest")
@@ -140,6 +145,7 @@ def load_config(
     scene: Mapping[str, Any] | None = None,
     planner: Mapping[str, Any] | None = None,
     run: Mapping[str, Any] | None = None,
+    arms: Mapping[str, Any] | None = None,
 ) -> RunConfig:
     """Build a validated RunConfig from an optional TOML file plus overrides.
 
@@ -182,4 +188,9 @@ def load_config(
     planner_values = merged("planner", planner)
     check_planner(planner_values, where)
 
-    return RunConfig(params=built_params, scene=built_scene, planner=planner_values, **run_values)
+    try:
+        built_arms = ArmsConfig.from_mapping(merged("arms", arms))
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: [arms] {exc}") from None
+
+    return RunConfig(params=built_params, scene=built_scene, planner=planner_values, arms=built_arms, **run_values)

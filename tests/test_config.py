@@ -188,7 +188,7 @@ def test_planner_table_is_checked_against_planner_settings(tmp_path, fake_planne
 
 def test_run_keys_match_runconfig():
     fields = {f.name for f in dataclasses.fields(RunConfig)}
-    assert set(RUN_KEYS) == fields - {"params", "scene", "planner"}
+    assert set(RUN_KEYS) == fields - {"params", "scene", "planner", "arms"}
 
 
 def test_config_imports_without_ompl():

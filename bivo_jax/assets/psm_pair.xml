@@ -1,0 +1,61 @@
+<!-- Two PSM-like instrument arms over the default pick-and-place table (docs/arms.md).
+
+Each arm is a remote-centre-of-motion mechanism at its port (body psm<i>_port, the RCM):
+  yaw       hinge about the world x axis through the port,
+  pitch     hinge about the yawed y axis through the port,
+  insertion slide along the pitched -z axis (the shaft's axis), qpos = port-to-tip distance.
+At zero joints the shaft points straight down. The tip (site psm<i>_tip) is the end of the
+shaft, a capsule of 4 mm radius (an 8 mm instrument) running 0.60 m back from the tip, so it
+passes through the port at every insertion the joint allows.
+
+Ports: 0.45 m above the table's centre plane and 0.20 m out from the midline, beyond each
+arm's home (y = +-0.10, z = 0.20): above the planning volume (z <= 0.40), so every tip the
+planner can ask for lies below the port, and every task point (homes, bowl, objects) is at
+0.22-0.56 m insertion and within the joint ranges.
+
+The environment: the table (SPEC §1 static box) and the bowl, an 8 cm square dish (a box: MJX
+collides capsules with boxes exactly where they touch; its cylinders are approximate) on the table under the
+drop point (its rim 4 cm below the drop height). Names the arm model reads: psm1_*, psm2_*
+joints and geoms psm1_shaft, psm2_shaft; every other geom that collides is environment.
+-->
+<mujoco model="psm_pair">
+  <compiler angle="radian"/>
+  <option gravity="0 0 0"/>
+  <default>
+    <geom contype="1" conaffinity="1"/>
+  </default>
+  <worldbody>
+    <geom name="table" type="box" pos="0 0 0" size="0.199 0.278 0.015" rgba="0.6 0.5 0.4 1"/>
+    <geom name="bowl" type="box" pos="-0.10 0 0.0275" size="0.04 0.04 0.0125" rgba="0.8 0.8 0.9 1"/>
+
+    <body name="psm1_port" pos="0 0.20 0.45">
+      <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+      <joint name="psm1_yaw" type="hinge" axis="1 0 0" range="-1.66 1.66"/>
+      <body name="psm1_pitch">
+        <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+        <joint name="psm1_pitch" type="hinge" axis="0 1 0" range="-1.48 1.48"/>
+        <body name="psm1_insertion">
+          <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+          <joint name="psm1_insertion" type="slide" axis="0 0 -1" range="0.02 0.60"/>
+          <geom name="psm1_shaft" type="capsule" fromto="0 0 0  0 0 0.60" size="0.004" rgba="0.2 0.4 0.9 1"/>
+          <site name="psm1_tip" pos="0 0 0" size="0.005"/>
+        </body>
+      </body>
+    </body>
+
+    <body name="psm2_port" pos="0 -0.20 0.45">
+      <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+      <joint name="psm2_yaw" type="hinge" axis="1 0 0" range="-1.66 1.66"/>
+      <body name="psm2_pitch">
+        <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+        <joint name="psm2_pitch" type="hinge" axis="0 1 0" range="-1.48 1.48"/>
+        <body name="psm2_insertion">
+          <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
+          <joint name="psm2_insertion" type="slide" axis="0 0 -1" range="0.02 0.60"/>
+          <geom name="psm2_shaft" type="capsule" fromto="0 0 0  0 0 0.60" size="0.004" rgba="0.9 0.4 0.2 1"/>
+          <site name="psm2_tip" pos="0 0 0" size="0.005"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
