@@ -23,6 +23,8 @@ from .tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, stack_ta
 # float64 oracle, whose arm positions differ in the 8th digit, ask the planner
 # the same question and get the same path (and so that the cache can hit).
 REQUEST_GRID = 1e-4  # m
+# the volumetric arm model's metric columns (`core.mjx_arms`), in row order
+VOLUMETRIC_COLUMNS = ("shaft_collisions", "shaft_env_collisions", "min_shaft_separation_m", "unreachable_samples")
 
 
 def _quantise(p) -> np.ndarray:
@@ -259,7 +261,7 @@ def run_pick_and_place(config, progress: bool = True):
     ranges, rows = batch_ranges(config.n_trials, config.batch_size or default_batch(devices=config.devices))
     frames = [
         run_cell(spec, trial_range=r, progress=progress, workers=config.workers, cache=cache, scene=config.scene,
-                 devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks)
+                 devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks, arms=config.arms)
         for r in ranges
     ]
     return pd.concat(frames, ignore_index=True)
@@ -275,7 +277,7 @@ def cell_params(spec: dict) -> Params:
 
 def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False, workers: Optional[int] = None,
              cache=None, scene: Optional[Scene] = None, precision: str = "auto", devices: Optional[int] = None,
-             rows: Optional[int] = None, chunk_ticks: Optional[int] = None):
+             rows: Optional[int] = None, chunk_ticks: Optional[int] = None, arms=None):
     """Simulate trials [lo, hi) of one sweep cell; one row per trial (SPEC §8).
 
     spec: model ("vo", "independent", "hcsm", "sequential"), scenario
@@ -286,6 +288,8 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     are paired. rows: the simulated batch's rows (`runner.simulate`), at least hi - lo.
     chunk_ticks: the ticks a device call advances a trial at most (rounded up to whole
     loop iterations; None: the backend's). No row depends on rows or chunk_ticks.
+    arms: the arm model, an `arms_config.ArmsConfig` (None: point arms); MJX arms add the
+    volumetric columns (docs/arms.md).
     """
     import pandas as pd
     from planners import PlannerSettings
@@ -329,19 +333,23 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
 
     cfg = SimConfig(mode=tasks[0].mode, model=MODELS[model])
     chunk = None if chunk_ticks is None else max(1, -(-int(chunk_ticks) // cfg.motion_ticks()))
+    arm_model = arms.build() if arms is not None else None
     replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or os.cpu_count() or 1)
     try:
         final = simulate(stack_tasks(tasks), p, obstacles=world.obstacles, replanner=replanner,
                          max_waypoints=planner.max_waypoints + 2,  # + start and retreat point
                          trial_ids=ids, cfg=cfg, chunk=chunk,
                          precision=precision, progress=progress, desc=f"{model}/{scenario}", devices=devices,
-                         rows=rows)
+                         rows=rows, arms=arm_model)
     finally:
         replanner.close()
     final["planning_time_s"] = np.array([t.planning_time_s + replanner.per_trial_s.get(int(i), 0.0)
                                          for t, i in zip(tasks, ids)])
     extra["predictions"] = final["predictions"]
     extra["collisions_detected"] = final["collisions_detected"]
+    if arms is not None:  # the arm model's own columns (none for point arms)
+        extra.update(arms.columns())
+        extra.update({k: final[k] for k in VOLUMETRIC_COLUMNS if k in final})
     if scenario == "double_intersection":
         extra["category"] = sc.classify_double_intersection(final["marks_hit"], initial)
     return to_dataframe(final, p, seed=seed, trial_index=ids, scene=world.name, model=model, extra=extra)

@@ -24,6 +24,7 @@ import numpy as np
 
 from . import batch, cpu_devices
 from . import status as st
+from .core.arms import ArmModel, PointArms
 from .core.types import COUNTERS, FREE, REQ_DEADLOCK, REQ_NONE, SimParams, State, Task
 from .params import Params
 from .replan import ReplanBatch, Replanner, ReplanRequest
@@ -54,12 +55,12 @@ def _x64(precision: str):
 
 
 def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: Optional[batch.SimConfig],
-             slot_waypoints: int = 32):
+             slot_waypoints: int = 32, arms: Optional[ArmModel] = None):
     from .scene import Box, Sphere
 
     boxes = [o for o in obstacles if isinstance(o, Box)]
     spheres = [o for o in obstacles if isinstance(o, Sphere)]
-    sp = SimParams.build(params, boxes, spheres, dtype)
+    sp = SimParams.build(params, boxes, spheres, dtype, arms=arms if arms is not None else PointArms())
     tasks = batch.to_device_tasks(arrs, dtype, slot_waypoints)
     cfg = cfg or batch.SimConfig(mode=arrs.mode)
     if cfg.mode != arrs.mode:
@@ -259,6 +260,7 @@ def simulate(
     max_waypoints: int = 16,
     devices: Optional[int] = None,
     rows: Optional[int] = None,
+    arms: Optional[ArmModel] = None,
 ) -> dict[str, np.ndarray]:
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
@@ -271,15 +273,17 @@ def simulate(
     rows: the batch's rows, at least the trials (None: as many as the trials); the rest are
       inert. Batches of different sizes given one `rows` run one compiled program (a
       compile takes seconds on the CPU). No row of the results depends on it.
+    arms: the arm model (`core.arms`; None: point arms, docs/model.md). A model's own metrics
+      (e.g. `core.mjx_arms.MjxArms`' volumetric columns) are more keys of the result.
     """
     precision = resolve_precision(precision)
     with _x64(precision):
         return _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc,
-                         max_waypoints, devices, rows)
+                         max_waypoints, devices, rows, arms)
 
 
 def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc, max_waypoints,
-              devices=None, rows=None):
+              devices=None, rows=None, arms=None):
     dtype = jnp.dtype(precision)
     params.validate()
     chunk = batch.auto_schedule()["chunk"] if chunk is None else chunk
@@ -292,7 +296,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
                          f"{arrs.n_trials} trials")
     rows = arrs.n_trials if rows is None else int(rows)
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
-    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
+    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints, arms)
     where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
     cfg, state, tasks, where = _split(cfg, state, tasks, where, devices_for(rows, devices), rows)
     bar = None
@@ -572,6 +576,9 @@ def final_metrics(state: State) -> dict[str, np.ndarray]:
         out[c] = np.asarray(getattr(host, c), np.int64)
     out["min_separation_m"] = np.asarray(host.min_separation, np.float64)
     out["marks_hit"] = np.asarray(host.marks_hit, np.int64)
+    for k, v in host.arm.items():  # the arm model's own metrics (`core.arms`): none for point arms
+        if not k.startswith("_"):
+            out[k] = np.asarray(v, np.float64 if np.asarray(v).dtype.kind == "f" else np.int64)
     return out
 
 
@@ -587,6 +594,7 @@ def trace(
     precision="auto",
     max_ticks: Optional[int] = None,
     max_waypoints: int = 16,
+    arms: Optional[ArmModel] = None,
 ) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
     """Simulate a few trials recording every tick: (final metrics, one trajectory dict per trial).
 
@@ -598,12 +606,12 @@ def trace(
     precision = resolve_precision(precision)
     with _x64(precision):
         return _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, jnp.dtype(precision), max_ticks,
-                      max_waypoints)
+                      max_waypoints, arms)
 
 
-def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max_ticks, max_waypoints):
+def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max_ticks, max_waypoints, arms=None):
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
-    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
+    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints, arms)
     records = []
     limit = max_ticks if max_ticks is not None else params.max_ticks + 1
     while True:

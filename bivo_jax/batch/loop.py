@@ -14,11 +14,15 @@ Then every booked trial with no prediction due moves one tick (`_tick`: the core
 where `SimConfig.motion_ticks()` > 1, more ticks while its bookkeeping stays a no-op.
 Every trial has its own clock `t`, so waiting changes nothing in its result (SPEC
 §11): the same mechanism suspends a trial while the host plans a deadlock escape.
+An arm model that samples (`ArmModel.sample_every` > 0, e.g. MJX's shafts) is sampled
+first, in `SimConfig.sample_slots(B)` slots of its own (`_sample`): a trial due for a
+sample that found no slot does not move this iteration.
 
 | function      | what it does                                                        |
 |---------------|---------------------------------------------------------------------|
 | `init_batch`  | the initial states of a batch                                        |
 | `booking_due` | whether a trial's bookkeeping this tick is more than marking it booked |
+| `_sample`     | the arm model's samples of the trials due for one, in slots          |
 | `_iteration`  | one loop iteration of the batch (up to `motion_ticks()` ticks a trial) |
 | `_loop`       | up to `chunk` iterations (`devices.run_chunk` jits it)               |
 | `trace_chunk` | the loop, recording every iteration (`runner.trace`)                 |
@@ -37,6 +41,7 @@ from ..core.advance import advance, refresh_segments
 from ..core.bookkeeping import bookkeeping
 from ..core.predict import predict_apply, predict_setup
 from ..core.state import init_state, merge
+from ..core.step import sample_due
 from ..core.coordination import VO, CoordinationModel, start_blocked
 from ..core.types import ARRIVAL_TOL, DONE, MOVE, PAUSE, SimParams, State, Task
 from .fast_forward import quiet_ticks
@@ -81,6 +86,8 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     if not coordinate:  # the baselines never predict: a leg start's request is void
         state = state.replace(pending=jnp.zeros_like(state.pending))
     ready = (state.status == st.RUNNING) & state.booked & ~state.pending
+    if sp.arms.sample_every:  # a trial due for a sample waits for it (`_sample`)
+        ready = ready & ~jax.vmap(sample_due, in_axes=(None, 0))(sp, state)
     # a tick whose step leaves an arm's cached segment is not taken: it waits for the lookup
 
     def one(task, st_, ready_):
@@ -89,6 +96,23 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
 
     moved = jax.vmap(one)(tasks, state, ready)
     return jax.tree.map(lambda n, o: n.astype(o.dtype), moved, state)
+
+
+def _sample(cfg: SimConfig, sp: SimParams, state: State) -> State:
+    """The arm model's sample of every trial due for one (`core.step.sample_due`), at most
+    `cfg.sample_slots(B)` of them; the rest wait (`_tick` does not move them)."""
+    if not sp.arms.sample_every:
+        return state
+    with jax.named_scope("sample_arms"):
+        due = jax.vmap(sample_due, in_axes=(None, 0))(sp, state)
+
+        def measure(sub, rows):
+            arm, pos, t = sub
+            return jax.vmap(sp.arms.sample)(arm, pos, t), pos, t
+
+        arm, _, _ = on_slots(measure, (state.arm, state.pos, state.t), due,
+                             cfg.sample_slots(due.shape[0], sp.arms.sample_every), cfg.skips_idle_slots())
+        return state.replace(arm=arm)
 
 
 def _book_and_predict(cfg: SimConfig, sp: SimParams, tasks: Task, sub: State, rows: jax.Array) -> State:
@@ -138,6 +162,7 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     for the next iteration, on their own clocks.
     """
     b = state.t.shape[0]
+    state = _sample(cfg, sp, state)
     state, due = _book_quiet(cfg, sp, state)
     state = quick_predictions(cfg, sp, tasks, state, due)
     due = due | ((state.status == st.RUNNING) & state.seg_due)
@@ -147,7 +172,7 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     state = _tick(cfg, sp, tasks, state)
 
     def more(_, s):
-        s, due_ = _book_quiet(cfg, sp, s)
+        s, due_ = _book_quiet(cfg, sp, _sample(cfg, sp, s))
         return _tick(cfg, sp, tasks, quick_predictions(cfg, sp, tasks, s, due_))
 
     # the further ticks as one loop body: the motion is compiled twice, not once per tick

@@ -66,6 +66,8 @@ class SimConfig(Structure):
     # save (docs/benchmarks.md); on accelerators it is not measured yet.
     devices: int = 1  # devices the batch is split over (`batch_sharding`; the first `devices` of JAX's
     # default backend): each runs the loop on its own rows with its own slots. Rows do not depend on it.
+    sample_share: int = 2  # slots per iteration for the arm model's samples: ceil(sample_share · B /
+    # sample_every) (`loop._sample`; a trial due for one waits for a slot). Rows do not depend on it.
     skip_idle_slots: int = 0  # 1: an iteration in which no trial is due for a slot skips the slots' work
     # (a `lax.cond`); -1: every iteration runs it; 0: the backend's (`AUTO_SCHEDULE`). Rows do not depend on it.
 
@@ -73,6 +75,11 @@ class SimConfig(Structure):
         """Slots per iteration for the predictions whose run starts at once (`_quick_predictions`)."""
         d = self.quick_divisor or auto_schedule()["quick_divisor"]
         return min(b, max(1, -(-b // d))) if d > 0 else 0
+
+    def sample_slots(self, b: int, every: int) -> int:
+        """Slots per iteration for the arm model's samples, which each trial is due for once
+        every `every` ticks."""
+        return min(b, max(1, -(-self.sample_share * b // max(1, every))))
 
     def divisor(self) -> int:
         return self.slot_divisor or auto_schedule()["slot_divisor"]

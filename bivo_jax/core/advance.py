@@ -122,7 +122,12 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         # (4) step lengths from the velocity functions, then the fast-arm hold
         # (an arm that cannot move is never held, so the hold reads its target only where it can)
         can = moving & ~st_.estop & live
-        d_next, d_now = dist(target_pos, st_.pos[::-1]), dist(st_.pos[0], st_.pos[1])  # d_now: the same for both arms
+        if sp.arms.point_tips:
+            d_next, d_now = dist(target_pos, st_.pos[::-1]), dist(st_.pos[0], st_.pos[1])  # d_now: the same for both arms
+        else:  # the arm model's separation with this arm at its target, the other where it is
+            d_next = jnp.stack([sp.arms.separation(jnp.stack([target_pos[0], st_.pos[1]])),
+                                sp.arms.separation(jnp.stack([st_.pos[0], target_pos[1]]))])
+            d_now = sep
         held = can & st_.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
         # (5) move
         go = can & ~held
@@ -182,7 +187,7 @@ def _metrics(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
     """SPEC §6 step (6) at the end of tick t+k-1: collision onsets, separation minimum
     (window_min: that of the ticks a fast-forward skipped), NaN guard; only where
     the tick is taken (`live`)."""
-    sep = sp.arms.separation(st_.pos)
+    sep = sp.arms.tip_separation(st_.pos)  # the point metrics are the tool tips' (an arm model adds its own)
     finite = jnp.isfinite(sep)  # as the oracle: a NaN or infinite coordinate makes the separation so
     st_ = finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite & live)
     colliding = sep < sp.collision_distance

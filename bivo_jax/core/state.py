@@ -67,7 +67,7 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         prox_arm=jnp.asarray(-1, jnp.int32),
         # the separation the tick-0 safety check compares against: arms that start within
         # r_s have not come within it (SPEC §6), so they are not stopped for it
-        prev_sep=dist(task.start[0], task.start[1]),
+        prev_sep=dist(task.start[0], task.start[1]) if sp.arms.point_tips else sp.arms.separation(task.start),
         deadlock_ticks=i0,
         in_collision=jnp.asarray(False),
         in_env=f2,
@@ -88,6 +88,7 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         seg_hi=jnp.full(2, -jnp.inf, dtype),
         seg_want=z2f,
         seg_due=jnp.asarray(False),
+        arm=sp.arms.init_samples(dtype),
     )
 
 

@@ -1,6 +1,7 @@
 """One tick of one trial: the SPEC §6 stages composed (`step`).
 
-    step = bookkeeping (1) → predict (2), where one is due → advance (3)–(8)
+    step = sample, where the arm model samples this tick → bookkeeping (1)
+           → predict (2), where one is due → advance (3)–(8)
 
 This is the rule as the batch layer runs it (`bivo_jax.batch`), without its schedule:
 no slots, no quick predictions, no fast-forwarding. A trial that is not running (done,
@@ -26,7 +27,24 @@ def step(structure: Structure, sp: SimParams, task: Task, state: State) -> State
     return jax.tree.map(lambda n, o: n.astype(o.dtype), new, state)  # counters stay int32 under x64
 
 
+def sample_due(sp: SimParams, state: State) -> jax.Array:
+    """Whether the arm model samples this trial before its tick (False: it takes no samples)."""
+    if not sp.arms.sample_every:
+        return jnp.asarray(False)
+    return (state.status == st.RUNNING) & (state.t >= sp.arms.next_sample(state.arm))
+
+
+def sample_arms(sp: SimParams, state: State) -> State:
+    """The arm model's sample of this tick's starting positions, where one is due (a running
+    trial whose clock has reached `ArmModel.next_sample`; `arms.py`)."""
+    if not sp.arms.sample_every:
+        return state
+    due = sample_due(sp, state)
+    return jax.lax.cond(due, lambda s: s.replace(arm=sp.arms.sample(s.arm, s.pos, s.t)), lambda s: s, state)
+
+
 def _tick(structure: Structure, sp: SimParams, task: Task, state: State) -> State:
+    state = sample_arms(sp, state)
     state = bookkeeping(structure, sp, task, state)
     if structure.model.coordinates:
         due = (state.status == st.RUNNING) & state.pending

@@ -129,6 +129,7 @@ class State:
     in [seg_lo, seg_hi) of the current path (empty after a path change); a tick
     whose step leaves it waits (seg_due) for the next gathered step to look up
     the segment at seg_want, so the motion itself never gathers from the path table.
+    arm: the arm model's own metrics (`ArmModel.init_samples`; `{}` for point arms).
     req_*: a suspended trial's request to the host planner: its kind, the arm to replan
     (req_arm) and the size of the volume to plan around. The volume's centre is the other
     arm's position, pos[1 - req_arm], for both kinds (a deadlock's stopped arm, a DONE arm),
@@ -197,6 +198,7 @@ class State:
     seg_hi: jax.Array
     seg_want: jax.Array
     seg_due: jax.Array
+    arm: dict
 
     def replace(self, **kw) -> "State":
         return dataclasses.replace(self, **kw)
