@@ -219,7 +219,9 @@ class MjxArms:
 
         mx = mjx.put_model(m)
         d0 = mjx.make_data(mx)
-        pairs = np.asarray(mjx.collision(mx, mjx.kinematics(mx, d0))._impl.contact.geom)  # static layout
+        # the contacts' geom pairs: a static layout, so the jitted function that returns only them
+        # compiles to constants (run eagerly, MJX's collision takes seconds op by op)
+        pairs = np.asarray(jax.jit(lambda mx_, d_: mjx.collision(mx_, d_)._impl.contact.geom)(mx, d0))
         shaft_c = tuple(int(i) for i, (g1, g2) in enumerate(pairs) if {g1, g2} == set(shafts))
         env_c = tuple(tuple(int(i) for i, (g1, g2) in enumerate(pairs)
                             if (s in (g1, g2)) and not ({g1, g2} & {shafts[1 - k]}))
