@@ -23,8 +23,7 @@ from bivo_jax.scene import DEFAULT_SCENE
 from bivo_jax.tasks import scripted_task, stack_tasks
 
 P = Params()
-SHAFT_TOL = 1e-5  # m: MJX's shaft-shaft distance against the C engine's (MJX computes in float32)
-ENV_BAND = 1e-4  # m: MJX's shaft-environment verdict (touching or not) is the C engine's beyond this band
+TOL = 1e-5  # m: MJX's distances against the C engine's (MJX computes in float32)
 # the planning volume below the ports (SPEC's bounds: x ±0.25, y ±0.30, z up to 0.40)
 LOW, HIGH = np.array([-0.25, -0.30, 0.0]), np.array([0.25, 0.30, 0.40])
 
@@ -83,9 +82,9 @@ def test_every_task_point_is_reachable_and_an_unreachable_tip_is_named(arms):
 
 
 def test_mjx_distances_match_the_c_engine(arms, c_engine):
-    """MJX's shaft-shaft distance is the C engine's (`mj_geomDistance`) within SHAFT_TOL; its
-    shaft-environment contact says touching exactly where the C engine's distance is negative
-    (beyond ENV_BAND of 0; MJX reports no distance for a capsule apart from a box)."""
+    """MJX's shaft-shaft and shaft-environment distances are the C engine's (`mj_geomDistance`)
+    within TOL (the shipped model's environment is a plane and a sphere, which MJX collides
+    with a capsule in closed form, apart or touching)."""
     m, d = c_engine
     rng = np.random.default_rng(1)
     # tips near the table, the bowl and each other: every kind of contact occurs
@@ -98,12 +97,11 @@ def test_mjx_distances_match_the_c_engine(arms, c_engine):
     for i in range(len(tips)):
         _c_kinematics(arms, m, d, q[i])
         ref = mujoco.mj_geomDistance(m, d, shafts[0], shafts[1], 1.0, np.zeros(6))
-        assert abs(shaft[i] - ref) <= SHAFT_TOL, (i, shaft[i], ref)
+        assert abs(shaft[i] - ref) <= TOL, (i, shaft[i], ref)
         for a in range(2):
             ref_env = min(mujoco.mj_geomDistance(m, d, shafts[a], g, 1.0, np.zeros(6)) for g in env_geoms)
-            if abs(ref_env) > ENV_BAND:
-                assert (env[i, a] < 0) == (ref_env < 0), (i, a, env[i, a], ref_env)
-                touching.append(ref_env < 0)
+            assert abs(env[i, a] - ref_env) <= TOL, (i, a, env[i, a], ref_env)
+            touching.append(ref_env < 0)
     assert 0.2 < np.mean(touching) < 0.8  # both verdicts were checked
     assert np.any(shaft < 0) and np.any(shaft > 0)
 

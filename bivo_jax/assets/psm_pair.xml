@@ -13,10 +13,14 @@ arm's home (y = +-0.10, z = 0.20): above the planning volume (z <= 0.40), so eve
 planner can ask for lies below the port, and every task point (homes, bowl, objects) is at
 0.22-0.56 m insertion and within the joint ranges.
 
-The environment: the table (SPEC §1 static box) and the bowl, an 8 cm square dish (a box: MJX
-collides capsules with boxes exactly where they touch; its cylinders are approximate) on the table under the
-drop point (its rim 4 cm below the drop height). Names the arm model reads: psm1_*, psm2_*
-joints and geoms psm1_shaft, psm2_shaft; every other geom that collides is environment.
+The environment: the table's top, a plane at z = 0.015 (the upper face of the table box of docs/model.md §1; the
+shafts come from above, and below the top outside the table's footprint lies only the
+planning volume's 5 cm margin), and the bowl, a dome of 4 cm radius on the table under the
+drop point (its top 2.5 cm below the drop height). A plane and a sphere are MJX's cheap
+primitive colliders against a capsule: with boxes for both, a sample costs about 7 times as
+much on the CPU (docs/arms.md). Names the arm model reads: psm1_*, psm2_* joints, geoms
+psm1_shaft, psm2_shaft and bodies psm1_port, psm2_port; every other geom that collides with a
+shaft is environment.
 -->
 <mujoco model="psm_pair">
   <compiler angle="radian"/>
@@ -25,8 +29,8 @@ joints and geoms psm1_shaft, psm2_shaft; every other geom that collides is envir
     <geom contype="1" conaffinity="1"/>
   </default>
   <worldbody>
-    <geom name="table" type="box" pos="0 0 0" size="0.199 0.278 0.015" rgba="0.6 0.5 0.4 1"/>
-    <geom name="bowl" type="box" pos="-0.10 0 0.0275" size="0.04 0.04 0.0125" rgba="0.8 0.8 0.9 1"/>
+    <geom name="table" type="plane" pos="0 0 0.015" size="0.199 0.278 0.01" rgba="0.6 0.5 0.4 1"/>
+    <geom name="bowl" type="sphere" pos="-0.10 0 0.015" size="0.04" rgba="0.8 0.8 0.9 1"/>
 
     <body name="psm1_port" pos="0 0.20 0.45">
       <inertial pos="0 0 0" mass="0.1" diaginertia="1e-4 1e-4 1e-4"/>
