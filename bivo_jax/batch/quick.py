@@ -39,7 +39,10 @@ QUICK_MARGIN = 1e-6  # m
 
 def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     """(whether the collision run of a prediction made now surely starts at k = 0 and calls
-    for a path slow-down, the slow arm it picks), from the cached segments (point arms).
+    for a path slow-down, the slow arm it picks), from the cached segments. The separation and
+    its growth are the search's (`predict._future_distance`): the tool tips' distance and its
+    growth from the displacements for point tips, else the arm model's separation and its
+    difference.
 
     Only trials for which `collision_run` returns k_first = 0 with `found`, and
     `predict_apply` takes its path case with k_c = k_first: the fast arm is not DONE (no
@@ -52,9 +55,13 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     held = (st_.seg_lo <= st_.s) & (st_.s < st_.seg_hi) & (st_.seg_lo <= s1) & (s1 < st_.seg_hi)
     p0 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, st_.s), st_.pos)
     p1 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, s1), st_.pos)
-    r, dr = p0[0] - p0[1], (p1[0] - p0[0]) - (p1[1] - p0[1])
-    d0, d1 = norm(r), norm(p1[0] - p1[1])
-    growth = dot3(dr, 2 * r + dr) / jnp.maximum(d0 + d1, 1e-30)
+    if sp.arms.point_tips:
+        r, dr = p0[0] - p0[1], (p1[0] - p0[0]) - (p1[1] - p0[1])
+        d0, d1 = norm(r), norm(p1[0] - p1[1])
+        growth = dot3(dr, 2 * r + dr) / jnp.maximum(d0 + d1, 1e-30)
+    else:
+        d0, d1 = sp.arms.separation(p0), sp.arms.separation(p1)
+        growth = d1 - d0
     slow = choose_slow_arm(st_)
     both = moving[0] & moving[1]
     on = held | ~moving
@@ -84,7 +91,7 @@ def quick_predictions(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, 
     `quick_slots(B)` slots of their own; the rest wait for the prediction slots."""
     with jax.named_scope("quick_predictions"):
         k = cfg.quick_slots(due.shape[0])
-        if not cfg.model.coordinates or not sp.arms.point_tips or not k:
+        if not cfg.model.coordinates or not k:
             return state
         cand = state.pending & state.booked & ~due & ~state.seg_due & (state.status == st.RUNNING)
 

@@ -9,7 +9,7 @@ are traced, so an `mjx.Model` fits), seen through one interface:
 | `tip_separation(pos)`    | metrics (docs/model.md §8) | distance between the tool tips, m             |
 | `env_collision(pos, sp)` | metrics (SPEC §6 (6))    | (2,) whether each tool tip is in an obstacle  |
 | `env_clearance(pos, sp)` | fast-forwarding          | (2,) lower bound of each arm's clearance, m   |
-| `point_tips` (static)    | the search, fast-forwarding, quick predictions | whether the separation is the tool tips' distance |
+| `point_tips` (static)    | the search, fast-forwarding | whether the separation is the tool tips' distance |
 | `sample_every` (static)  | the stages, the batch loop | ticks between the model's own samples (0: none) |
 | `init_samples(dtype)`    | `init_state`             | the model's own metrics (`State.arm`), a dict  |
 | `next_sample(samples)`   | the stages, the batch loop | the clock of the next sample (due at t ≥ it) |
@@ -17,7 +17,8 @@ are traced, so an `mjx.Model` fits), seen through one interface:
 
 Where `point_tips` holds, the stages take the exact shortcuts of point arms: the search
 solves a pair of straight segments' stay within δc as a quadratic, fast-forwarding
-advances quiet stretches, quick predictions settle runs from two ticks.
+advances quiet stretches. Quick predictions (`batch.quick`) settle runs from two ticks for
+any model, from its separation.
 
 A model's own metrics are a dict in `State.arm`: every key without a leading underscore
 becomes a row column (`runner.final_metrics`); `PointArms` has none, so its rows are the point model's.
