@@ -10,7 +10,8 @@
 
 Host-side and light: validating a table imports neither JAX nor MuJoCo; `ArmsConfig.build()`
 loads the model (and its own errors name the file). `point` arms add nothing to a row;
-`mjx` arms add the volumetric columns and `arm_model`, `prediction`, `sample_every`.
+`mjx` arms add the volumetric columns and `arm_model`, `prediction`, `sample_every`,
+`arms_file`, `arms_ports`.
 """
 
 from __future__ import annotations
@@ -85,4 +86,5 @@ class ArmsConfig:
         if self.model == "point":
             return {}
         return {"arm_model": self.model, "prediction": self.prediction, "sample_every": self.sample_every,
-                "arms_file": str(self.file) if self.file is not None else "psm_pair.xml"}
+                "arms_file": str(self.file) if self.file is not None else "psm_pair.xml",
+                "arms_ports": str([list(p) for p in self.ports]) if self.ports is not None else "file"}
