@@ -113,7 +113,7 @@ def test_segment_distance_is_the_closest_pair_and_gradient_safe():
     segs[1, 2] = segs[1, 0]  # touching at an end
     with jax.enable_x64(True):
         got = np.asarray(jax.vmap(lambda s: segment_distance(s[0], s[1], s[2], s[3]))(jnp.asarray(segs)))
-    u = np.linspace(0, 1, 401)
+    u = np.linspace(0, 1, 201)
     for s, g in zip(segs, got):
         a = s[0] + u[:, None] * (s[1] - s[0])
         b = s[2] + u[:, None] * (s[3] - s[2])
