@@ -10,6 +10,8 @@ trial (the MJX shape: static structure, traced parameters, data):
 | `registry`    | the variants by name: `VELOCITY_FUNCTIONS`, `MODELS`                 |
 | `coordination`| the coordination models (SPEC §7): entries of hooks                  |
 | `arms`        | the arm model interface (`ArmModel`) and SPEC's `PointArms`          |
+| `mjx_arms`    | `MjxArms`: RCM instrument shafts measured in MuJoCo MJX (docs/arms.md) |
+| `rcm`         | the RCM arms' closed-form inverse kinematics; segment–segment distance |
 | `geometry`    | arc-length lookup on the padded path table; written-out (safe) norms |
 | `velocity`    | the velocity functions d(x) (SPEC §6): entries of laws               |
 | `state`       | `init_state` and the masked updates the stages write with            |
