@@ -11,7 +11,7 @@ passes through the port at every insertion the joint allows.
 Ports: 0.45 m above the table's centre plane and 0.20 m out from the midline, beyond each
 arm's home (y = +-0.10, z = 0.20): above the planning volume (z <= 0.40), so every tip the
 planner can ask for lies below the port, and every task point (homes, bowl, objects) is at
-0.22-0.56 m insertion and within the joint ranges.
+0.27-0.55 m insertion and within the joint ranges.
 
 The environment: the table's top, a plane at z = 0.015 (the upper face of the table box of docs/model.md §1; the
 shafts come from above, and below the top outside the table's footprint lies only the
