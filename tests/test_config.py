@@ -271,3 +271,26 @@ def test_k_scale_times_one_plus_m_must_exceed_one():
 def test_from_mapping_rejects_unknown_names():
     with pytest.raises(ValueError, match="velocity"):
         Params.from_mapping({"velocity": "step"})
+
+
+@pytest.mark.parametrize("table, field", [
+    ('model = "volumetric"', "model"),
+    ('prediction = "capsule"', "prediction"),  # capsule prediction needs shafts
+    ('model = "mjx"\nports = [[0, 0.2]]', "ports"),
+    ('model = "mjx"\nsample_every = 0', "sample_every"),
+    ('model = "mjx"\nfile = "no/such.xml"', "file"),
+    ('modl = "mjx"', "modl"),
+])
+def test_an_arms_table_is_validated_naming_the_field(tmp_path, table, field):
+    with pytest.raises(ValueError) as info:
+        load_config(write(tmp_path, f"[arms]\n{table}\n", "a.toml"))
+    message = str(info.value)
+    assert "a.toml" in message and "[arms]" in message and field in message and "\n" not in message
+
+
+def test_an_arms_table_reads_its_keys(tmp_path):
+    cfg = load_config(write(tmp_path, '[arms]\nmodel = "mjx"\nprediction = "capsule"\n'
+                                      'ports = [[0, 0.21, 0.45], [0, -0.21, 0.45]]\nsample_every = 20\n', "a.toml"))
+    assert (cfg.arms.model, cfg.arms.prediction, cfg.arms.sample_every) == ("mjx", "capsule", 20)
+    assert cfg.arms.ports == ((0.0, 0.21, 0.45), (0.0, -0.21, 0.45))
+    assert load_config().arms.model == "point" and load_config().arms.columns() == {}
