@@ -289,7 +289,7 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     chunk_ticks: the ticks a device call advances a trial at most (rounded up to whole
     loop iterations; None: the backend's). No row depends on rows or chunk_ticks.
     arms: the arm model, an `arms_config.ArmsConfig` (None: point arms); MJX arms add the
-    volumetric columns (docs/arms.md).
+    volumetric columns (docs/arms.md); a spec's "arms" (an `[arms]` table) is the same.
     """
     import pandas as pd
     from planners import PlannerSettings
@@ -300,7 +300,7 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     from .results import to_dataframe
     from .runner import simulate
 
-    unknown = sorted(set(spec) - {"model", "scenario", "seed", "params", "planner"})
+    unknown = sorted(set(spec) - {"model", "scenario", "seed", "params", "planner", "arms"})
     if unknown:
         raise ValueError(f"cell spec: unknown key(s) {', '.join(unknown)}")
     model = spec.get("model", "vo")
@@ -333,6 +333,10 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
 
     cfg = SimConfig(mode=tasks[0].mode, model=MODELS[model])
     chunk = None if chunk_ticks is None else max(1, -(-int(chunk_ticks) // cfg.motion_ticks()))
+    if arms is None and "arms" in spec:  # a sweep cell's [arms] table
+        from .arms_config import ArmsConfig
+
+        arms = ArmsConfig.from_mapping(spec["arms"])
     arm_model = arms.build() if arms is not None else None
     replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or os.cpu_count() or 1)
     try:

@@ -22,13 +22,18 @@ n_objects = 6
 
 [planner]                   # planners.PlannerSettings fields, fixed for every cell
 max_iterations = 5000
+
+[arms]                      # the arm model, fixed for every cell (docs/arms.md; default point arms)
+model = "mjx"
+prediction = "capsule"
 ```
 
 A grid value that is not a list is one value. A key may be in [grid] or in
 [params], not both.
 
 **Cells.** Each grid point is a *spec*, the argument of
-`bivo_jax.api.run_cell`: `{"model", "scenario", "seed", "params", "planner"}`
+`bivo_jax.api.run_cell`: `{"model", "scenario", "seed", "params", "planner"}` (and `"arms"`,
+every `[arms]` key given, where the arms are not point arms)
 where `params` holds *every* `Params` field: the sweep's values over the
 scenario's defaults (`bivo_jax.scenarios.SCENARIO_PARAMS`, e.g. the double
 intersection's δc = 0.1) over the `Params` defaults, so that what is hashed is
@@ -84,11 +89,12 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.config import check_planner
 from bivo_jax.io import atomic_write, atomic_write_text, load_toml
 from bivo_jax.params import FIELD_KINDS, Params, coerce_value
 
-TABLES = ("sweep", "grid", "params", "planner")
+TABLES = ("sweep", "grid", "params", "planner", "arms")
 SWEEP_KEYS = ("name", "description", "trials", "chunk", "out")
 SPECIAL_KEYS = ("model", "scenario", "seed")
 SPECIAL_DEFAULTS = {"model": "vo", "scenario": "pick_and_place", "seed": 0}
@@ -165,13 +171,15 @@ def _resolved_planner(planner: Mapping[str, Any]) -> dict[str, Any]:
     return {k: full[k] for k in sorted(full)}
 
 
-def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], planner: Mapping[str, Any]) -> Cell:
+def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], planner: Mapping[str, Any],
+              arms: Mapping[str, Any] | None = None) -> Cell:
     """The cell of one grid point; `params` are the given Params fields (validated here).
 
     The scenario's own defaults (`scenario_defaults`, e.g. δc = 0.1 for the
     double intersection) apply under the given values, then Params defaults;
     the spec holds the result, every field. Raises ValueError (naming the
-    field) when the parameters are invalid.
+    field) when the parameters are invalid. `arms`: an `[arms]` table (docs/arms.md); only a
+    table other than point arms enters the spec (so the cells of point arms keep their ids).
     """
     params = {**scenario_defaults(scenario), **params}
     full = Params.from_mapping(params).to_dict()
@@ -181,10 +189,16 @@ def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], p
     planner_changed = {k: v for k, v in planner_full.items() if v != planner_defaults.get(k)}
     spec = {"model": model, "scenario": scenario, "seed": int(seed), "params": full, "planner": planner_full}
     key = {"model": model, "scenario": scenario, "seed": int(seed), "params": changed, "planner": planner_changed}
+    arms_config = ArmsConfig.from_mapping(dict(arms or {}))
+    if arms_config.model != "point":
+        arms_full = {k: v for k, v in dataclasses.asdict(arms_config).items() if v is not None}
+        spec["arms"] = key["arms"] = json.loads(json.dumps(arms_full))  # ports as lists, as TOML gives them
     digest = hashlib.sha256(_canonical_json(spec).encode()).hexdigest()[:HASH_CHARS]
     parts = [scenario, model, f"s{seed}"] + [f"{k}={_slug_value(v)}" for k, v in changed.items()]
     if planner_changed:
         parts.append("planner")
+    if "arms" in spec:
+        parts.append(f"arms={arms_config.prediction}")
     slug = re.sub(r"[^A-Za-z0-9._=+-]+", "_", "-".join(parts))[:SLUG_MAX].rstrip("-_")
     return Cell(spec=spec, key=key, cell_id=f"{slug}-{digest}")
 
@@ -278,6 +292,11 @@ def sweep_from_mapping(
     grid = dict(document.get("grid", {}))
     fixed = dict(document.get("params", {}))
     planner = dict(document.get("planner", {}))
+    arms = dict(document.get("arms", {}))
+    try:
+        ArmsConfig.from_mapping(arms)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: [arms] {exc}") from None
     for key in [*grid, *fixed]:
         if key not in PARAM_FIELDS and key not in SPECIAL_KEYS:
             raise ValueError(
@@ -321,7 +340,7 @@ def sweep_from_mapping(
         point = dict(zip(keys, combo))
         params = {**fixed, **{k: v for k, v in point.items() if k in PARAM_FIELDS}}
         try:
-            cell = make_cell(point["model"], point["scenario"], point["seed"], params, planner)
+            cell = make_cell(point["model"], point["scenario"], point["seed"], params, planner, arms)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{where}: grid point {point}: {exc}") from None
         if cell.cell_id in seen:

@@ -358,3 +358,18 @@ def test_sweep_main(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "bad.toml" in err and "warp" in err
     assert runner.sweep_main([str(tmp_path / "missing.toml")]) == 2
+
+
+def test_an_arms_table_enters_the_specs_and_ids_of_its_cells_only():
+    doc = {"grid": {"model": ["vo", "independent"]}}
+    point = runner.sweep_from_mapping(doc, out="unused", check_names=False)
+    also_point = runner.sweep_from_mapping({**doc, "arms": {"model": "point"}}, out="unused", check_names=False)
+    mjx = runner.sweep_from_mapping({**doc, "arms": {"model": "mjx", "prediction": "capsule"}}, out="unused",
+                                    check_names=False)
+    assert [c.cell_id for c in point.cells] == [c.cell_id for c in also_point.cells]
+    assert all("arms" not in c.spec for c in point.cells)
+    assert all(c.spec["arms"] == {"model": "mjx", "prediction": "capsule", "sample_every": 10} for c in mjx.cells)
+    assert not {c.cell_id for c in mjx.cells} & {c.cell_id for c in point.cells}
+    with pytest.raises(ValueError, match=r"\[arms\] prediction = 'capsul'"):
+        runner.sweep_from_mapping({**doc, "arms": {"model": "mjx", "prediction": "capsul"}}, out="unused",
+                                  check_names=False)
