@@ -7,8 +7,11 @@
 `bivo run` builds a `RunConfig` (config file, then command-line options on
 top), runs `bivo_jax.api.run_pick_and_place`, prints the summary and the final
 status counts, and writes `trials.parquet`, `trials.csv`, `summary.csv` and
-`status_counts.csv` into the output directory. A bad configuration exits with
-status 2 and a one-line `error: ...` on stderr.
+`status_counts.csv` into the output directory. A bad configuration, or an
+output directory that cannot be written, exits with status 2 and a one-line
+`error: ...` on stderr before anything is computed. Should writing fail after
+the trials are computed, the tables go to a fresh temporary directory, which
+the error names (exit status 1).
 
     bivo bench [--sizes B,B,...] [--precision {auto,float32,float64}] [--quick]
                [--out FILE.json] [--markdown [FILE.md]] [--skip-planning] [--skip-e2e]
@@ -23,11 +26,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
 
 from bivo_jax.config import RunConfig, load_config
+from bivo_jax.io import check_output_dir
 from bivo_jax.params import RESET_POINTS, VELOCITY_FUNCTIONS
 
 
@@ -101,6 +106,7 @@ def _run(args: argparse.Namespace) -> int:
         config = config_from_args(args)
         if config.devices is not None:  # more devices than JAX has: say so before planning anything
             importlib.import_module("bivo_jax.runner").devices_for(0, config.devices)
+        check_output_dir(config.out, "--out" if args.out is not None or args.config is None else args.config)
     except ValueError as exc:
         return _error(exc)
     p = config.params
@@ -120,13 +126,25 @@ def _run(args: argparse.Namespace) -> int:
     counts = results.status_counts(df, by=by)
     print(results.format_summary(summary, counts))
 
-    paths = results.write_results(df, config.out, stem="trials")
-    paths["summary"] = results.write_csv(summary, Path(config.out) / "summary.csv")
-    paths["status_counts"] = results.write_csv(counts, Path(config.out) / "status_counts.csv")
+    try:
+        paths = _write_run(results, df, summary, counts, Path(config.out))
+    except OSError as exc:
+        # the rows took the whole run to compute: keep them where they can be written
+        saved = _write_run(results, df, summary, counts, Path(tempfile.mkdtemp(prefix="bivo-run-")))
+        print(f"error: {config.out}: cannot write the results ({exc.strerror or exc}); "
+              f"they are in {saved['parquet'].parent} instead", file=sys.stderr)
+        return 1
     print()
     print(f"wrote {', '.join(str(path) for path in paths.values())}")
     print(f"wall time {time.perf_counter() - start:.1f} s")
     return 0
+
+
+def _write_run(results, df, summary, counts, out: Path) -> dict[str, Path]:
+    paths = results.write_results(df, out, stem="trials")
+    paths["summary"] = results.write_csv(summary, out / "summary.csv")
+    paths["status_counts"] = results.write_csv(counts, out / "status_counts.csv")
+    return paths
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -11,7 +11,9 @@ A config file has up to four tables, each optional:
 |             |                                | batch_size, chunk_ticks, devices       |
 
 Everything is validated here, on the host, before anything compiles: an unknown
-table or key, or a bad value, raises a `ValueError` that names it and the file.
+table or key, or a bad value, raises a `ValueError` that names it and the file;
+so does a scene whose object box cannot hold `n_objects` objects
+(`scene.check_placeable`).
 `planners` (and so OMPL) is imported only by `RunConfig.planner_settings()` and
 by the key check of `[planner]`, never at import time.
 """
@@ -24,7 +26,7 @@ from typing import Any, Mapping
 
 from bivo_jax.io import load_toml
 from bivo_jax.params import Params
-from bivo_jax.scene import DEFAULT_SCENE, Scene
+from bivo_jax.scene import DEFAULT_SCENE, Scene, check_placeable
 
 TABLES = ("params", "scene", "planner", "run")
 RUN_KEYS = ("n_trials", "seed", "out", "workers", "batch_size", "chunk_ticks", "devices")
@@ -190,6 +192,11 @@ def load_config(
         built_scene = Scene.from_mapping(scene_values) if scene_values else DEFAULT_SCENE
     except (ValueError, TypeError, KeyError) as exc:
         raise ValueError(f"{where}: [scene] {exc}") from None
+
+    try:
+        check_placeable(built_scene, built_params.n_objects, run_values["seed"], run_values["n_trials"])
+    except ValueError as exc:
+        raise ValueError(f"{where}: [params] {exc}") from None
 
     planner_values = merged("planner", planner)
     _check_planner(planner_values, where)

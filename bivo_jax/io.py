@@ -1,4 +1,4 @@
-"""Small file helpers shared by `bivo_jax` and `sweeps`: atomic writes and TOML reading."""
+"""Small file helpers shared by `bivo_jax` and `sweeps`: atomic writes, TOML reading, output checks."""
 
 from __future__ import annotations
 
@@ -51,3 +51,26 @@ def load_toml(path: str | os.PathLike, what: str = "file") -> dict[str, Any]:
         raise ValueError(f"{path}: cannot read {what} ({exc.strerror})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start}); a {what} must be TOML") from None
+
+
+def check_output_dir(path: str | os.PathLike, where: str, field: str = "out") -> Path:
+    """Make sure results can be written under the directory `path` before computing them.
+
+    Creates it (and its parents) if missing. A path that is an existing file, a
+    directory that cannot be created or is not writable raises a ValueError
+    `"<where>: <field> = <path>: <why>"`.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{where}: {field} = {path}: is an existing file, not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{where}: {field} = {path}: cannot create the directory ({exc.strerror})") from None
+    try:
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError as exc:
+        raise ValueError(f"{where}: {field} = {path}: cannot write in the directory ({exc.strerror})") from None
+    return path

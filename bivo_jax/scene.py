@@ -42,10 +42,50 @@ Obstacle = Box | Sphere
 
 
 def _vec3(name: str, value: Any) -> tuple[float, float, float]:
-    arr = np.asarray(value, dtype=float)
+    bad = ValueError(f"{name} = {value!r}: must be three finite numbers (x, y, z) in metres")
+    if isinstance(value, (str, bytes)) or any(isinstance(v, (bool, str, bytes)) for v in np.ravel(value)):
+        raise bad
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise bad from None
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} = {value!r}: must be three finite numbers (x, y, z) in metres")
+        raise bad
     return tuple(float(v) for v in arr)
+
+
+def _positive(name: str, value: Any) -> float:
+    """A finite number > 0 (not a bool or a string)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+            or not np.isfinite(value) or not value > 0:
+        raise ValueError(f"{name} = {value!r}: must be a finite number > 0 (metres)")
+    return float(value)
+
+
+def _entry(table: str, i: int, entry: Any, keys: tuple[str, ...]) -> dict[str, Any]:
+    """One `{key = value, ...}` item of a scene's boxes or spheres list, with exactly `keys`."""
+    name = f"{table}[{i}]"
+    if not isinstance(entry, Mapping):
+        raise ValueError(f"{name} = {entry!r}: must be a table {{{', '.join(f'{k} = ...' for k in keys)}}}")
+    missing = [k for k in keys if k not in entry]
+    unknown = sorted(set(entry) - set(keys))
+    if missing or unknown:
+        what = f"missing {missing[0]!r}" if missing else f"unknown key {unknown[0]!r}"
+        raise ValueError(f"{name} = {dict(entry)!r}: {what}; an item has exactly {', '.join(keys)}")
+    return dict(entry)
+
+
+def _homes(value: Any) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
+        raise ValueError(f"homes = {value!r}: must be two points [[x, y, z], [x, y, z]], one per arm")
+    return tuple(_vec3(f"homes[{i}]", h) for i, h in enumerate(value))
+
+
+def _inside(name: str, value, low, high) -> None:
+    p, lo, hi = (np.asarray(v, dtype=float) for v in (value, low, high))
+    if np.any(p < lo) or np.any(p > hi):
+        raise ValueError(f"{name} = {tuple(value)!r}: lies outside the planning bounds "
+                         f"[{tuple(low)!r}, {tuple(high)!r}]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,19 +121,37 @@ class Scene:
         self.validate()
 
     def validate(self) -> "Scene":
-        if len(self.homes) != 2:
-            raise ValueError(f"homes = {self.homes!r}: exactly two arm homes are required")
-        for i, h in enumerate(self.homes):
-            _vec3(f"homes[{i}]", h)
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"name = {self.name!r}: must be a non-empty string")
+        homes = _homes(self.homes)
+        if homes[0] == homes[1]:
+            raise ValueError(f"homes = {self.homes!r}: the two arms' homes must differ")
         _vec3("bowl", self.bowl)
+        for i, ob in enumerate(self.obstacles):
+            if not isinstance(ob, (Box, Sphere)):
+                raise ValueError(f"obstacles[{i}] = {ob!r}: must be a Box or a Sphere")
+        for i, box in enumerate(self.boxes):
+            _vec3(f"boxes[{i}].center", box.center)
+            if min(_vec3(f"boxes[{i}].half_extents", box.half_extents)) <= 0:
+                raise ValueError(f"boxes[{i}].half_extents = {box.half_extents!r}: must all be > 0")
+        for i, sphere in enumerate(self.spheres):
+            _vec3(f"spheres[{i}].center", sphere.center)
+            _positive(f"spheres[{i}].radius", sphere.radius)
         lo, hi = np.asarray(_vec3("object_low", self.object_low)), np.asarray(_vec3("object_high", self.object_high))
         if np.any(lo > hi):
             raise ValueError(f"object_low = {self.object_low!r}: must not exceed object_high = {self.object_high!r}")
         blo, bhi = np.asarray(_vec3("bounds_low", self.bounds_low)), np.asarray(_vec3("bounds_high", self.bounds_high))
         if np.any(blo >= bhi):
             raise ValueError(f"bounds_low = {self.bounds_low!r}: must be below bounds_high = {self.bounds_high!r}")
-        if not self.object_spacing >= 0:
-            raise ValueError(f"object_spacing = {self.object_spacing!r}: must be >= 0")
+        spacing = self.object_spacing
+        if isinstance(spacing, bool) or not isinstance(spacing, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(spacing) or spacing < 0:
+            raise ValueError(f"object_spacing = {spacing!r}: must be a finite number >= 0 (metres)")
+        for i, h in enumerate(self.homes):
+            _inside(f"homes[{i}]", h, self.bounds_low, self.bounds_high)
+        _inside("bowl", self.bowl, self.bounds_low, self.bounds_high)
+        _inside("object_low", self.object_low, self.bounds_low, self.bounds_high)
+        _inside("object_high", self.object_high, self.bounds_low, self.bounds_high)
         for name, p in [("homes[0]", self.homes[0]), ("homes[1]", self.homes[1]), ("bowl", self.bowl)]:
             if self.inside_obstacle(np.asarray(p)):
                 raise ValueError(f"{name} = {p!r}: lies inside a static obstacle")
@@ -123,22 +181,30 @@ class Scene:
         """Build a scene from a TOML-like mapping.
 
         Obstacles are given as `boxes = [{center = [...], half_extents = [...]}]`
-        and `spheres = [{center = [...], radius = r}]`.
+        and `spheres = [{center = [...], radius = r}]`; giving either list (even
+        an empty one) replaces the default obstacles (the table).
         """
         values = dict(values)
-        known = {f.name for f in dataclasses.fields(cls)} | {"boxes", "spheres"}
+        known = ({f.name for f in dataclasses.fields(cls)} - {"obstacles"}) | {"boxes", "spheres"}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown scene field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         obstacles: list[Obstacle] = []
+        replaces_table = "boxes" in values or "spheres" in values
+        for table in ("boxes", "spheres"):
+            items = values.get(table, [])
+            if not isinstance(items, list):
+                raise ValueError(f"{table} = {items!r}: must be a list of tables [{{...}}, ...]")
         for i, b in enumerate(values.pop("boxes", [])):
+            b = _entry("boxes", i, b, ("center", "half_extents"))
             obstacles.append(Box(_vec3(f"boxes[{i}].center", b["center"]), _vec3(f"boxes[{i}].half_extents", b["half_extents"])))
         for i, s in enumerate(values.pop("spheres", [])):
-            obstacles.append(Sphere(_vec3(f"spheres[{i}].center", s["center"]), float(s["radius"])))
-        if obstacles or "obstacles" not in values:
-            values["obstacles"] = tuple(obstacles) if obstacles else cls.obstacles
+            s = _entry("spheres", i, s, ("center", "radius"))
+            obstacles.append(Sphere(_vec3(f"spheres[{i}].center", s["center"]), _positive(f"spheres[{i}].radius", s["radius"])))
+        if replaces_table:
+            values["obstacles"] = tuple(obstacles)
         if "homes" in values:
-            values["homes"] = tuple(_vec3(f"homes[{i}]", h) for i, h in enumerate(values["homes"]))
+            values["homes"] = _homes(values["homes"])
         for key in ("bowl", "object_low", "object_high", "bounds_low", "bounds_high"):
             if key in values:
                 values[key] = _vec3(key, values[key])
@@ -171,6 +237,18 @@ def sample_objects(scene: Scene, n: int, rng: np.random.Generator, max_tries: in
     if len(pts) < n:
         raise ValueError(
             f"n_objects = {n}: could not place that many objects {scene.object_spacing} m apart "
-            f"in the object box of scene {scene.name!r}"
+            f"in the object box of scene {scene.name!r} (outside its obstacles): {len(pts)} placed "
+            f"in {max_tries} tries"
         )
     return np.stack(pts)
+
+
+PLACEMENT_PROBE = 8  # trials whose objects are placed before a run starts
+
+
+def check_placeable(scene: Scene, n: int, seed: int, n_trials: int) -> None:
+    """Place the objects of the first `PLACEMENT_PROBE` trials (of `n_trials`) before a run
+    computes anything: a scene whose object box cannot hold `n` objects (too small for the
+    spacing, inside an obstacle) raises `sample_objects`' ValueError naming n_objects."""
+    for i in range(min(int(n_trials), PLACEMENT_PROBE)):
+        sample_objects(scene, n, trial_rng(seed, i))
