@@ -167,11 +167,9 @@ class HostReplanner:
 
     def _executor(self):
         if self._pool is None:
-            import concurrent.futures
-            import multiprocessing
+            from planners.workers import spawn_executor
 
-            self._pool = concurrent.futures.ProcessPoolExecutor(self.workers,
-                                                                mp_context=multiprocessing.get_context("spawn"))
+            self._pool = spawn_executor(self.workers)
         return self._pool
 
     def plan_many(self, reqs: Sequence[ReplanRequest]) -> list[Optional[np.ndarray]]:

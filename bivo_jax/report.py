@@ -1,9 +1,12 @@
 """`bivo report`: sweep results -> a Markdown and an HTML report beside the thesis' numbers.
 
-    bivo report RESULTS_DIR [--out docs/report] [--title TITLE] [--resamples N] [--seed S]
+    bivo report RESULTS_DIR [--out DIR] [--title TITLE] [--resamples N] [--seed S]
 
 reads every finished sweep cell under RESULTS_DIR (`sweeps.load_results`) and
-writes into `--out`:
+writes into `--out` (default: a new directory `runs/reports/<UTC time>`, so that no
+earlier report is overwritten unless asked). RESULTS_DIR without a finished
+cell, or with one whose file is unreadable or fails its checksum, is refused
+with an `error:` line naming it (exit status 2).
 
 | file          | what                                                              |
 |---------------|-------------------------------------------------------------------|
@@ -45,6 +48,7 @@ import numpy as np
 import pandas as pd
 
 from bivo_jax import stats
+from bivo_jax.io import check_output_dir
 from bivo_jax.params import Params
 
 # ---- the thesis' numbers (SPEC §9, §10; thesis tables 4.2.4, 4.3.2, 4.3.4, 4.3.6, 4.4.1) ----------
@@ -1246,9 +1250,24 @@ def _atomic_text(path: Path, text: str) -> None:
     _atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
+DEFAULT_REPORTS = Path("runs") / "reports"
+
+
+def fresh_report_dir(parent: Path = DEFAULT_REPORTS) -> Path:
+    """A directory that does not exist yet under `parent`, named by the UTC time."""
+    import datetime
+
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    path, n = parent / stamp, 1
+    while path.exists():
+        n += 1
+        path = parent / f"{stamp}-{n}"
+    return path
+
+
 def build_report(
     results_dir: str | Path,
-    out: str | Path = "docs/report",
+    out: str | Path | None = None,
     *,
     title: str = "bivo_jax: the thesis' experiments reproduced",
     n_resamples: int = stats.DEFAULT_RESAMPLES,
@@ -1258,15 +1277,23 @@ def build_report(
 ) -> dict[str, Path]:
     """Write report.md, report.html and the figures for the results under `results_dir`.
 
-    `df` replaces the rows read from `results_dir` (its cell and sweep
-    manifests are still read there). `discussion`: a Markdown file inserted
-    verbatim as the report's "Discussion" section. Returns {"markdown", "html", "figures"}.
+    `out`: None for a new directory (`fresh_report_dir`). `df` replaces the rows
+    read from `results_dir` (its cell and sweep manifests are still read there).
+    `discussion`: a Markdown file inserted verbatim as the report's "Discussion"
+    section. Returns {"markdown", "html", "figures"}.
+
+    Raises ValueError naming `results_dir` when it holds no finished cell, and
+    `sweeps.SweepError` naming a cell file that is unreadable or fails its checksum,
+    before anything is written.
     """
     from sweeps.runner import load_cells, load_results, load_sweeps
 
-    results_dir, out = Path(results_dir), Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    results_dir = Path(results_dir)
     rows = load_results(results_dir) if df is None else df
+    if rows.empty:
+        raise ValueError(f"{results_dir}: no finished sweep cell here (run `bivo sweep FILE.toml` first)")
+    out = Path(out) if out is not None else fresh_report_dir()
+    out.mkdir(parents=True, exist_ok=True)
     ctx = Context(df=prepare(rows), out=out, doc=Document(title), results_dir=results_dir,
                   cells=load_cells(results_dir), sweeps=load_sweeps(results_dir), n_resamples=n_resamples, seed=seed,
                   discussion=Path(discussion) if discussion is not None else None)
@@ -1284,7 +1311,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bivo report",
                                      description="Turn sweep results into a Markdown and an HTML report.")
     parser.add_argument("results", metavar="RESULTS_DIR", help="directory of sweep results (searched recursively)")
-    parser.add_argument("--out", default="docs/report", metavar="DIR", help="output directory (default docs/report)")
+    parser.add_argument("--out", metavar="DIR",
+                        help=f"output directory (default: a new one under {DEFAULT_REPORTS}/, named by the time)")
     parser.add_argument("--title", default="bivo_jax: the thesis' experiments reproduced", help="report title")
     parser.add_argument("--resamples", type=int, default=stats.DEFAULT_RESAMPLES, metavar="N",
                         help=f"bootstrap resamples (default {stats.DEFAULT_RESAMPLES})")
@@ -1308,8 +1336,16 @@ def report_main(argv: Sequence[str] | None = None) -> int:
     if args.discussion is not None and not Path(args.discussion).is_file():
         print(f"error: --discussion {args.discussion}: no such file", file=sys.stderr)
         return 2
-    paths = build_report(results, args.out, title=args.title, n_resamples=args.resamples, seed=args.seed,
-                         discussion=args.discussion)
+    from sweeps.runner import SweepError
+
+    try:
+        if args.out is not None:
+            check_output_dir(args.out, "--out")
+        paths = build_report(results, args.out, title=args.title, n_resamples=args.resamples, seed=args.seed,
+                             discussion=args.discussion)
+    except (ValueError, SweepError) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
     print(f"wrote {paths['markdown']}, {paths['html']} and {len(paths['figures'])} figures")
     return 0
 

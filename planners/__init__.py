@@ -14,6 +14,7 @@ hands planned polylines to the device as padded arrays.
 | `plan_around_sphere` | replan around a DONE arm                                        |
 | `plan_batch`         | many legs: shortcuts in-process, OMPL in a spawn pool           |
 | `PlanCache`          | on-disk cache keyed by SHA-256 of every input                   |
+| `spawn_pool`, `spawn_executor` | process pools whose workers end when their parent dies |
 """
 
 from planners.batch import PlanRequest, plan_batch
@@ -22,6 +23,7 @@ from planners.geometry import segment_free
 from planners.legs import plan_around_sphere, plan_escape, plan_leg
 from planners.ompl_backend import plan_path
 from planners.settings import STATUSES, PlannerSettings, PlanResult
+from planners.workers import spawn_executor, spawn_pool
 
 
 __all__ = [
@@ -36,4 +38,6 @@ __all__ = [
     "plan_leg",
     "plan_path",
     "segment_free",
+    "spawn_executor",
+    "spawn_pool",
 ]

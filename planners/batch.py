@@ -10,18 +10,18 @@ Each OMPL plan re-seeds OMPL from its own request seed, so an answer depends
 on its request only: not on the worker count, the order in which workers pick
 requests up, or what a worker planned before. Workers are started with the
 `spawn` method, which is safe in a parent that already runs JAX threads
-(`fork` is not).
+(`fork` is not), and end when their parent dies (`planners.workers`).
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from typing import NamedTuple, Sequence
 
 from planners.cache import PlanCache, plan_key
 from planners.legs import quick_answer
 from planners.settings import PlannerSettings, PlanResult
+from planners.workers import spawn_pool
 
 
 class PlanRequest(NamedTuple):
@@ -108,8 +108,7 @@ def plan_batch(
                 for n, res in map(_plan_worker, jobs):
                     _deliver(n, res, pending, results, cache, bar)
             else:
-                ctx = multiprocessing.get_context("spawn")
-                with ctx.Pool(processes=n_workers) as pool:
+                with spawn_pool(n_workers) as pool:
                     for n, res in pool.imap_unordered(_plan_worker, jobs, chunksize=1):
                         _deliver(n, res, pending, results, cache, bar)
         finally:

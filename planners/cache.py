@@ -14,7 +14,8 @@ Files are written to a temporary name in the same directory and moved into
 place with `os.replace`, so concurrent writers (pool workers, parallel
 sweeps) never leave a half-written entry; the last writer wins, and all
 writers write the same bytes. A hit returns the stored float64 array, bit for
-bit.
+bit. Entries are verified as they are read (each zip member's CRC-32, the
+shapes); a corrupt entry is named in a warning, removed and planned again.
 
 Directory: the `directory` argument, else `$BIVO_CACHE_DIR`, else
 `~/.cache/bivo_jax/plans`.
@@ -28,6 +29,8 @@ import importlib.metadata
 import json
 import os
 import tempfile
+import warnings
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -82,13 +85,14 @@ def plan_key(start, goal, obstacles, bounds_low, bounds_high, settings: PlannerS
 
 
 class PlanCache:
-    """Plans on disk, keyed by `plan_key`. Counts `hits`, `misses` and `writes`."""
+    """Plans on disk, keyed by `plan_key`. Counts `hits`, `misses`, `writes` and `corrupt` entries."""
 
     def __init__(self, directory: str | os.PathLike | None = None):
         self.directory = Path(directory).expanduser() if directory is not None else default_cache_dir()
         self.hits = 0
         self.misses = 0
         self.writes = 0
+        self.corrupt = 0
 
     def __repr__(self) -> str:
         return f"PlanCache({str(self.directory)!r}, hits={self.hits}, misses={self.misses}, writes={self.writes})"
@@ -101,25 +105,39 @@ class PlanCache:
         return self.directory / key[:2] / f"{key}.npz"
 
     def get(self, key: str) -> PlanResult | None:
-        """The stored answer with cache_hit=True, or None (a missing or unreadable entry)."""
+        """The stored answer with cache_hit=True, or None (a missing or corrupt entry).
+
+        An entry is verified as it is read: the CRC-32 of each member of the `.npz`
+        (a zip file) and the shape of what it holds. A corrupt one is named in a
+        `RuntimeWarning`, counted in `corrupt` and removed, so that it is planned and
+        stored again.
+        """
         path = self._file(key)
         try:
             with np.load(path, allow_pickle=False) as data:
                 meta = json.loads(str(data["meta"]))
                 points = np.array(data["path"], dtype=np.float64)
-        except (OSError, ValueError, KeyError):
+            result = PlanResult(
+                path=points.reshape(-1, 3),
+                status=meta["status"],
+                wall_s=float(meta["wall_s"]),
+                planner=meta["planner"],
+                iterations=int(meta["iterations"]),
+                cache_hit=True,
+                message=meta["message"],
+            )
+        except FileNotFoundError:
             self.misses += 1
             return None
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as exc:
+            self.misses += 1
+            self.corrupt += 1
+            warnings.warn(f"{path}: corrupt plan-cache entry ({type(exc).__name__}: {exc}); planning it again",
+                          RuntimeWarning, stacklevel=2)
+            path.unlink(missing_ok=True)
+            return None
         self.hits += 1
-        return PlanResult(
-            path=points.reshape(-1, 3),
-            status=meta["status"],
-            wall_s=float(meta["wall_s"]),
-            planner=meta["planner"],
-            iterations=int(meta["iterations"]),
-            cache_hit=True,
-            message=meta["message"],
-        )
+        return result
 
     def put(self, key: str, result: PlanResult) -> bool:
         """Store `result` atomically; returns False (storing nothing) for a timeout."""

@@ -52,15 +52,18 @@ simulator makes existing cells stale: use a new `out`.
 | `sweeps/<name>.json`                   | the sweep: its file, cells and runs (wall times)   |
 
 Every file is written to a temporary file in its directory and renamed into
-place, and a cell's manifest is written last: a cell is finished exactly when
+place, and a cell's manifest is written last (with the SHA-256 of its Parquet
+file; parts carry Parquet page checksums): a cell is finished exactly when
 its manifest says so, with at least the trials asked for (a cell is never
 shrunk: a sweep asking 2,000 trials of a cell another sweep ran with 10,000
 uses all 10,000; one asking more extends it). A rerun skips finished cells
 and the parts already written, so a killed sweep resumes without losing or
 duplicating a row (rows are deterministic per (spec, trial), SPEC §11). Part
 files are kept after consolidation (a run with more trials reuses them when
-the chunk is the same). One sweep process at a time per `out` (a lock file
-says so).
+the chunk is the same). A part or a finished cell that is unreadable or fails
+its checksum counts as not computed: `--dry-run` lists it as corrupt, a rerun
+names it and computes it again, and `load_results` refuses it by name. One
+sweep process at a time per `out` (a lock file says so).
 """
 
 from __future__ import annotations
@@ -84,7 +87,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from bivo_jax.io import atomic_write, load_toml
+from bivo_jax.io import atomic_write, check_output_dir, load_toml
 from bivo_jax.params import Params
 
 TABLES = ("sweep", "grid", "params", "planner")
@@ -408,9 +411,48 @@ def _write_parquet(path: Path, df: pd.DataFrame, meta: Mapping[str, Any] | None 
             schema_meta = dict(table.schema.metadata or {})
             schema_meta[PART_META_KEY] = json.dumps(meta).encode()
             table = table.replace_schema_metadata(schema_meta)
-        pq.write_table(table, tmp)
+        pq.write_table(table, tmp, write_page_checksum=True)  # verified on read: `part_problem`
 
     return _atomic_write(path, write)
+
+
+def _read_parquet(path: Path) -> pd.DataFrame:
+    """A Parquet file's rows, its page checksums (where written) verified."""
+    import pyarrow.parquet as pq
+
+    return pq.read_table(path, page_checksum_verification=True).to_pandas()
+
+
+def _unreadable(exc: Exception) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"[:200]
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def part_problem(path: Path, cell: Cell, lo: int, hi: int) -> str | None:
+    """Why the part file of trials [lo, hi) of `cell` is not usable (missing, unreadable,
+    a checksum that fails, other trials or another cell than its name says), or None."""
+    import pyarrow as pa
+
+    if not Path(path).exists():
+        return "missing"
+    try:
+        meta = part_metadata(path)
+        trial = _read_parquet(path)["trial"].to_numpy()
+    except (OSError, ValueError, KeyError, pa.ArrowException) as exc:
+        return f"unreadable ({_unreadable(exc)})"
+    if (meta.get("cell_id"), meta.get("lo"), meta.get("hi")) != (cell.cell_id, lo, hi):
+        return f"written for {meta.get('cell_id')} trials [{meta.get('lo')}, {meta.get('hi')})"
+    if not np.array_equal(trial, np.arange(lo, hi)):
+        return f"holds {len(trial)} rows, not trials {lo} … {hi - 1}"
+    return None
+
+
+def _warn_corrupt(path: Path, problem: str) -> None:
+    print(f"warning: {path}: {problem}; computing it again", file=sys.stderr, flush=True)
 
 
 def part_metadata(path: str | os.PathLike) -> dict:
@@ -459,25 +501,65 @@ def part_path(out: Path, cell: Cell, lo: int, hi: int) -> Path:
     return Path(out) / cell.cell_id / f"part-{lo}-{hi}.parquet"
 
 
+def cell_problem(manifest: Mapping[str, Any], parquet: Path) -> str | None:
+    """Why a finished cell's Parquet file does not match its manifest (missing, another
+    SHA-256 than the manifest records, unreadable, another row count), or None."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not Path(parquet).exists():
+        return "missing"
+    digest = manifest.get("sha256")
+    try:
+        if digest is not None:
+            return None if _sha256(parquet) == digest else "its SHA-256 is not the one its manifest records"
+        rows = pq.read_metadata(parquet).num_rows  # a manifest written before checksums
+    except (OSError, ValueError, pa.ArrowException) as exc:
+        return f"unreadable ({_unreadable(exc)})"
+    return None if rows == manifest.get("rows") else f"holds {rows} rows, its manifest {manifest.get('rows')}"
+
+
+def _finished_manifest(out: Path, cell: Cell, trials: int) -> dict | None:
+    """The manifest of `cell` when it is consolidated with at least `trials` trials."""
+    manifest = _read_json(cell_paths(out, cell)["manifest"])
+    ok = (manifest is not None and manifest.get("format") == CELL_FORMAT and manifest.get("cell_id") == cell.cell_id
+          and isinstance(manifest.get("trials"), int) and manifest["trials"] >= trials)
+    return manifest if ok else None
+
+
 def cell_finished(out: Path, cell: Cell, trials: int) -> bool:
-    """Whether `cell` is consolidated with at least `trials` trials (a cell is never shrunk)."""
-    paths = cell_paths(out, cell)
-    manifest = _read_json(paths["manifest"])
-    return (
-        manifest is not None
-        and manifest.get("format") == CELL_FORMAT
-        and manifest.get("cell_id") == cell.cell_id
-        and isinstance(manifest.get("trials"), int)
-        and manifest["trials"] >= trials
-        and paths["parquet"].exists()
-    )
+    """Whether `cell` is consolidated with at least `trials` trials (a cell is never shrunk)
+    and its Parquet file is the one its manifest describes (`cell_problem`)."""
+    manifest = _finished_manifest(out, cell, trials)
+    return manifest is not None and cell_problem(manifest, cell_paths(out, cell)["parquet"]) is None
+
+
+def corrupt_files(out: Path, cell: Cell, trials: int, chunk: int) -> list[tuple[Path, str]]:
+    """The files of `cell` that exist but cannot be used (`cell_problem`, `part_problem`),
+    with why; a rerun computes them again."""
+    bad = []
+    manifest = _finished_manifest(out, cell, trials)
+    if manifest is not None:
+        parquet = cell_paths(out, cell)["parquet"]
+        problem = cell_problem(manifest, parquet)
+        if problem is None:
+            return []
+        bad.append((parquet, problem))
+    for lo, hi in part_ranges(trials, chunk):
+        path = part_path(out, cell, lo, hi)
+        problem = part_problem(path, cell, lo, hi)
+        if problem not in (None, "missing"):
+            bad.append((path, problem))
+    return bad
 
 
 def cell_progress(out: Path, cell: Cell, trials: int, chunk: int) -> tuple[int, int]:
-    """(trials of the first `trials` already computed, trials) for one cell."""
+    """(trials of the first `trials` already computed, trials) for one cell; a part that
+    is unreadable or fails its checksum is not computed."""
     if cell_finished(out, cell, trials):
         return trials, trials
-    done = sum(hi - lo for lo, hi in part_ranges(trials, chunk) if part_path(out, cell, lo, hi).exists())
+    done = sum(hi - lo for lo, hi in part_ranges(trials, chunk)
+               if part_problem(part_path(out, cell, lo, hi), cell, lo, hi) is None)
     return done, trials
 
 
@@ -521,7 +603,7 @@ def consolidate_cell(out: Path, cell: Cell, trials: int, chunk: int, extra: Mapp
     frames, parts = [], []
     for lo, hi in part_ranges(trials, chunk):
         path = part_path(out, cell, lo, hi)
-        frames.append(pd.read_parquet(path))
+        frames.append(_read_parquet(path))
         meta = part_metadata(path)
         parts.append({"lo": lo, "hi": hi, "wall_s": meta.get("wall_s"), "written_at": meta.get("written_at")})
     df = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
@@ -531,6 +613,7 @@ def consolidate_cell(out: Path, cell: Cell, trials: int, chunk: int, extra: Mapp
     df = _spec_columns(df, cell)
     paths["manifest"].unlink(missing_ok=True)
     _write_parquet(paths["parquet"], df)
+    digest = _sha256(paths["parquet"])
     wall = [p["wall_s"] for p in parts if isinstance(p["wall_s"], (int, float))]
     manifest = {
         "format": CELL_FORMAT,
@@ -540,6 +623,7 @@ def consolidate_cell(out: Path, cell: Cell, trials: int, chunk: int, extra: Mapp
         "trials": trials,
         "chunk": chunk,
         "rows": int(len(df)),
+        "sha256": digest,
         "parts": parts,
         "compute_wall_s": float(sum(wall)) if wall else None,
         "finished_at": _utc_now(),
@@ -577,6 +661,8 @@ def compute_cell(
     """
     if cell_finished(out, cell, trials):
         return "finished"
+    for path, problem in corrupt_files(out, cell, trials, chunk):
+        _warn_corrupt(path, problem)
     paths = cell_paths(out, cell)
     paths["dir"].mkdir(parents=True, exist_ok=True)
     spec_file = paths["dir"] / "spec.json"
@@ -585,7 +671,7 @@ def compute_cell(
     fn = None
     for lo, hi in part_ranges(trials, chunk):
         path = part_path(out, cell, lo, hi)
-        if path.exists():
+        if part_problem(path, cell, lo, hi) is None:
             continue
         fn = fn or _resolve_run_cell(run_cell)
         start = time.perf_counter()
@@ -758,13 +844,17 @@ def load_results(out_dir: str | os.PathLike) -> pd.DataFrame:
     """All rows of every finished cell under `out_dir`, with `cell_id` and the spec's columns.
 
     Cells in progress are left out. `status` is a plain string column. No
-    finished cell gives an empty frame. The cells' manifests (specs, compute
+    finished cell gives an empty frame. A finished cell whose file is unreadable
+    or fails its checksum raises a SweepError naming the file. The cells' manifests (specs, compute
     times) are `load_cells(out_dir)`; they are not put in `df.attrs`, which
     pandas deep-copies on every operation.
     """
     cells = load_cells(out_dir)
     frames = []
     for manifest in cells:
+        problem = cell_problem(manifest, Path(manifest["path"]))
+        if problem is not None:
+            raise SweepError(f"{manifest['path']}: {problem}; rerun its sweep to compute the cell again")
         df = pd.read_parquet(manifest["path"])
         if len(df) != manifest.get("rows", len(df)):
             continue  # rewritten after its manifest was read: skip rather than mix
@@ -806,6 +896,9 @@ def sweep_main(argv: Sequence[str] | None = None, *, run_cell: RunCell | None = 
     args = _parser().parse_args(argv)
     try:
         configs = [load_sweep(f, trials=args.trials, chunk=args.chunk, out=args.out) for f in args.files]
+        for file, config in zip(args.files, configs):
+            if not args.dry_run:
+                check_output_dir(config.out, "--out" if args.out is not None else file)
     except ValueError as exc:
         return _error(exc)
     status = 0
@@ -817,6 +910,8 @@ def sweep_main(argv: Sequence[str] | None = None, *, run_cell: RunCell | None = 
                 done, total = cell_progress(config.out, cell, config.trials, config.chunk)
                 state = "finished" if cell_finished(config.out, cell, config.trials) else f"{done}/{total}"
                 print(f"  {state:>13}  {cell.cell_id}")
+                for path, problem in corrupt_files(config.out, cell, config.trials, config.chunk):
+                    print(f"  {'corrupt':>13}  {path}: {problem}")
             continue
         print(f"{config.name}: {len(config.cells)} cells × {config.trials} trials -> {config.out}", flush=True)
         try:

@@ -149,9 +149,9 @@ def test_missing_data_is_said_not_crashed_on(tmp_path):
 def test_empty_and_absent_results(tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert report.report_main([str(empty), "--out", str(tmp_path / "r"), "--resamples", "10"]) == 0
-    md = (tmp_path / "r" / "report.md").read_text()
-    assert "_No finished sweep cells" in md and "_No thesis claim could be checked" in md
+    assert report.report_main([str(empty), "--out", str(tmp_path / "r"), "--resamples", "10"]) == 2
+    assert f"error: {empty}: no finished sweep cell" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "report.md").exists()  # refused before writing anything
     assert report.report_main([str(tmp_path / "nowhere"), "--out", str(tmp_path / "r2")]) == 2
     assert "no such results directory" in capsys.readouterr().err
 
