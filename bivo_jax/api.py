@@ -16,6 +16,7 @@ import numpy as np
 
 from .oracle import ReplanRequest
 from .params import Params
+from .progress import Progress
 from .scene import DEFAULT_SCENE as DEFAULT_SCENE_, Scene, sample_objects, trial_rng
 from .tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, stack_tasks
 
@@ -50,7 +51,7 @@ def build_pick_and_place(
     planner=None,
     workers: Optional[int] = None,
     cache=None,
-    progress: bool = False,
+    progress=False,
 ) -> list[TrialTask]:
     """Sample each trial's objects and plan all of its legs (SPEC §4).
 
@@ -267,11 +268,16 @@ def run_pick_and_place(config, progress: bool = True):
     cache = PlanCache()
     # batches of one size (the smaller ones padded), so that every batch runs one compiled program
     ranges, rows = batch_ranges(config.n_trials, config.batch_size or default_batch(devices=config.devices))
-    frames = [
-        run_cell(spec, trial_range=r, progress=progress, workers=config.workers, cache=cache, scene=config.scene,
-                 devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks)
-        for r in ranges
-    ]
+    bar = Progress.start(config.n_trials, "bivo run") if progress else False  # one bar for every batch
+    try:
+        frames = [
+            run_cell(spec, trial_range=r, progress=bar, workers=config.workers, cache=cache, scene=config.scene,
+                     devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks)
+            for r in ranges
+        ]
+    finally:
+        if bar:
+            bar.close()
     return pd.concat(frames, ignore_index=True)
 
 
@@ -283,7 +289,7 @@ def cell_params(spec: dict) -> Params:
     return Params.from_mapping({**SCENARIO_PARAMS[scenario], **dict(spec.get("params", {}))})
 
 
-def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False, workers: Optional[int] = None,
+def run_cell(spec: dict, *, trial_range: tuple[int, int], progress=False, workers: Optional[int] = None,
              cache=None, scene: Optional[Scene] = None, precision: str = "auto", devices: Optional[int] = None,
              rows: Optional[int] = None, chunk_ticks: Optional[int] = None):
     """Simulate trials [lo, hi) of one sweep cell; one row per trial (SPEC §8).
@@ -296,6 +302,7 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     are paired. rows: the simulated batch's rows (`runner.simulate`), at least hi - lo.
     chunk_ticks: the ticks a device call advances a trial at most (rounded up to whole
     loop iterations; None: the backend's). No row depends on rows or chunk_ticks.
+    progress: True for bars of its own, or a `bivo_jax.progress.Progress` shared with the caller.
     """
     import pandas as pd
     from planners import PlannerSettings
@@ -331,9 +338,11 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     elif scenario == "double_intersection":
         tasks, initial = sc.build_double_intersection(p, seed=seed, trials=ids)
     elif scenario == "common_goal":
-        tasks = sc.build_common_goal(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
+        tasks = sc.build_common_goal(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache,
+                                     progress=progress)
     else:
-        tasks = sc.build_deadlock(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
+        tasks = sc.build_deadlock(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache,
+                                  progress=progress)
     import os
 
     cfg = sim.SimConfig(mode=tasks[0].mode, model=sim.MODELS[model])

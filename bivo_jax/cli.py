@@ -33,7 +33,7 @@ from typing import Sequence
 
 from bivo_jax.config import RunConfig, load_config
 from bivo_jax.io import check_output_dir
-from bivo_jax.params import RESET_POINTS, VELOCITY_FUNCTIONS
+from bivo_jax.params import MAX_OBJECTS, RESET_POINTS, VELOCITY_FUNCTIONS
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -52,7 +52,7 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, metavar="S", help="sweep seed (default 0)")
     run.add_argument("--velocity-function", choices=VELOCITY_FUNCTIONS, help="default natlog")
     run.add_argument("--reset-point", choices=RESET_POINTS, help="default first")
-    run.add_argument("--objects", type=int, metavar="N", help="objects per trial (default 6)")
+    run.add_argument("--objects", type=int, metavar="N", help=f"objects per trial, 1 to {MAX_OBJECTS} (default 6)")
     run.add_argument("--out", metavar="DIR", help="output directory (default runs/latest)")
     run.add_argument("--config", metavar="FILE.toml", help="TOML config file")
     run.add_argument("--workers", type=int, metavar="N", help="host planning processes (default: automatic)")

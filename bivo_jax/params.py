@@ -28,6 +28,8 @@ DEADLOCK_SHAPES = ("box", "sphere")
 DEADLOCK_ESCAPES = ("retreat", "none")
 
 
+MAX_OBJECTS = 20  # n_objects at most (`Params.validate`)
+
 @dataclasses.dataclass(frozen=True)
 class Params:
     """Every algorithm parameter of SPEC §2, SI units (m, s, m/s)."""
@@ -142,7 +144,10 @@ class Params:
         choice("deadlock_escape", DEADLOCK_ESCAPES)
         number("collision_distance", 0.0, 1.0, lo_open=False)
         number("max_time", 0.0, 3600.0)
-        integer("n_objects", 1, 32)
+        # 20: what the default table's object box holds 4 cm apart in every trial (0 of 3000 draws
+        # fail to place 20; 2 of 200 fail for 22). A scene of its own is checked when a run starts
+        # (`scene.check_placeable`).
+        integer("n_objects", 1, MAX_OBJECTS)
         if self.max_ticks < 1:
             raise ValueError(f"max_time = {self.max_time!r}: shorter than one tick (tau = {self.tau!r})")
         return self

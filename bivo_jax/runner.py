@@ -26,6 +26,7 @@ from . import sim
 from . import status as st
 from .oracle import ReplanRequest
 from .params import Params
+from .progress import Progress, shared
 from .tasks import TaskArrays, padded_polylines
 
 # replanner(request) -> (n, 3) path from the arm's position to its goal, or None
@@ -275,7 +276,7 @@ def simulate(
     cfg: Optional[sim.SimConfig] = None,
     chunk: Optional[int] = None,
     precision="auto",
-    progress: bool = False,
+    progress=False,
     desc: str = "simulating",
     max_waypoints: int = 16,
     devices: Optional[int] = None,
@@ -284,6 +285,8 @@ def simulate(
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
     precision: "auto" (float64 on CPU, float32 on GPU), "float32" or "float64".
+    progress: True for a bar of its own (labelled `desc`), or a `bivo_jax.progress.Progress`
+      to count finished trials on and show the phase (compiling, simulating) in.
     chunk: the most loop iterations of one device call (None: the backend's, `sim.AUTO_SCHEDULE`).
       A trial that suspends itself for a replan waits for the end of its call, so on the CPU,
       where a call's end costs little, calls are short. No row depends on it.
@@ -316,11 +319,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
     where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
     cfg, state, tasks, where = _split(cfg, state, tasks, where, devices_for(rows, devices), rows)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=arrs.n_trials, desc=desc, unit="trial", smoothing=0.1)
+    bar = shared(progress) or (Progress.start(arrs.n_trials, desc) if progress else None)
     results: dict[str, np.ndarray] = {}
     finished = 0
     live = where >= 0
@@ -328,6 +327,8 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     overlap = _overlaps(replanner)
     inflight: dict[int, tuple] = {}  # trial position -> (request, its clock, future): planning meanwhile
     ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
+    if bar is not None:
+        bar.phase("compiling")  # the first call compiles (unless this program was compiled before)
     while True:
         state = sim.run_chunk(cfg, sp, tasks, state, chunk, _quotas(cfg.devices, live, where, inflight, share))
         if overlap:
@@ -339,8 +340,9 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
         live = (status == st.RUNNING) | (status == st.SUSPENDED)
         now = arrs.n_trials - int(np.sum(live & (where >= 0)))
         if bar is not None:
-            bar.update(now - finished)
-            bar.set_postfix(tick=int(np.max(np.asarray(state.t))))
+            bar.phase("simulating")
+            bar.advance(now - finished)
+            bar.postfix(tick=int(np.max(np.asarray(state.t))))
         finished = now
         if now == arrs.n_trials:
             break
@@ -363,7 +365,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
             cfg = dataclasses.replace(_straggler_cfg(cfg), devices=n_dev)
             state, tasks = sim.place(state, n_dev), sim.place(tasks, n_dev)
             ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
-    if bar is not None:
+    if bar is not None and shared(progress) is None:
         bar.close()
     _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials)
     return results

@@ -248,7 +248,17 @@ PLACEMENT_PROBE = 8  # trials whose objects are placed before a run starts
 
 def check_placeable(scene: Scene, n: int, seed: int, n_trials: int) -> None:
     """Place the objects of the first `PLACEMENT_PROBE` trials (of `n_trials`) before a run
-    computes anything: a scene whose object box cannot hold `n` objects (too small for the
-    spacing, inside an obstacle) raises `sample_objects`' ValueError naming n_objects."""
+    computes anything: a scene whose object box cannot hold `n` objects raises a ValueError
+    naming n_objects. Two cases are told at once: an object box inside one box obstacle, and
+    one whose diagonal is shorter than the spacing (it holds one object); the rest are
+    `sample_objects`' (it gives up after its tries)."""
+    lo, hi = np.asarray(scene.object_low), np.asarray(scene.object_high)
+    where = f"n_objects = {n}: the object box [{scene.object_low!r}, {scene.object_high!r}] of scene {scene.name!r}"
+    for i, box in enumerate(scene.boxes):
+        c, e = np.asarray(box.center), np.asarray(box.half_extents)
+        if np.all(lo > c - e) and np.all(hi < c + e):
+            raise ValueError(f"{where} lies inside boxes[{i}]: no object can be placed")
+    if n > 1 and np.linalg.norm(hi - lo) < scene.object_spacing:
+        raise ValueError(f"{where} holds one object {scene.object_spacing} m from any other, not {n}")
     for i in range(min(int(n_trials), PLACEMENT_PROBE)):
         sample_objects(scene, n, trial_rng(seed, i))

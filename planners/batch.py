@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 from typing import NamedTuple, Sequence
 
+from bivo_jax.progress import shared
 from planners.cache import PlanCache, plan_key
 from planners.legs import quick_answer
 from planners.settings import PlannerSettings, PlanResult
@@ -58,7 +59,7 @@ def plan_batch(
     settings: PlannerSettings | None = None,
     workers: int | None = None,
     cache: PlanCache | None = None,
-    progress: bool = True,
+    progress=True,
 ) -> list[PlanResult]:
     """Plan every request; results in request order.
 
@@ -67,7 +68,8 @@ def plan_batch(
       settings: one `PlannerSettings` for all requests (defaults if None).
       workers: OMPL processes (default os.cpu_count()); 1 plans in this process.
       cache: optional `PlanCache`; OMPL answers are read from and written to it.
-      progress: show a tqdm bar while OMPL works (never for shortcut-only batches).
+      progress: True: a tqdm bar while OMPL works (never for shortcut-only batches); a
+        `bivo_jax.progress.Progress`: the count of legs planned shown as its phase.
     """
     settings = settings if settings is not None else PlannerSettings()
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
@@ -98,30 +100,39 @@ def plan_batch(
     if pending:
         jobs = [(n, reqs[idx[0]], settings) for n, (_, idx) in enumerate(pending)]
         n_workers = min(workers or os.cpu_count() or 1, len(jobs))
-        bar = None
-        if progress:
+        job_bar, bar = shared(progress), None
+        if job_bar is None and progress:
             from tqdm import tqdm
 
             bar = tqdm(total=len(jobs), desc="planning (OMPL)", unit="leg")
+
+        def planned(n: int) -> None:
+            if job_bar is not None:
+                job_bar.phase(f"planning (OMPL) {n}/{len(jobs)} legs")
+            elif bar is not None:
+                bar.update(1)
+
+        planned(0)
         try:
             if n_workers == 1:
-                for n, res in map(_plan_worker, jobs):
-                    _deliver(n, res, pending, results, cache, bar)
+                answers = map(_plan_worker, jobs)
+                for done, (n, res) in enumerate(answers, 1):
+                    _deliver(n, res, pending, results, cache)
+                    planned(done)
             else:
                 with spawn_pool(n_workers) as pool:
-                    for n, res in pool.imap_unordered(_plan_worker, jobs, chunksize=1):
-                        _deliver(n, res, pending, results, cache, bar)
+                    for done, (n, res) in enumerate(pool.imap_unordered(_plan_worker, jobs, chunksize=1), 1):
+                        _deliver(n, res, pending, results, cache)
+                        planned(done)
         finally:
             if bar is not None:
                 bar.close()
     return results  # type: ignore[return-value]
 
 
-def _deliver(n: int, res: PlanResult, pending, results, cache: PlanCache | None, bar) -> None:
+def _deliver(n: int, res: PlanResult, pending, results, cache: PlanCache | None) -> None:
     key, idx = pending[n]
     if cache is not None:
         cache.put(key, res)
     for j in idx:
         results[j] = res
-    if bar is not None:
-        bar.update(1)

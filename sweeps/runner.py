@@ -89,6 +89,7 @@ import pandas as pd
 
 from bivo_jax.io import atomic_write, check_output_dir, load_toml
 from bivo_jax.params import Params
+from bivo_jax.progress import Progress
 
 TABLES = ("sweep", "grid", "params", "planner")
 SWEEP_KEYS = ("name", "description", "trials", "chunk", "out")
@@ -651,13 +652,13 @@ def compute_cell(
     *,
     run_cell: RunCell | None = None,
     on_part: Callable[[int], None] | None = None,
-    inner_progress: bool = False,
+    inner_progress=False,
     sweep: str | None = None,
 ) -> str:
     """Compute the missing parts of one cell, then consolidate it.
 
     Returns "finished" (nothing to do), or "computed". `on_part(n)` is called
-    after each new part with its trial count.
+    after each new part with its trial count. inner_progress is run_cell's `progress`.
     """
     if cell_finished(out, cell, trials):
         return "finished"
@@ -737,8 +738,10 @@ def run_sweep(
     run_cell: the simulation, `bivo_jax.api.run_cell` unless given (tests pass
     a fake). keep_going: a cell whose run_cell raises is recorded in
     `SweepResult.failed` and the sweep goes on; otherwise the error propagates
-    (the parts written so far stay, so a rerun resumes). inner_progress is
-    passed to run_cell as `progress` (its own bars, e.g. planning).
+    (the parts written so far stay, so a rerun resumes). inner_progress: run_cell
+    gets `progress=True` (bars of its own); otherwise, with `progress`, the sweep's one
+    bar as a `bivo_jax.progress.Progress` to show its phases in (planning, compiling,
+    simulating), the trials being counted part by part.
     """
     from tqdm.auto import tqdm
 
@@ -770,12 +773,14 @@ def run_sweep(
             result.trials_computed += n
             bar.update(n)
 
+        inner = inner_progress or (Progress(bar, prefix=f"{config.name}: ", counts=False) if progress else False)
+
         try:
             for cell in config.cells:
                 bar.set_postfix_str(cell.cell_id, refresh=True)
                 try:
                     status = compute_cell(out, cell, config.trials, config.chunk, run_cell=run_cell,
-                                          on_part=on_part, inner_progress=inner_progress, sweep=config.name)
+                                          on_part=on_part, inner_progress=inner, sweep=config.name)
                 except Exception as exc:
                     if not keep_going:
                         raise

@@ -1,8 +1,11 @@
 """Shared test set-up."""
 
 import os
+import sys
+import types
 
 import jax
+import numpy as np
 import pytest
 
 # The commands' persistent compilation cache (bivo_jax.xla_cache) stays off in tests:
@@ -45,3 +48,33 @@ def trials64():
     from simkit import straight_pick_and_place
 
     return [straight_pick_and_place(i) for i in range(64)]
+
+
+@pytest.fixture
+def fake_api(monkeypatch):
+    """Install a fake `bivo_jax.api` whose runner records its calls and returns rows."""
+    from bivo_jax import status as st
+    from bivo_jax.results import to_dataframe
+
+    calls = []  # (RunConfig, progress) of each call
+
+    def run_pick_and_place(config, progress):
+        calls.append((config, progress))
+        n = config.n_trials
+        trial = np.arange(n)
+        final = {
+            "status": np.where(trial % 5 == 4, st.UNRESOLVED_DEADLOCK, st.OK),
+            "end_tick": 20_000 + 100 * trial,
+            "min_separation_m": np.full(n, 0.031),
+            "planning_time_s": np.full(n, 0.2),
+        }
+        for key in ["velocity_adjustments", "adjustment_updates", "emergency_stops",
+                    "path_recalculations", "collisions_arm_arm", "collisions_arm_env"]:
+            final[key] = trial % 3
+        final["unresolved_deadlocks"] = (final["status"] == st.UNRESOLVED_DEADLOCK).astype(int)
+        return to_dataframe(final, config.params, seed=config.seed, trial_index=trial, scene=config.scene.name)
+
+    module = types.ModuleType("bivo_jax.api")
+    module.run_pick_and_place = run_pick_and_place
+    monkeypatch.setitem(sys.modules, "bivo_jax.api", module)
+    return calls

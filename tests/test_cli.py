@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -12,36 +11,8 @@ import pandas as pd
 import pytest
 
 from bivo_jax import cli
-from bivo_jax import status as st
 from bivo_jax.config import RunConfig
-from bivo_jax.results import COLUMNS, to_dataframe
-
-
-@pytest.fixture
-def fake_api(monkeypatch):
-    """Install a fake `bivo_jax.api` whose runner records its calls and returns rows."""
-    calls: list[tuple[RunConfig, bool]] = []
-
-    def run_pick_and_place(config: RunConfig, progress: bool) -> pd.DataFrame:
-        calls.append((config, progress))
-        n = config.n_trials
-        trial = np.arange(n)
-        final = {
-            "status": np.where(trial % 5 == 4, st.UNRESOLVED_DEADLOCK, st.OK),
-            "end_tick": 20_000 + 100 * trial,
-            "min_separation_m": np.full(n, 0.031),
-            "planning_time_s": np.full(n, 0.2),
-        }
-        for key in ["velocity_adjustments", "adjustment_updates", "emergency_stops",
-                    "path_recalculations", "collisions_arm_arm", "collisions_arm_env"]:
-            final[key] = trial % 3
-        final["unresolved_deadlocks"] = (final["status"] == st.UNRESOLVED_DEADLOCK).astype(int)
-        return to_dataframe(final, config.params, seed=config.seed, trial_index=trial, scene=config.scene.name)
-
-    module = types.ModuleType("bivo_jax.api")
-    module.run_pick_and_place = run_pick_and_place
-    monkeypatch.setitem(sys.modules, "bivo_jax.api", module)
-    return calls
+from bivo_jax.results import COLUMNS
 
 
 def test_run_writes_files_and_prints_summary(tmp_path, fake_api, capsys):
