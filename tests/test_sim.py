@@ -729,3 +729,20 @@ def test_device_calls_take_the_backends_chunk_unless_given(trials64, monkeypatch
         with pytest.raises(ValueError, match="chunk"):
             run(trials64[:2], ids, chunk=bad)
 
+
+def test_a_shared_bar_shows_compiling_then_simulating(trials64):
+    """A caller's `Progress` (one bar for a whole run): the first device call is labelled
+    compiling, the rest simulating; finished trials are counted on it, and it is left open.
+    (Batch size 1 is compiled by the first test of this module already.)"""
+    import io
+
+    from tqdm import tqdm
+
+    from bivo_jax.progress import Progress
+
+    text = io.StringIO()
+    bar = Progress(tqdm(total=5, file=text, mininterval=0), prefix="job: ")
+    run(trials64[:1], np.arange(1), progress=bar)  # the job's first trial of 5
+    out = text.getvalue()
+    assert out.index("job: compiling") < out.index("job: simulating") and bar.bar.n == 1
+    assert "1/5" in out  # the bar is the caller's: left open, counting on
