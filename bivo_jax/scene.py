@@ -54,11 +54,11 @@ def _vec3(name: str, value: Any) -> tuple[float, float, float]:
     return tuple(float(v) for v in arr)
 
 
-def _positive(name: str, value: Any) -> float:
-    """A finite number > 0 (not a bool or a string)."""
+def _length(name: str, value: Any, zero_ok: bool = False) -> float:
+    """A finite number of metres (not a bool or a string), > 0 or with `zero_ok` >= 0."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
-            or not np.isfinite(value) or not value > 0:
-        raise ValueError(f"{name} = {value!r}: must be a finite number > 0 (metres)")
+            or not np.isfinite(value) or value < 0 or (value == 0 and not zero_ok):
+        raise ValueError(f"{name} = {value!r}: must be a finite number {'>=' if zero_ok else '>'} 0 (metres)")
     return float(value)
 
 
@@ -136,17 +136,14 @@ class Scene:
                 raise ValueError(f"boxes[{i}].half_extents = {box.half_extents!r}: must all be > 0")
         for i, sphere in enumerate(self.spheres):
             _vec3(f"spheres[{i}].center", sphere.center)
-            _positive(f"spheres[{i}].radius", sphere.radius)
+            _length(f"spheres[{i}].radius", sphere.radius)
         lo, hi = np.asarray(_vec3("object_low", self.object_low)), np.asarray(_vec3("object_high", self.object_high))
         if np.any(lo > hi):
             raise ValueError(f"object_low = {self.object_low!r}: must not exceed object_high = {self.object_high!r}")
         blo, bhi = np.asarray(_vec3("bounds_low", self.bounds_low)), np.asarray(_vec3("bounds_high", self.bounds_high))
         if np.any(blo >= bhi):
             raise ValueError(f"bounds_low = {self.bounds_low!r}: must be below bounds_high = {self.bounds_high!r}")
-        spacing = self.object_spacing
-        if isinstance(spacing, bool) or not isinstance(spacing, (int, float, np.floating, np.integer)) \
-                or not np.isfinite(spacing) or spacing < 0:
-            raise ValueError(f"object_spacing = {spacing!r}: must be a finite number >= 0 (metres)")
+        _length("object_spacing", self.object_spacing, zero_ok=True)
         for i, h in enumerate(self.homes):
             _inside(f"homes[{i}]", h, self.bounds_low, self.bounds_high)
         _inside("bowl", self.bowl, self.bounds_low, self.bounds_high)
@@ -200,7 +197,7 @@ class Scene:
             obstacles.append(Box(_vec3(f"boxes[{i}].center", b["center"]), _vec3(f"boxes[{i}].half_extents", b["half_extents"])))
         for i, s in enumerate(values.pop("spheres", [])):
             s = _entry("spheres", i, s, ("center", "radius"))
-            obstacles.append(Sphere(_vec3(f"spheres[{i}].center", s["center"]), _positive(f"spheres[{i}].radius", s["radius"])))
+            obstacles.append(Sphere(_vec3(f"spheres[{i}].center", s["center"]), _length(f"spheres[{i}].radius", s["radius"])))
         if replaces_table:
             values["obstacles"] = tuple(obstacles)
         if "homes" in values:
