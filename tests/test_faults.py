@@ -43,12 +43,12 @@ finite = hs.floats(-0.2, 0.2, allow_nan=False)
 point = hs.tuples(finite, finite, hs.floats(0.05, 0.35)).map(list)
 not_a_number = hs.one_of(hs.text(max_size=3), hs.booleans(), hs.none().map(lambda _: [1, 2]), hs.just({}))
 non_finite = hs.sampled_from([math.nan, math.inf, -math.inf])
-bad_point = hs.one_of(
+malformed_point = hs.one_of(
     not_a_number,
     hs.lists(finite, min_size=0, max_size=5).filter(lambda v: len(v) != 3),
     hs.tuples(finite, finite, non_finite).map(list),
-    hs.tuples(hs.floats(1.0, 100.0), finite, finite).map(list),  # outside the bounds
 )
+bad_point = hs.one_of(malformed_point, hs.tuples(hs.floats(1.0, 100.0), finite, finite).map(list))  # or outside
 
 BAD_SCENE_VALUES = {
     "name": hs.one_of(hs.integers(), hs.floats(), hs.just(""), hs.lists(hs.integers(), max_size=2)),
@@ -62,7 +62,7 @@ BAD_SCENE_VALUES = {
         not_a_number,
         hs.just([{"center": [0.0, 0.0, 0.0]}]),
         hs.tuples(finite, finite, finite).map(lambda e: [{"center": [0.0, 0.0, 0.0], "half_extents": [e[0], -abs(e[1]) - 1e-3, e[2]]}]),
-        bad_point.map(lambda c: [{"center": c, "half_extents": [0.1, 0.1, 0.01]}]),
+        malformed_point.map(lambda c: [{"center": c, "half_extents": [0.1, 0.1, 0.01]}]),  # (outside is fine)
     ),
     "spheres": hs.one_of(
         not_a_number,
