@@ -856,8 +856,6 @@ def bench_profile(arrs, settings: BenchSettings) -> dict:
 
 def run_benchmark(settings: BenchSettings) -> dict:
     """Every part of the benchmark; returns the report (JSON-serialisable)."""
-    import numpy as np
-
     from .runner import resolve_precision
 
     report: dict[str, Any] = {"schema": SCHEMA, **environment()}

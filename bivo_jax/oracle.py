@@ -32,7 +32,6 @@ from .tasks import (
     KIND_SCRIPTED,
     KIND_TO_BOWL,
     KIND_TO_HOME,
-    KIND_TO_OBJECT,
     PICK_AND_PLACE,
     TrialTask,
     clean_polyline,

@@ -10,18 +10,19 @@ Each OMPL plan re-seeds OMPL from its own request seed, so an answer depends
 on its request only: not on the worker count, the order in which workers pick
 requests up, or what a worker planned before. Workers are started with the
 `spawn` method, which is safe in a parent that already runs JAX threads
-(`fork` is not).
+(`fork` is not), and end when their parent dies (`planners.workers`).
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 from typing import NamedTuple, Sequence
 
+from bivo_jax.progress import shared
 from planners.cache import PlanCache, plan_key
 from planners.legs import quick_answer
 from planners.settings import PlannerSettings, PlanResult
+from planners.workers import spawn_pool
 
 
 class PlanRequest(NamedTuple):
@@ -45,12 +46,6 @@ def _as_request(i: int, req) -> PlanRequest:
     return PlanRequest(start, goal, tuple(obstacles), (low, high), seed)
 
 
-def worker_pool(processes: int):
-    """The pool that OMPL plans run in: `processes` worker processes started with `spawn`.
-    A worker imports `planners` and `bivo_jax.scene` only, never JAX."""
-    return multiprocessing.get_context("spawn").Pool(processes=processes)
-
-
 def plan_job(job: tuple) -> tuple[int, PlanResult]:
     """One job of the pool, (index, request, settings) -> (index, result); module level so
     that `spawn` children can import it."""
@@ -65,7 +60,7 @@ def plan_batch(
     settings: PlannerSettings | None = None,
     workers: int | None = None,
     cache: PlanCache | None = None,
-    progress: bool = True,
+    progress=True,
 ) -> list[PlanResult]:
     """Plan every request; results in request order.
 
@@ -74,7 +69,8 @@ def plan_batch(
       settings: one `PlannerSettings` for all requests (defaults if None).
       workers: OMPL processes (default os.cpu_count()); 1 plans in this process.
       cache: optional `PlanCache`; OMPL answers are read from and written to it.
-      progress: show a tqdm bar while OMPL works (never for shortcut-only batches).
+      progress: True: a tqdm bar while OMPL works (never for shortcut-only batches); a
+        `bivo_jax.progress.Progress`: the count of legs planned shown as its phase.
     """
     settings = settings if settings is not None else PlannerSettings()
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
@@ -105,30 +101,38 @@ def plan_batch(
     if pending:
         jobs = [(n, reqs[idx[0]], settings) for n, (_, idx) in enumerate(pending)]
         n_workers = min(workers or os.cpu_count() or 1, len(jobs))
-        bar = None
-        if progress:
+        job_bar, bar = shared(progress), None
+        if job_bar is None and progress:
             from tqdm import tqdm
 
             bar = tqdm(total=len(jobs), desc="planning (OMPL)", unit="leg")
+
+        def planned(n: int) -> None:
+            if job_bar is not None:
+                job_bar.phase(f"planning (OMPL) {n}/{len(jobs)} legs")
+            elif bar is not None:
+                bar.update(1)
+
+        planned(0)
         try:
             if n_workers == 1:
-                for n, res in map(plan_job, jobs):
-                    _deliver(n, res, pending, results, cache, bar)
+                for done, (n, res) in enumerate(map(plan_job, jobs), 1):
+                    _deliver(n, res, pending, results, cache)
+                    planned(done)
             else:
-                with worker_pool(n_workers) as pool:
-                    for n, res in pool.imap_unordered(plan_job, jobs, chunksize=1):
-                        _deliver(n, res, pending, results, cache, bar)
+                with spawn_pool(n_workers) as pool:
+                    for done, (n, res) in enumerate(pool.imap_unordered(plan_job, jobs, chunksize=1), 1):
+                        _deliver(n, res, pending, results, cache)
+                        planned(done)
         finally:
             if bar is not None:
                 bar.close()
     return results  # type: ignore[return-value]
 
 
-def _deliver(n: int, res: PlanResult, pending, results, cache: PlanCache | None, bar) -> None:
+def _deliver(n: int, res: PlanResult, pending, results, cache: PlanCache | None) -> None:
     key, idx = pending[n]
     if cache is not None:
         cache.put(key, res)
     for j in idx:
         results[j] = res
-    if bar is not None:
-        bar.update(1)

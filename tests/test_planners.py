@@ -442,10 +442,11 @@ def test_an_ompl_worker_process_plans_without_jax():
     """A worker of `plan_batch`'s pool plans a leg with OMPL and has imported the
     planners and `bivo_jax.scene`, but not JAX (so it neither starts JAX's threads nor
     pays its import)."""
-    from planners.batch import PlanRequest, plan_job, worker_pool
+    from planners.batch import PlanRequest, plan_job
+    from planners.workers import spawn_pool
 
     job = (0, PlanRequest(START, GOAL, (TABLE, WALL), (LO, HI), 1), FAST)
-    with worker_pool(1) as pool:  # one process: the job and the look at its modules run in it
+    with spawn_pool(1) as pool:  # one process: the job and the look at its modules run in it
         [(index, result)] = pool.map(plan_job, [job])
         loaded = pool.apply(eval, (LOADED_PACKAGES,))
         scene_loaded = pool.apply(eval, ("'bivo_jax.scene' in __import__('sys').modules",))

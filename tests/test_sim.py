@@ -633,11 +633,11 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
                           n_replans=jnp.asarray(rows % 5, state.n_replans.dtype))
     host = jax_tree_np(state)
     idx = np.nonzero(host.status == st.SUSPENDED)[0]
-    batch, ticks = runner._read_requests(state, idx, P, idx + 1000)
-    assert isinstance(batch, runner.ReplanBatch) and len(batch) == len(idx) == len(list(batch))
+    reqs, ticks = runner._read_requests(state, idx, P, idx + 1000)
+    assert isinstance(reqs, runner.ReplanBatch) and len(reqs) == len(idx) == len(list(reqs))
     np.testing.assert_array_equal(ticks, host.t[idx])
     for j, i in enumerate(idx):
-        req, arm = batch[j], i % 2
+        req, arm = reqs[j], i % 2
         assert req.kind == ("done_arm" if i % 3 == 0 else "deadlock") and req.arm == arm and req.trial == i + 1000
         assert req.seed_index == i % 5
         np.testing.assert_array_equal(req.start, host.pos[i, arm].astype(float))
@@ -647,14 +647,14 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
             assert (req.shape, req.size) == (P.deadlock_shape, P.deadlock_box)
         else:
             assert req.shape == "sphere" and req.size == np.float32(0.01 * i)
-    assert batch[-1].trial == idx[-1] + 1000 and [r.trial for r in batch[1:3]] == list(idx[1:3] + 1000)
+    assert reqs[-1].trial == idx[-1] + 1000 and [r.trial for r in reqs[1:3]] == list(idx[1:3] + 1000)
     with pytest.raises(IndexError):
-        batch[len(idx)]
-    whole = RETREAT_STRAIGHT.plan_many(batch)
+        reqs[len(idx)]
+    whole = RETREAT_STRAIGHT.plan_many(reqs)
     assert isinstance(whole, np.ndarray) and whole.shape == (len(idx), 5, 3)
-    np.testing.assert_array_equal(whole, RETREAT_STRAIGHT.plan_many(list(batch)))
+    np.testing.assert_array_equal(whole, RETREAT_STRAIGHT.plan_many(list(reqs)))
     outcomes = []
-    for reqs, paths in ((batch, whole), (list(batch), list(whole))):
+    for reqs, paths in ((reqs, whole), (list(reqs), list(whole))):
         copy = jax.tree.map(jnp.array, (state, tasks))  # `_apply_replans` donates its inputs
         outcomes.append(jax_tree_np(runner._apply_answers(*copy, idx, reqs, ticks, paths)))
     for a, c in zip(jax.tree.leaves(outcomes[0]), jax.tree.leaves(outcomes[1])):
@@ -729,3 +729,20 @@ def test_device_calls_take_the_backends_chunk_unless_given(trials64, monkeypatch
         with pytest.raises(ValueError, match="chunk"):
             run(trials64[:2], ids, chunk=bad)
 
+
+def test_a_shared_bar_shows_compiling_then_simulating(trials64):
+    """A caller's `Progress` (one bar for a whole run): the first device call is labelled
+    compiling, the rest simulating; finished trials are counted on it, and it is left open.
+    (Batch size 1 is compiled by the first test of this module already.)"""
+    import io
+
+    from tqdm import tqdm
+
+    from bivo_jax.progress import Progress
+
+    text = io.StringIO()
+    bar = Progress(tqdm(total=5, file=text, mininterval=0), prefix="job: ")
+    run(trials64[:1], np.arange(1), progress=bar)  # the job's first trial of 5
+    out = text.getvalue()
+    assert out.index("job: compiling") < out.index("job: simulating") and bar.bar.n == 1
+    assert "1/5" in out  # the bar is the caller's: left open, counting on

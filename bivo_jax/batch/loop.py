@@ -137,7 +137,6 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     bookkeeping stays a no-op (and quick predictions where due); the others wait
     for the next iteration, on their own clocks.
     """
-    b = state.t.shape[0]
     state, due = _book_quiet(cfg, sp, state)
     state = quick_predictions(cfg, sp, tasks, state, due)
     due = due | ((state.status == st.RUNNING) & state.seg_due)
