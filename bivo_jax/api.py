@@ -41,6 +41,52 @@ def replan_seed(seed: int, trial: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, trial, STREAM_REPLANS, index]).generate_state(1)[0])
 
 
+def plan_legs(scene: Scene, planner, *, seed: int, trials, legs, starts, goals, workers: Optional[int] = None,
+              cache=None, progress: bool = False, timings: Optional[dict] = None):
+    """Plan leg `legs[k]` of trial `trials[k]`, from `starts[k]` to `goals[k]`, in `scene` (SPEC §4).
+
+    The straight shortcut and invalid endpoints are decided for all legs at once
+    (`planners.legs.quick_codes`); only the legs that need OMPL get their seed
+    (`leg_seed`) and go to `plan_batch`. Returns (paths, ok, wall_s): a list of
+    (n_k, 3) paths and two (n,) arrays; a leg that failed keeps the placeholder
+    straight segment [start, goal]. `timings`, where given, gains the seconds of
+    the shortcut decisions (`shortcut_s`) and of OMPL (`ompl_s`) and the counts
+    `legs` and `ompl_legs`.
+    """
+    from planners import plan_batch
+    from planners.legs import NEEDS_OMPL, STRAIGHT, quick_codes
+
+    t0 = time.perf_counter()
+    starts, goals = np.asarray(starts, dtype=np.float64), np.asarray(goals, dtype=np.float64)
+    codes = quick_codes(starts, goals, scene.obstacles, scene.bounds_low, scene.bounds_high, planner)
+    paths = list(np.stack([starts, goals], axis=1))  # the straight segments (and placeholders)
+    ok = codes == STRAIGHT
+    wall = np.zeros(len(codes))
+    todo = np.flatnonzero(codes == NEEDS_OMPL)
+    t1 = time.perf_counter()
+    requests = [(starts[k], goals[k], scene.obstacles, (scene.bounds_low, scene.bounds_high),
+                 leg_seed(seed, int(trials[k]), int(legs[k]))) for k in todo]
+    for k, r in zip(todo, plan_batch(requests, planner, workers=workers, cache=cache, progress=progress)):
+        if r.ok:
+            paths[k] = r.path
+        ok[k] = r.ok
+        wall[k] = r.wall_s
+    if timings is not None:
+        timings["shortcut_s"] = timings.get("shortcut_s", 0.0) + t1 - t0
+        timings["ompl_s"] = timings.get("ompl_s", 0.0) + time.perf_counter() - t1
+        timings["legs"] = timings.get("legs", 0) + len(codes)
+        timings["ompl_legs"] = timings.get("ompl_legs", 0) + len(todo)
+    return paths, ok, wall
+
+
+def planning_time(wall_s) -> float:
+    """A trial's planning time: its legs' times added one by one in leg order (not NumPy's pairwise sum)."""
+    total = 0.0
+    for w in np.asarray(wall_s).tolist():
+        total += w
+    return total
+
+
 def build_pick_and_place(
     scene: Scene,
     params: Params,
@@ -51,45 +97,40 @@ def build_pick_and_place(
     workers: Optional[int] = None,
     cache=None,
     progress: bool = False,
+    timings: Optional[dict] = None,
 ) -> list[TrialTask]:
-    """Sample each trial's objects and plan all of its legs (SPEC §4).
+    """Sample each trial's objects and plan all of its legs (SPEC §4, `plan_legs`).
 
     A leg that fails to plan keeps a placeholder straight segment and is marked
     not ok: the trial ends `planning_failed` if it ever takes that leg.
+    `timings`, where given, gains `sample_s` and `plan_legs`' entries.
     """
-    from planners import PlannerSettings, plan_batch
+    from planners import PlannerSettings
 
     planner = planner if planner is not None else PlannerSettings()
     homes, bowl = np.asarray(scene.homes), np.asarray(scene.bowl)
-    objects, requests = [], []
-    for i in trials:
-        obj = sample_objects(scene, params.n_objects, trial_rng(seed, i))
-        objects.append(obj)
-        for leg, (a, b) in enumerate(pick_and_place_endpoints(homes, bowl, obj)):
-            requests.append((a, b, scene.obstacles, (scene.bounds_low, scene.bounds_high), leg_seed(seed, i, leg)))
-    results = plan_batch(requests, planner, workers=workers, cache=cache, progress=progress)
-    n_leg = len(requests) // max(1, len(objects))
-    tasks = []
-    for t, obj in enumerate(objects):
-        legs, ok, wall = [], [], 0.0
-        for leg in range(n_leg):
-            r = results[t * n_leg + leg]
-            a, b = requests[t * n_leg + leg][:2]
-            legs.append(r.path if r.ok else np.stack([a, b]))
-            ok.append(r.ok)
-            wall += r.wall_s
-        tasks.append(
-            TrialTask(
-                mode=PICK_AND_PLACE,
-                start=homes.copy(),
-                legs=legs,
-                legs_ok=np.asarray(ok),
-                objects=obj,
-                planning_time_s=wall,
-                obstacles=scene.obstacles,
-            )
+    t0 = time.perf_counter()
+    objects = [sample_objects(scene, params.n_objects, trial_rng(seed, i)) for i in trials]
+    ends = [pick_and_place_endpoints(homes, bowl, obj) for obj in objects]
+    if timings is not None:
+        timings["sample_s"] = timings.get("sample_s", 0.0) + time.perf_counter() - t0
+    n_leg = len(ends[0]) if ends else 0
+    pairs = np.asarray(ends, dtype=np.float64).reshape(-1, 2, 3)
+    paths, ok, wall = plan_legs(scene, planner, seed=seed, trials=np.repeat(np.asarray(trials), n_leg),
+                                legs=np.tile(np.arange(n_leg), len(objects)), starts=pairs[:, 0], goals=pairs[:, 1],
+                                workers=workers, cache=cache, progress=progress, timings=timings)
+    return [
+        TrialTask(
+            mode=PICK_AND_PLACE,
+            start=homes.copy(),
+            legs=paths[t * n_leg:(t + 1) * n_leg],
+            legs_ok=ok[t * n_leg:(t + 1) * n_leg].copy(),
+            objects=obj,
+            planning_time_s=planning_time(wall[t * n_leg:(t + 1) * n_leg]),
+            obstacles=scene.obstacles,
         )
-    return tasks
+        for t, obj in enumerate(objects)
+    ]
 
 
 @dataclasses.dataclass

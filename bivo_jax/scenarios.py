@@ -203,12 +203,12 @@ def _plan_scripted(scene: Scene, p: Params, seed: int, trials, programs_of, plan
     programs_of(rng) -> per arm, a list of waypoints and pauses: consecutive
     points become planned legs.
     """
-    from planners import PlannerSettings, plan_batch
+    from planners import PlannerSettings
 
-    from .api import leg_seed
+    from .api import plan_legs, planning_time
 
     planner = planner if planner is not None else PlannerSettings()
-    specs, requests = [], []
+    specs, ids, legs, starts, goals = [], [], [], [], []
     for i in trials:
         arms = programs_of(trial_rng(seed, i))
         specs.append(arms)
@@ -216,12 +216,17 @@ def _plan_scripted(scene: Scene, p: Params, seed: int, trials, programs_of, plan
         for items in arms:
             pts = [x for x in items if not np.isscalar(x)]
             for a, b in zip(pts[:-1], pts[1:]):
-                requests.append((a, b, scene.obstacles, (scene.bounds_low, scene.bounds_high), leg_seed(seed, i, leg)))
+                ids.append(i)
+                legs.append(leg)
+                starts.append(a)
+                goals.append(b)
                 leg += 1
-    results = iter(plan_batch(requests, planner, workers=workers, cache=cache, progress=progress))
+    paths, oks, walls = plan_legs(scene, planner, seed=seed, trials=ids, legs=legs, starts=np.reshape(starts, (-1, 3)),
+                                  goals=np.reshape(goals, (-1, 3)), workers=workers, cache=cache, progress=progress)
+    results = iter(zip(paths, oks.tolist(), walls.tolist()))
     tasks = []
     for arms in specs:
-        programs, ok, wall = [], True, 0.0
+        programs, ok, walls_of = [], True, []
         for items in arms:
             prog, last = [], None
             for x in items:
@@ -229,15 +234,15 @@ def _plan_scripted(scene: Scene, p: Params, seed: int, trials, programs_of, plan
                     prog.append(float(x))
                     continue
                 if last is not None:
-                    r = next(results)
-                    ok &= r.ok
-                    wall += r.wall_s
-                    prog.append(r.path if r.ok else np.stack([last, x]))
+                    path, leg_ok, leg_wall = next(results)
+                    ok &= leg_ok
+                    walls_of.append(leg_wall)
+                    prog.append(path)
                 last = np.asarray(x, float)
             programs.append(prog)
         task = scripted_task(programs, p.tau, scene.obstacles)
         task.legs_ok[:] = ok  # a failed leg fails the trial when it is taken
-        task.planning_time_s = wall
+        task.planning_time_s = planning_time(walls_of)
         tasks.append(task)
     return tasks
 

@@ -20,7 +20,7 @@ import os
 from typing import NamedTuple, Sequence
 
 from planners.cache import PlanCache, plan_key
-from planners.legs import quick_answer
+from planners.legs import quick_codes, quick_result
 from planners.settings import PlannerSettings, PlanResult
 
 
@@ -43,6 +43,15 @@ def _as_request(i: int, req) -> PlanRequest:
             f"requests[{i}] = {req!r}: must be (start, goal, obstacles, (bounds_low, bounds_high), seed)"
         ) from None
     return PlanRequest(start, goal, tuple(obstacles), (low, high), seed)
+
+
+def _by_scene(reqs: Sequence[PlanRequest]) -> dict[tuple, list[int]]:
+    """Request indices grouped by the obstacles (the objects themselves) and bounds they share, in order."""
+    groups: dict[tuple, list[int]] = {}
+    for i, r in enumerate(reqs):
+        key = (tuple(map(id, r.obstacles)), tuple(map(float, r.bounds[0])), tuple(map(float, r.bounds[1])))
+        groups.setdefault(key, []).append(i)
+    return groups
 
 
 def _plan_worker(job: tuple) -> tuple[int, PlanResult]:
@@ -75,15 +84,20 @@ def plan_batch(
     reqs = [_as_request(i, r) for i, r in enumerate(requests)]
     results: list[PlanResult | None] = [None] * len(reqs)
 
-    # 1. No OMPL needed: straight shortcuts and invalid endpoints.
+    # 1. No OMPL needed: straight shortcuts and invalid endpoints, decided per scene at once.
     todo: dict[str, list[int]] = {}  # request key -> indices of identical requests
-    for i, r in enumerate(reqs):
-        quick = quick_answer(r.start, r.goal, r.obstacles, r.bounds[0], r.bounds[1], settings)
-        if quick is not None:
-            results[i] = quick
-        else:
-            key = plan_key(r.start, r.goal, r.obstacles, r.bounds[0], r.bounds[1], settings, r.seed)
-            todo.setdefault(key, []).append(i)
+    for idx in _by_scene(reqs).values():
+        first = reqs[idx[0]]
+        codes = quick_codes([reqs[i].start for i in idx], [reqs[i].goal for i in idx], first.obstacles,
+                            first.bounds[0], first.bounds[1], settings)
+        for i, code in zip(idx, codes.tolist()):
+            r = reqs[i]
+            quick = quick_result(code, r.start, r.goal)
+            if quick is not None:
+                results[i] = quick
+            else:
+                key = plan_key(r.start, r.goal, r.obstacles, r.bounds[0], r.bounds[1], settings, r.seed)
+                todo.setdefault(key, []).append(i)
 
     # 2. Cache hits.  3. Each distinct remaining request is planned once.
     pending: list[tuple[str, list[int]]] = []

@@ -202,6 +202,94 @@ def path_free(path, obstacles, bounds_low=None, bounds_high=None) -> bool:
     return all(segment_free_packed(p, q, packed) for p, q in zip(pts[:-1], pts[1:]))
 
 
+# ---- many points and segments at once ------------------------------------------
+#
+# The same tests as above, vectorised over n points or segments (NumPy, one pass per
+# obstacle): `planners.legs.quick_codes` decides the straight shortcut of a whole
+# batch of legs with them. Each is written with the scalar test's float operations
+# in the scalar test's order, so the two agree bit for bit (tests/test_planners.py
+# compares them on random and face-snapped inputs). The scalar tests stay the OMPL
+# callbacks' hot path, where one call of NumPy costs more than the whole test.
+
+
+def as_points(name: str, value) -> np.ndarray:
+    """`value` as an (n, 3) float64 array; ValueError naming `name` unless every row is three finite numbers."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: shape {arr.shape}, must be (n, 3) points (x, y, z) in metres")
+    bad = np.flatnonzero(~np.all(np.isfinite(arr), axis=1))
+    if len(bad):
+        raise ValueError(f"{name}[{bad[0]}] = {arr[bad[0]].tolist()!r}: must be three finite numbers (x, y, z) in metres")
+    return arr
+
+
+def points_in_bounds_many(p: np.ndarray, low, high) -> np.ndarray:
+    """`point_in_bounds` of each row of the (n, 3) array `p`: (n,) bools."""
+    inside = np.ones(len(p), dtype=bool)
+    for i in range(3):
+        inside &= (low[i] < p[:, i]) & (p[:, i] < high[i])
+    return inside
+
+
+def points_in_obstacles_many(p: np.ndarray, packed: PackedObstacles) -> np.ndarray:
+    """`point_in_obstacles` of each row of the (n, 3) array `p`: (n,) bools."""
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    inside = np.zeros(len(p), dtype=bool)
+    for lx, ly, lz, hx, hy, hz in packed.boxes:
+        inside |= (lx < x) & (x < hx) & (ly < y) & (y < hy) & (lz < z) & (z < hz)
+    for cx, cy, cz, r in packed.spheres:
+        dx, dy, dz = x - cx, y - cy, z - cz
+        inside |= dx * dx + dy * dy + dz * dz < r * r
+    return inside
+
+
+def segments_free_many(a: np.ndarray, b: np.ndarray, packed: PackedObstacles) -> np.ndarray:
+    """`segment_free_packed` of each segment a[k] -> b[k] ((n, 3) arrays): (n,) bools.
+
+    The slab test's early exits all answer "misses", and its entry and exit
+    parameters only grow and shrink, so the segment enters the box iff no
+    axis with d_i = 0 lies outside the slab and, after the three axes, L < U,
+    L < 1 and U > 0 (the scalar test's final answer).
+    """
+    d = b - a
+    lo_xyz, hi_xyz = np.minimum(a, b), np.maximum(a, b)
+    free = np.ones(len(a), dtype=bool)
+    for box in packed.boxes:
+        near = np.ones(len(a), dtype=bool)
+        for i in range(3):
+            near &= (hi_xyz[:, i] > box[i]) & (lo_xyz[:, i] < box[i + 3])
+        k = np.flatnonzero(near & free)
+        if len(k) == 0:
+            continue
+        ak, dk = a[k], d[k]
+        lo_t = np.full(len(k), -np.inf)
+        hi_t = np.full(len(k), np.inf)
+        miss = np.zeros(len(k), dtype=bool)
+        for i in range(3):
+            lo, hi = box[i], box[i + 3]
+            ai, di = ak[:, i], dk[:, i]
+            flat = di == 0.0
+            miss |= flat & ~((lo < ai) & (ai < hi))
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                t0, t1 = (lo - ai) / di, (hi - ai) / di
+            lo_t = np.where(flat, lo_t, np.maximum(lo_t, np.minimum(t0, t1)))
+            hi_t = np.where(flat, hi_t, np.minimum(hi_t, np.maximum(t0, t1)))
+        free[k] = miss | ~((lo_t < hi_t) & (lo_t < 1.0) & (hi_t > 0.0))
+    for cx, cy, cz, r in packed.spheres:
+        k = np.flatnonzero(free)
+        if len(k) == 0:
+            break
+        ak, dk = a[k], d[k]
+        d0, d1, d2 = dk[:, 0], dk[:, 1], dk[:, 2]
+        wx, wy, wz = cx - ak[:, 0], cy - ak[:, 1], cz - ak[:, 2]
+        dd = d0 * d0 + d1 * d1 + d2 * d2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(dd == 0.0, 0.0, np.minimum(1.0, np.maximum(0.0, (wx * d0 + wy * d1 + wz * d2) / dd)))
+        ex, ey, ez = wx - t * d0, wy - t * d1, wz - t * d2
+        free[k] = ~(ex * ex + ey * ey + ez * ez < r * r)
+    return free
+
+
 # ---- rays -----------------------------------------------------------------------
 
 

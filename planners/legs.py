@@ -24,11 +24,14 @@ from planners.cache import PlanCache
 from planners.geometry import (
     as_bounds,
     as_point,
+    as_points,
     pack_obstacles,
     point_in_bounds,
-    point_in_obstacles,
+    points_in_bounds_many,
+    points_in_obstacles_many,
     retreat_point,
     segment_free_packed,
+    segments_free_many,
     temporary_obstacle,
 )
 from planners.settings import PlannerSettings, PlanResult, failure
@@ -41,23 +44,60 @@ TEMP_SHAPES = ("box", "sphere")
 SEED_DEPENDENT = ("no_path", "timeout", "too_many_waypoints")
 
 
+# `quick_codes`' answers, one per leg.
+NEEDS_OMPL, STRAIGHT, INVALID_START, INVALID_GOAL = 0, 1, 2, 3
+
+
+def quick_codes(starts, goals, obstacles, bounds_low, bounds_high, settings: PlannerSettings) -> np.ndarray:
+    """What n legs need, decided for all of them at once: (n,) int8 codes.
+
+    `INVALID_START` (the start outside the bounds or inside an obstacle grown by
+    the clearance), else `INVALID_GOAL`, else `STRAIGHT` (the straight segment is
+    free, and either the planner is not forced or start == goal), else `NEEDS_OMPL`.
+
+    Args:
+      starts, goals: (n, 3) points, m.
+      obstacles, bounds_low, bounds_high, settings: as for `plan_leg`, shared by all legs.
+    """
+    s, g = as_points("starts", starts), as_points("goals", goals)
+    if s.shape != g.shape:
+        raise ValueError(f"starts {s.shape} and goals {g.shape}: must have the same shape")
+    lo, hi = as_bounds(bounds_low, bounds_high)
+    low, high = tuple(lo.tolist()), tuple(hi.tolist())
+    packed = pack_obstacles(obstacles, settings.clearance)
+    bad_start = ~points_in_bounds_many(s, low, high) | points_in_obstacles_many(s, packed)
+    bad_goal = ~points_in_bounds_many(g, low, high) | points_in_obstacles_many(g, packed)
+    tried = ~bad_start & ~bad_goal
+    if settings.force_planner:
+        tried &= np.all(s == g, axis=1)
+    k = np.flatnonzero(tried)
+    codes = np.full(len(s), NEEDS_OMPL, dtype=np.int8)
+    codes[k[segments_free_many(s[k], g[k], packed)]] = STRAIGHT
+    codes[bad_goal] = INVALID_GOAL
+    codes[bad_start] = INVALID_START
+    return codes
+
+
+def quick_result(code: int, start, goal) -> PlanResult | None:
+    """The `PlanResult` of a `quick_codes` answer for the leg start -> goal; None for `NEEDS_OMPL`."""
+    if code == NEEDS_OMPL:
+        return None
+    s, g = np.asarray(start, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+    if code == STRAIGHT:
+        return PlanResult(path=np.stack([s, g]), status="ok", planner="straight")
+    if code == INVALID_START:
+        return failure("invalid_start", f"start {s.tolist()} is outside the bounds or inside an obstacle")
+    return failure("invalid_goal", f"goal {g.tolist()} is outside the bounds or inside an obstacle")
+
+
 def quick_answer(start, goal, obstacles, bounds_low, bounds_high, settings: PlannerSettings) -> PlanResult | None:
     """The answer when OMPL is not needed: an invalid endpoint or a free straight segment.
 
-    Returns None when the leg needs OMPL.
+    Returns None when the leg needs OMPL. One leg of `quick_codes`.
     """
     s, g = as_point("start", start), as_point("goal", goal)
-    lo, hi = as_bounds(bounds_low, bounds_high)
-    packed = pack_obstacles(obstacles, settings.clearance)
-    low, high = tuple(lo.tolist()), tuple(hi.tolist())
-    a, b = tuple(s.tolist()), tuple(g.tolist())
-    if not point_in_bounds(*a, low, high) or point_in_obstacles(*a, packed):
-        return failure("invalid_start", f"start {list(a)} is outside the bounds or inside an obstacle")
-    if not point_in_bounds(*b, low, high) or point_in_obstacles(*b, packed):
-        return failure("invalid_goal", f"goal {list(b)} is outside the bounds or inside an obstacle")
-    if (not settings.force_planner or np.array_equal(s, g)) and segment_free_packed(a, b, packed):
-        return PlanResult(path=np.stack([s, g]), status="ok", planner="straight")
-    return None
+    code = quick_codes(s[None], g[None], obstacles, bounds_low, bounds_high, settings)[0]
+    return quick_result(code, s, g)
 
 
 def plan_leg(

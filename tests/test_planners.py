@@ -14,6 +14,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import hypothesis
+import hypothesis.strategies as hst
 import numpy as np
 import pytest
 
@@ -118,6 +120,85 @@ def test_bounding_box_reject_changes_no_segment_answer():
         assert segment_free_packed(a, b, packed) == want, (a, b)
         outcomes[want] += 1
     assert min(outcomes.values()) > 10_000  # both answers are common
+
+
+def _scalar_code(a, b, packed, low, high, force):
+    """The straight-shortcut decision of one leg from the scalar tests (the OMPL callbacks')."""
+    from planners.geometry import point_in_bounds, point_in_obstacles, segment_free_packed
+    from planners.legs import INVALID_GOAL, INVALID_START, NEEDS_OMPL, STRAIGHT
+
+    if not point_in_bounds(*a, low, high) or point_in_obstacles(*a, packed):
+        return INVALID_START
+    if not point_in_bounds(*b, low, high) or point_in_obstacles(*b, packed):
+        return INVALID_GOAL
+    return STRAIGHT if (not force or a == b) and segment_free_packed(a, b, packed) else NEEDS_OMPL
+
+
+@hypothesis.settings(max_examples=100, deadline=None)
+@hypothesis.given(hst.data())
+def test_quick_codes_decide_every_leg_as_the_scalar_tests_do(data):
+    """`quick_codes` (all legs of a batch at once, NumPy) gives every leg the decision that
+    the scalar point and segment tests give it, on random legs around boxes and spheres
+    whose coordinates are often a (grown) face, a bound, a sphere's extreme point, one ulp
+    beside one, or the other endpoint's: invalid start / invalid goal / straight / OMPL."""
+    from planners.geometry import pack_obstacles
+    from planners.legs import quick_codes
+
+    unit = hst.floats(0.0, 1.0)
+    obstacles = [Box((data.draw(hst.floats(-0.2, 0.2)), data.draw(hst.floats(-0.25, 0.25)), data.draw(unit) * 0.3),
+                     tuple(data.draw(hst.floats(0.0, 0.1)) for _ in range(3)))
+                 for _ in range(data.draw(hst.integers(0, 3)))]
+    obstacles += [Sphere((data.draw(hst.floats(-0.2, 0.2)), data.draw(hst.floats(-0.25, 0.25)), data.draw(unit) * 0.3),
+                         data.draw(hst.floats(0.0, 0.1))) for _ in range(data.draw(hst.integers(0, 2)))]
+    settings = PlannerSettings(clearance=data.draw(hst.sampled_from([0.0, 0.0, 0.004, 0.01])),
+                               force_planner=data.draw(hst.booleans()))
+    packed = pack_obstacles(obstacles, settings.clearance)
+    special = [sorted({LO[i], HI[i]} | {bx[i] for bx in packed.boxes} | {bx[i + 3] for bx in packed.boxes}
+                      | {sp[i] + k * sp[3] for sp in packed.spheres for k in (-1, 0, 1)}) for i in range(3)]
+
+    rng = np.random.default_rng(data.draw(hst.integers(0, 2**32 - 1)))
+
+    def coordinates(n, other=None):
+        """(n, 3): uniform, a special value, one ulp above or below one, or `other`'s."""
+        out = rng.uniform(np.subtract(LO, 0.02), np.add(HI, 0.02), (n, 3))
+        pick = rng.integers(5 if other is None else 6, size=(n, 3))
+        for i in range(3):
+            v = np.asarray(special[i])[rng.integers(len(special[i]), size=n)]
+            v = np.where(pick[:, i] == 2, np.nextafter(v, np.inf), np.where(pick[:, i] == 3, np.nextafter(v, -np.inf), v))
+            out[:, i] = np.where((pick[:, i] >= 1) & (pick[:, i] <= 3), v, out[:, i])
+            if other is not None:
+                out[:, i] = np.where(pick[:, i] == 5, other[:, i], out[:, i])
+        return out
+
+    a = coordinates(300)
+    b = coordinates(300, a)
+    starts, goals = [tuple(p) for p in a.tolist()], [tuple(p) for p in b.tolist()]
+    codes = quick_codes(a, b, obstacles, LO, HI, settings)
+    want = [_scalar_code(a, b, packed, LO, HI, settings.force_planner) for a, b in zip(starts, goals)]
+    assert codes.tolist() == want
+
+
+def test_quick_codes_on_faces_and_spheres_by_hand():
+    from planners.legs import INVALID_GOAL, INVALID_START, NEEDS_OMPL, STRAIGHT, quick_codes
+
+    box, ball = Box((0.0, 0.0, 0.1), (0.05, 0.05, 0.05)), Sphere((0.1, 0.1, 0.1), 0.03)
+    legs = {
+        ((-0.1, 0.05, 0.1), (0.1, 0.05, 0.1)): STRAIGHT,  # slides along a face
+        ((-0.1, 0.0499, 0.1), (0.1, 0.0499, 0.1)): NEEDS_OMPL,  # 0.1 mm inside
+        ((-0.05, 0.0, 0.1), (-0.2, 0.0, 0.1)): STRAIGHT,  # starts on a face, leaves
+        ((0.0, 0.0, 0.1), (0.2, 0.2, 0.2)): INVALID_START,
+        ((0.2, 0.2, 0.2), (0.1, 0.1, 0.1)): INVALID_GOAL,  # the ball's centre
+        ((0.0, 0.13, 0.1), (0.2, 0.13, 0.1)): STRAIGHT,  # tangent to the ball
+        ((0.0, 0.1299, 0.1), (0.2, 0.1299, 0.1)): NEEDS_OMPL,
+        ((0.2, 0.2, 0.2), (0.2, 0.2, 0.2)): STRAIGHT,  # start == goal
+        ((0.2, 0.2, 0.5), (0.2, 0.2, 0.2)): INVALID_START,  # above the bounds
+        ((0.2, 0.2, 0.2), (0.25, 0.2, 0.2)): INVALID_GOAL,  # on the bounds: outside
+    }
+    codes = quick_codes([a for a, _ in legs], [b for _, b in legs], [box, ball], LO, HI, PlannerSettings())
+    assert codes.tolist() == list(legs.values())
+    forced = quick_codes([a for a, _ in legs], [b for _, b in legs], [box, ball], LO, HI,
+                         PlannerSettings(force_planner=True))
+    assert forced.tolist() == [NEEDS_OMPL if c == STRAIGHT and a != b else c for (a, b), c in legs.items()]
 
 
 # ---- legs -------------------------------------------------------------------------
