@@ -71,12 +71,16 @@ def plan_legs(scene: Scene, planner, *, seed: int, trials, legs, starts, goals, 
             paths[k] = r.path
         ok[k] = r.ok
         wall[k] = r.wall_s
-    if timings is not None:
-        timings["shortcut_s"] = timings.get("shortcut_s", 0.0) + t1 - t0
-        timings["ompl_s"] = timings.get("ompl_s", 0.0) + time.perf_counter() - t1
-        timings["legs"] = timings.get("legs", 0) + len(codes)
-        timings["ompl_legs"] = timings.get("ompl_legs", 0) + len(todo)
+    tally(timings, shortcut_s=t1 - t0, ompl_s=time.perf_counter() - t1, legs=len(codes), ompl_legs=len(todo))
     return paths, ok, wall
+
+
+def tally(timings: Optional[dict], **amounts) -> None:
+    """Add `amounts` (seconds, counts) to the entries of `timings`, where it is given: the
+    stage spans that the jobs record for `sweeps.profile_e2e`."""
+    if timings is not None:
+        for key, value in amounts.items():
+            timings[key] = timings.get(key, 0) + value
 
 
 def planning_time(wall_s) -> float:
@@ -112,8 +116,7 @@ def build_pick_and_place(
     t0 = time.perf_counter()
     objects = [sample_objects(scene, params.n_objects, trial_rng(seed, i)) for i in trials]
     ends = [pick_and_place_endpoints(homes, bowl, obj) for obj in objects]
-    if timings is not None:
-        timings["sample_s"] = timings.get("sample_s", 0.0) + time.perf_counter() - t0
+    tally(timings, sample_s=time.perf_counter() - t0)
     n_leg = len(ends[0]) if ends else 0
     pairs = np.asarray(ends, dtype=np.float64).reshape(-1, 2, 3)
     paths, ok, wall = plan_legs(scene, planner, seed=seed, trials=np.repeat(np.asarray(trials), n_leg),
@@ -162,7 +165,7 @@ class HostReplanner:
     elapsed_s: float = 0.0
     calls: int = 0
     per_trial_s: dict = dataclasses.field(default_factory=dict)
-    _pool: object = dataclasses.field(default=None, repr=False)
+    _inflight: set = dataclasses.field(default_factory=set, repr=False)  # submitted, not yet answered
 
     def _job(self, req: ReplanRequest) -> dict:
         from planners import PlannerSettings
@@ -206,23 +209,16 @@ class HostReplanner:
         finally:
             self.elapsed_s += time.perf_counter() - t0
 
-    def _executor(self):
-        if self._pool is None:
-            import concurrent.futures
-            import multiprocessing
-
-            self._pool = concurrent.futures.ProcessPoolExecutor(self.workers,
-                                                                mp_context=multiprocessing.get_context("spawn"))
-        return self._pool
-
     def plan_many(self, reqs: Sequence[ReplanRequest]) -> list[Optional[np.ndarray]]:
+        from planners.batch import pool_use
         from planners.legs import plan_escape_job
 
         t0 = time.perf_counter()
         try:
             if self.workers <= 1 or len(reqs) < 2:
                 return [self._plan(r) for r in reqs]
-            results = list(self._executor().map(plan_escape_job, [self._job(r) for r in reqs]))
+            with pool_use(self.workers) as pool:
+                results = pool.map(plan_escape_job, [self._job(r) for r in reqs], chunksize=1)
             return [self._finish(r, res) for r, res in zip(reqs, results)]
         finally:
             self.elapsed_s += time.perf_counter() - t0
@@ -236,35 +232,43 @@ class HostReplanner:
 
     def submit(self, reqs: Sequence[ReplanRequest]) -> list:
         """Start planning `reqs` in the workers; one future per request (see `answer`)."""
+        from planners.batch import planner_pool
         from planners.legs import plan_escape_job
 
         t0 = time.perf_counter()
         try:
-            pool = self._executor()
-            return [pool.submit(plan_escape_job, self._job(r)) for r in reqs]
+            pool = planner_pool(self.workers)
+            futures = [pool.apply_async(plan_escape_job, (self._job(r),)) for r in reqs]
+            self._inflight.update(futures)
+            return futures
         finally:
             self.elapsed_s += time.perf_counter() - t0
 
     def wait(self, futures: Sequence, block: bool) -> set:
         """The futures that are done; with `block`, after all of them are."""
-        import concurrent.futures
-
         t0 = time.perf_counter()
         try:
             if block:
-                concurrent.futures.wait(futures)
-            return {f for f in futures if f.done()}
+                for f in futures:
+                    f.wait()
+            return {f for f in futures if f.ready()}
         finally:
             self.elapsed_s += time.perf_counter() - t0
 
     def answer(self, req: ReplanRequest, future) -> Optional[np.ndarray]:
         """The path for `req` from its finished future, as `__call__` would return it."""
-        return self._finish(req, future.result())
+        self._inflight.discard(future)
+        return self._finish(req, future.get())
 
     def close(self):
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
+        """Give up on the answers not collected yet. The workers are the process's planner pool
+        (`planners.batch.planner_pool`), kept for later batches: with nothing left in flight
+        there is nothing to end."""
+        from planners.batch import close_pools
+
+        if self._inflight:
+            close_pools()
+            self._inflight.clear()
 
 
 # `bivo run`'s most trials simulated at once, unless `batch_size` says, per JAX backend (on an
@@ -289,10 +293,11 @@ def default_batch(backend: Optional[str] = None, devices: Optional[int] = None) 
     return DEFAULT_BATCH["accelerator"] * max(1, min(n, devices or n))
 
 
-def run_pick_and_place(config, progress: bool = True):
+def run_pick_and_place(config, progress: bool = True, timings: Optional[dict] = None):
     """`bivo run`: plan, simulate and tabulate `config.n_trials` pick-and-place trials.
 
-    Returns the trial table (one row per trial, SPEC §8).
+    Returns the trial table (one row per trial, SPEC §8). timings: as for `run_cell`,
+    summed over the batches.
     """
     import pandas as pd
 
@@ -312,7 +317,7 @@ def run_pick_and_place(config, progress: bool = True):
     ranges, rows = batch_ranges(config.n_trials, config.batch_size or default_batch(devices=config.devices))
     frames = [
         run_cell(spec, trial_range=r, progress=progress, workers=config.workers, cache=cache, scene=config.scene,
-                 devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks)
+                 devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks, timings=timings)
         for r in ranges
     ]
     return pd.concat(frames, ignore_index=True)
@@ -328,7 +333,7 @@ def cell_params(spec: dict) -> Params:
 
 def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False, workers: Optional[int] = None,
              cache=None, scene: Optional[Scene] = None, precision: str = "auto", devices: Optional[int] = None,
-             rows: Optional[int] = None, chunk_ticks: Optional[int] = None):
+             rows: Optional[int] = None, chunk_ticks: Optional[int] = None, timings: Optional[dict] = None):
     """Simulate trials [lo, hi) of one sweep cell; one row per trial (SPEC §8).
 
     spec: model ("vo", "independent", "hcsm", "sequential"), scenario
@@ -339,6 +344,11 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     are paired. rows: the simulated batch's rows (`runner.simulate`), at least hi - lo.
     chunk_ticks: the ticks a device call advances a trial at most (rounded up to whole
     loop iterations; None: the backend's). No row depends on rows or chunk_ticks.
+    timings: where given, gains the seconds of each stage (`tally`): building the trials
+    (`build_s`, of which pick-and-place's `sample_s`, `shortcut_s`, `ompl_s`), `stack_s`,
+    `simulate_s` (device calls, host serving and waiting for escapes), of which
+    `replan_wait_s`, the escapes' own `replan_planner_s`, their count `replans` and
+    `trials_replanned`, and `tabulate_s`.
     """
     import pandas as pd
     from planners import PlannerSettings
@@ -368,9 +378,10 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
     if len(ids) == 0:
         return pd.DataFrame()
     extra = {"scenario": np.full(len(ids), scenario)}
+    t0 = time.perf_counter()
     if scenario == "pick_and_place":
         tasks = build_pick_and_place(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache,
-                                     progress=progress)
+                                     progress=progress, timings=timings)
     elif scenario == "double_intersection":
         tasks, initial = sc.build_double_intersection(p, seed=seed, trials=ids)
     elif scenario == "common_goal":
@@ -379,21 +390,29 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False
         tasks = sc.build_deadlock(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache)
     import os
 
+    t1 = time.perf_counter()
+    arrs = stack_tasks(tasks)
+    t2 = time.perf_counter()
     cfg = sim.SimConfig(mode=tasks[0].mode, model=sim.MODELS[model])
     chunk = None if chunk_ticks is None else max(1, -(-int(chunk_ticks) // cfg.motion_ticks()))
     replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or os.cpu_count() or 1)
     try:
-        final = simulate(stack_tasks(tasks), p, obstacles=world.obstacles, replanner=replanner,
+        final = simulate(arrs, p, obstacles=world.obstacles, replanner=replanner,
                          max_waypoints=planner.max_waypoints + 2,  # + start and retreat point
                          trial_ids=ids, cfg=cfg, chunk=chunk,
                          precision=precision, progress=progress, desc=f"{model}/{scenario}", devices=devices,
                          rows=rows)
     finally:
         replanner.close()
+    t3 = time.perf_counter()
     final["planning_time_s"] = np.array([t.planning_time_s + replanner.per_trial_s.get(int(i), 0.0)
                                          for t, i in zip(tasks, ids)])
     extra["predictions"] = final["predictions"]
     extra["collisions_detected"] = final["collisions_detected"]
     if scenario == "double_intersection":
         extra["category"] = sc.classify_double_intersection(final["marks_hit"], initial)
-    return to_dataframe(final, p, seed=seed, trial_index=ids, scene=world.name, model=model, extra=extra)
+    table = to_dataframe(final, p, seed=seed, trial_index=ids, scene=world.name, model=model, extra=extra)
+    tally(timings, build_s=t1 - t0, stack_s=t2 - t1, simulate_s=t3 - t2, replan_wait_s=replanner.elapsed_s,
+          replan_planner_s=replanner.wall_s, replans=replanner.calls, trials_replanned=len(replanner.per_trial_s),
+          tabulate_s=time.perf_counter() - t3)
+    return table

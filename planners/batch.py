@@ -15,7 +15,9 @@ requests up, or what a worker planned before. Workers are started with the
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import multiprocessing.pool
 import os
 from typing import NamedTuple, Sequence
 
@@ -111,25 +113,58 @@ def plan_batch(
 
     if pending:
         jobs = [(n, reqs[idx[0]], settings) for n, (_, idx) in enumerate(pending)]
-        n_workers = min(workers or os.cpu_count() or 1, len(jobs))
+        n_workers = workers or os.cpu_count() or 1
         bar = None
         if progress:
             from tqdm import tqdm
 
             bar = tqdm(total=len(jobs), desc="planning (OMPL)", unit="leg")
         try:
-            if n_workers == 1:
+            if n_workers == 1 or len(jobs) == 1:
                 for n, res in map(_plan_worker, jobs):
                     _deliver(n, res, pending, results, cache, bar)
             else:
-                ctx = multiprocessing.get_context("spawn")
-                with ctx.Pool(processes=n_workers) as pool:
+                with pool_use(n_workers) as pool:
                     for n, res in pool.imap_unordered(_plan_worker, jobs, chunksize=1):
                         _deliver(n, res, pending, results, cache, bar)
         finally:
             if bar is not None:
                 bar.close()
     return results  # type: ignore[return-value]
+
+
+_POOLS: dict[int, multiprocessing.pool.Pool] = {}  # worker count -> this process's planner pool
+
+
+def planner_pool(workers: int) -> multiprocessing.pool.Pool:
+    """This process's pool of `workers` planner processes (`spawn`), started on first use and kept.
+
+    A worker costs seconds to start (a fresh interpreter and its imports) and nearly as
+    much to end in order (the interpreter's teardown), so one pool serves every later
+    batch and replanner of the process (`plan_batch`, `bivo_jax.api.HostReplanner`) and
+    is never joined: `close_pools` terminates it, as `multiprocessing` does at exit.
+    """
+    pool = _POOLS.get(workers)
+    if pool is None:
+        pool = _POOLS[workers] = multiprocessing.get_context("spawn").Pool(processes=workers)
+    return pool
+
+
+@contextlib.contextmanager
+def pool_use(workers: int):
+    """`planner_pool(workers)` for one batch of work; terminated if the work is abandoned
+    (an exception, an interrupt), so that no stale job keeps a worker of the next batch busy."""
+    try:
+        yield planner_pool(workers)
+    except BaseException:
+        close_pools()
+        raise
+
+
+def close_pools() -> None:
+    """Terminate every planner pool (their work collected or abandoned); later calls start new ones."""
+    while _POOLS:
+        _POOLS.popitem()[1].terminate()
 
 
 def _deliver(n: int, res: PlanResult, pending, results, cache: PlanCache | None, bar) -> None:
