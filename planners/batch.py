@@ -139,10 +139,11 @@ _POOLS: dict[int, multiprocessing.pool.Pool] = {}  # worker count -> this proces
 def planner_pool(workers: int) -> multiprocessing.pool.Pool:
     """This process's pool of `workers` planner processes (`spawn`), started on first use and kept.
 
-    A worker costs seconds to start (a fresh interpreter and its imports) and nearly as
-    much to end in order (the interpreter's teardown), so one pool serves every later
-    batch and replanner of the process (`plan_batch`, `bivo_jax.api.HostReplanner`) and
-    is never joined: `close_pools` terminates it, as `multiprocessing` does at exit.
+    A worker costs seconds to start (a fresh interpreter and its imports), and an orderly
+    shutdown waits for every worker to finish starting and then to tear its interpreter
+    down, so one pool serves every later batch and replanner of the process (`plan_batch`,
+    `bivo_jax.api.HostReplanner`) and is never joined: `close_pools` terminates it, as
+    `multiprocessing` does at exit.
     """
     pool = _POOLS.get(workers)
     if pool is None:
