@@ -515,6 +515,30 @@ def test_plan_batch_is_independent_of_worker_count(tmp_path):
     assert all(a.same_answer(b) for a, b in zip(one, again))
 
 
+def test_planner_pool_is_kept_between_batches_and_ended_when_work_is_abandoned():
+    """One pool per process serves every batch and replanner (a worker costs seconds to
+    start); a replanner closed with answers still out terminates it, and the next user
+    gets a fresh one."""
+    from bivo_jax.api import HostReplanner
+    from bivo_jax.oracle import ReplanRequest
+    from bivo_jax.params import Params
+    from bivo_jax.scene import DEFAULT_SCENE
+    from planners.batch import close_pools, planner_pool
+
+    pool = planner_pool(2)
+    assert planner_pool(2) is pool
+    idle = HostReplanner(DEFAULT_SCENE, Params(), workers=2)
+    idle.close()  # nothing in flight: the pool stays
+    assert planner_pool(2) is pool
+    busy = HostReplanner(DEFAULT_SCENE, Params(), workers=2)
+    busy.submit([ReplanRequest(kind="deadlock", arm=0, start=np.array([0.0, -0.1, 0.15]),
+                               goal=np.array([0.0, 0.1, 0.15]), center=np.array([0.0, 0.0, 0.15]), shape="box",
+                               size=0.05, escape="retreat", seed_index=0)])
+    busy.close()
+    assert planner_pool(2) is not pool
+    close_pools()
+
+
 def test_public_api_is_exported():
     for name in ["PlannerSettings", "PlanResult", "plan_leg", "plan_path", "plan_batch", "plan_escape",
                  "plan_around_sphere", "segment_free", "PlanCache"]:
