@@ -30,6 +30,56 @@ def _quantise(p) -> np.ndarray:
     return np.round(np.asarray(p, dtype=float) / REQUEST_GRID) * REQUEST_GRID
 
 
+def plan_legs(scene: Scene, planner, *, seed: int, trials, legs, starts, goals, workers: Optional[int] = None,
+              cache=None, progress: bool = False, timings: Optional[dict] = None):
+    """Plan leg `legs[k]` of trial `trials[k]`, from `starts[k]` to `goals[k]`, in `scene` (SPEC §4).
+
+    The straight shortcut and invalid endpoints are decided for all legs at once
+    (`planners.legs.quick_codes`); only the legs that need OMPL get their seed
+    (`leg_seed`) and go to `plan_batch`. Returns (paths, ok, wall_s): a list of
+    (n_k, 3) paths and two (n,) arrays; a leg that failed keeps the placeholder
+    straight segment [start, goal]. `timings`, where given, gains the seconds of
+    the shortcut decisions (`shortcut_s`) and of OMPL (`ompl_s`) and the counts
+    `legs` and `ompl_legs`.
+    """
+    from planners import plan_batch
+    from planners.legs import NEEDS_OMPL, STRAIGHT, quick_codes
+
+    t0 = time.perf_counter()
+    starts, goals = np.asarray(starts, dtype=np.float64), np.asarray(goals, dtype=np.float64)
+    codes = quick_codes(starts, goals, scene.obstacles, scene.bounds_low, scene.bounds_high, planner)
+    paths = list(np.stack([starts, goals], axis=1))  # the straight segments (and placeholders)
+    ok = codes == STRAIGHT
+    wall = np.zeros(len(codes))
+    todo = np.flatnonzero(codes == NEEDS_OMPL)
+    t1 = time.perf_counter()
+    requests = [(starts[k], goals[k], scene.obstacles, (scene.bounds_low, scene.bounds_high),
+                 leg_seed(seed, int(trials[k]), int(legs[k]))) for k in todo]
+    for k, r in zip(todo, plan_batch(requests, planner, workers=workers, cache=cache, progress=progress)):
+        if r.ok:
+            paths[k] = r.path
+        ok[k] = r.ok
+        wall[k] = r.wall_s
+    tally(timings, shortcut_s=t1 - t0, ompl_s=time.perf_counter() - t1, legs=len(codes), ompl_legs=len(todo))
+    return paths, ok, wall
+
+
+def tally(timings: Optional[dict], **amounts) -> None:
+    """Add `amounts` (seconds, counts) to the entries of `timings`, where it is given: the
+    stage spans that the jobs record for `sweeps.profile_e2e`."""
+    if timings is not None:
+        for key, value in amounts.items():
+            timings[key] = timings.get(key, 0) + value
+
+
+def planning_time(wall_s) -> float:
+    """A trial's planning time: its legs' times added one by one in leg order (not NumPy's pairwise sum)."""
+    total = 0.0
+    for w in np.asarray(wall_s).tolist():
+        total += w
+    return total
+
+
 def build_pick_and_place(
     scene: Scene,
     params: Params,
@@ -40,45 +90,39 @@ def build_pick_and_place(
     workers: Optional[int] = None,
     cache=None,
     progress=False,
+    timings: Optional[dict] = None,
 ) -> list[TrialTask]:
-    """Sample each trial's objects and plan all of its legs (SPEC §4).
+    """Sample each trial's objects and plan all of its legs (SPEC §4, `plan_legs`).
 
     A leg that fails to plan keeps a placeholder straight segment and is marked
     not ok: the trial ends `planning_failed` if it ever takes that leg.
+    `timings`, where given, gains `sample_s` and `plan_legs`' entries.
     """
-    from planners import PlannerSettings, plan_batch
+    from planners import PlannerSettings
 
     planner = planner if planner is not None else PlannerSettings()
     homes, bowl = np.asarray(scene.homes), np.asarray(scene.bowl)
-    objects, requests = [], []
-    for i in trials:
-        obj = sample_objects(scene, params.n_objects, trial_rng(seed, i))
-        objects.append(obj)
-        for leg, (a, b) in enumerate(pick_and_place_endpoints(homes, bowl, obj)):
-            requests.append((a, b, scene.obstacles, (scene.bounds_low, scene.bounds_high), leg_seed(seed, i, leg)))
-    results = plan_batch(requests, planner, workers=workers, cache=cache, progress=progress)
-    n_leg = len(requests) // max(1, len(objects))
-    tasks = []
-    for t, obj in enumerate(objects):
-        legs, ok, wall = [], [], 0.0
-        for leg in range(n_leg):
-            r = results[t * n_leg + leg]
-            a, b = requests[t * n_leg + leg][:2]
-            legs.append(r.path if r.ok else np.stack([a, b]))
-            ok.append(r.ok)
-            wall += r.wall_s
-        tasks.append(
-            TrialTask(
-                mode=PICK_AND_PLACE,
-                start=homes.copy(),
-                legs=legs,
-                legs_ok=np.asarray(ok),
-                objects=obj,
-                planning_time_s=wall,
-                obstacles=scene.obstacles,
-            )
+    t0 = time.perf_counter()
+    objects = [sample_objects(scene, params.n_objects, trial_rng(seed, i)) for i in trials]
+    ends = [pick_and_place_endpoints(homes, bowl, obj) for obj in objects]
+    tally(timings, sample_s=time.perf_counter() - t0)
+    n_leg = len(ends[0]) if ends else 0
+    pairs = np.asarray(ends, dtype=np.float64).reshape(-1, 2, 3)
+    paths, ok, wall = plan_legs(scene, planner, seed=seed, trials=np.repeat(np.asarray(trials), n_leg),
+                                legs=np.tile(np.arange(n_leg), len(objects)), starts=pairs[:, 0], goals=pairs[:, 1],
+                                workers=workers, cache=cache, progress=progress, timings=timings)
+    return [
+        TrialTask(
+            mode=PICK_AND_PLACE,
+            start=homes.copy(),
+            legs=paths[t * n_leg:(t + 1) * n_leg],
+            legs_ok=ok[t * n_leg:(t + 1) * n_leg].copy(),
+            objects=obj,
+            planning_time_s=planning_time(wall[t * n_leg:(t + 1) * n_leg]),
+            obstacles=scene.obstacles,
         )
-    return tasks
+        for t, obj in enumerate(objects)
+    ]
 
 
 @dataclasses.dataclass
@@ -110,7 +154,7 @@ class HostReplanner:
     elapsed_s: float = 0.0
     calls: int = 0
     per_trial_s: dict = dataclasses.field(default_factory=dict)
-    _pool: object = dataclasses.field(default=None, repr=False)
+    _inflight: set = dataclasses.field(default_factory=set, repr=False)  # submitted, not yet answered
 
     def _job(self, req: ReplanRequest) -> dict:
         from planners import PlannerSettings
@@ -154,21 +198,16 @@ class HostReplanner:
         finally:
             self.elapsed_s += time.perf_counter() - t0
 
-    def _executor(self):
-        if self._pool is None:
-            from planners.workers import spawn_executor
-
-            self._pool = spawn_executor(self.workers)
-        return self._pool
-
     def plan_many(self, reqs: Sequence[ReplanRequest]) -> list[Optional[np.ndarray]]:
+        from planners.batch import pool_use
         from planners.legs import plan_escape_job
 
         t0 = time.perf_counter()
         try:
             if self.workers <= 1 or len(reqs) < 2:
                 return [self._plan(r) for r in reqs]
-            results = list(self._executor().map(plan_escape_job, [self._job(r) for r in reqs]))
+            with pool_use(self.workers) as pool:
+                results = pool.map(plan_escape_job, [self._job(r) for r in reqs], chunksize=1)
             return [self._finish(r, res) for r, res in zip(reqs, results)]
         finally:
             self.elapsed_s += time.perf_counter() - t0
@@ -182,35 +221,43 @@ class HostReplanner:
 
     def submit(self, reqs: Sequence[ReplanRequest]) -> list:
         """Start planning `reqs` in the workers; one future per request (see `answer`)."""
+        from planners.batch import planner_pool
         from planners.legs import plan_escape_job
 
         t0 = time.perf_counter()
         try:
-            pool = self._executor()
-            return [pool.submit(plan_escape_job, self._job(r)) for r in reqs]
+            pool = planner_pool(self.workers)
+            futures = [pool.apply_async(plan_escape_job, (self._job(r),)) for r in reqs]
+            self._inflight.update(futures)
+            return futures
         finally:
             self.elapsed_s += time.perf_counter() - t0
 
     def wait(self, futures: Sequence, block: bool) -> set:
         """The futures that are done; with `block`, after all of them are."""
-        import concurrent.futures
-
         t0 = time.perf_counter()
         try:
             if block:
-                concurrent.futures.wait(futures)
-            return {f for f in futures if f.done()}
+                for f in futures:
+                    f.wait()
+            return {f for f in futures if f.ready()}
         finally:
             self.elapsed_s += time.perf_counter() - t0
 
     def answer(self, req: ReplanRequest, future) -> Optional[np.ndarray]:
         """The path for `req` from its finished future, as `__call__` would return it."""
-        return self._finish(req, future.result())
+        self._inflight.discard(future)
+        return self._finish(req, future.get())
 
     def close(self):
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
+        """Give up on the answers not collected yet. The workers are the process's planner pool
+        (`planners.batch.planner_pool`), kept for later batches: with nothing left in flight
+        there is nothing to end."""
+        from planners.batch import close_pools
+
+        if self._inflight:
+            close_pools()
+            self._inflight.clear()
 
 
 # `bivo run`'s most trials simulated at once, unless `batch_size` says, per JAX backend (on an
@@ -235,10 +282,11 @@ def default_batch(backend: Optional[str] = None, devices: Optional[int] = None) 
     return DEFAULT_BATCH["accelerator"] * max(1, min(n, devices or n))
 
 
-def run_pick_and_place(config, progress: bool = True):
+def run_pick_and_place(config, progress: bool = True, timings: Optional[dict] = None):
     """`bivo run`: plan, simulate and tabulate `config.n_trials` pick-and-place trials.
 
-    Returns the trial table (one row per trial, SPEC §8).
+    Returns the trial table (one row per trial, SPEC §8). timings: as for `run_cell`,
+    summed over the batches.
     """
     import pandas as pd
 
@@ -260,7 +308,7 @@ def run_pick_and_place(config, progress: bool = True):
     try:
         frames = [
             run_cell(spec, trial_range=r, progress=bar, workers=config.workers, cache=cache, scene=config.scene,
-                     devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks)
+                     devices=config.devices, rows=rows, chunk_ticks=config.chunk_ticks, timings=timings)
             for r in ranges
         ]
     finally:
@@ -279,7 +327,7 @@ def cell_params(spec: dict) -> Params:
 
 def run_cell(spec: dict, *, trial_range: tuple[int, int], progress=False, workers: Optional[int] = None,
              cache=None, scene: Optional[Scene] = None, precision: str = "auto", devices: Optional[int] = None,
-             rows: Optional[int] = None, chunk_ticks: Optional[int] = None):
+             rows: Optional[int] = None, chunk_ticks: Optional[int] = None, timings: Optional[dict] = None):
     """Simulate trials [lo, hi) of one sweep cell; one row per trial (SPEC §8).
 
     spec: model ("vo", "independent", "hcsm", "sequential"), scenario
@@ -291,6 +339,11 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress=False, worker
     chunk_ticks: the ticks a device call advances a trial at most (rounded up to whole
     loop iterations; None: the backend's). No row depends on rows or chunk_ticks.
     progress: True for bars of its own, or a `bivo_jax.progress.Progress` shared with the caller.
+    timings: where given, gains the seconds of each stage (`tally`): building the trials
+    (`build_s`, of which pick-and-place's `sample_s`, `shortcut_s`, `ompl_s`), `stack_s`,
+    `simulate_s` (device calls, host serving and waiting for escapes), of which
+    `replan_wait_s`, the escapes' own `replan_planner_s`, their count `replans` and
+    `trials_replanned`, and `tabulate_s`.
     """
     import pandas as pd
     from planners import PlannerSettings
@@ -321,9 +374,10 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress=False, worker
     if len(ids) == 0:
         return pd.DataFrame()
     extra = {"scenario": np.full(len(ids), scenario)}
+    t0 = time.perf_counter()
     if scenario == "pick_and_place":
         tasks = build_pick_and_place(world, p, seed=seed, trials=ids, planner=planner, workers=workers, cache=cache,
-                                     progress=progress)
+                                     progress=progress, timings=timings)
     elif scenario == "double_intersection":
         tasks, initial = sc.build_double_intersection(p, seed=seed, trials=ids)
     elif scenario == "common_goal":
@@ -334,21 +388,29 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress=False, worker
                                   progress=progress)
     import os
 
+    t1 = time.perf_counter()
+    arrs = stack_tasks(tasks)
+    t2 = time.perf_counter()
     cfg = SimConfig(mode=tasks[0].mode, model=MODELS[model])
     chunk = None if chunk_ticks is None else max(1, -(-int(chunk_ticks) // cfg.motion_ticks()))
     replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or os.cpu_count() or 1)
     try:
-        final = simulate(stack_tasks(tasks), p, obstacles=world.obstacles, replanner=replanner,
+        final = simulate(arrs, p, obstacles=world.obstacles, replanner=replanner,
                          max_waypoints=planner.max_waypoints + 2,  # + start and retreat point
                          trial_ids=ids, cfg=cfg, chunk=chunk,
                          precision=precision, progress=progress, desc=f"{model}/{scenario}", devices=devices,
                          rows=rows)
     finally:
         replanner.close()
+    t3 = time.perf_counter()
     final["planning_time_s"] = np.array([t.planning_time_s + replanner.per_trial_s.get(int(i), 0.0)
                                          for t, i in zip(tasks, ids)])
     extra["predictions"] = final["predictions"]
     extra["collisions_detected"] = final["collisions_detected"]
     if scenario == "double_intersection":
         extra["category"] = sc.classify_double_intersection(final["marks_hit"], initial)
-    return to_dataframe(final, p, seed=seed, trial_index=ids, scene=world.name, model=model, extra=extra)
+    table = to_dataframe(final, p, seed=seed, trial_index=ids, scene=world.name, model=model, extra=extra)
+    tally(timings, build_s=t1 - t0, stack_s=t2 - t1, simulate_s=t3 - t2, replan_wait_s=replanner.elapsed_s,
+          replan_planner_s=replanner.wall_s, replans=replanner.calls, trials_replanned=len(replanner.per_trial_s),
+          tabulate_s=time.perf_counter() - t3)
+    return table

@@ -15,12 +15,14 @@ requests up, or what a worker planned before. Workers are started with the
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing.pool
 import os
 from typing import NamedTuple, Sequence
 
 from bivo_jax.progress import shared
 from planners.cache import PlanCache, plan_key
-from planners.legs import quick_answer
+from planners.legs import quick_codes, quick_result
 from planners.settings import PlannerSettings, PlanResult
 from planners.workers import spawn_pool
 
@@ -44,6 +46,15 @@ def _as_request(i: int, req) -> PlanRequest:
             f"requests[{i}] = {req!r}: must be (start, goal, obstacles, (bounds_low, bounds_high), seed)"
         ) from None
     return PlanRequest(start, goal, tuple(obstacles), (low, high), seed)
+
+
+def _by_scene(reqs: Sequence[PlanRequest]) -> dict[tuple, list[int]]:
+    """Request indices grouped by the obstacles (the objects themselves) and bounds they share, in order."""
+    groups: dict[tuple, list[int]] = {}
+    for i, r in enumerate(reqs):
+        key = (tuple(map(id, r.obstacles)), tuple(map(float, r.bounds[0])), tuple(map(float, r.bounds[1])))
+        groups.setdefault(key, []).append(i)
+    return groups
 
 
 def plan_job(job: tuple) -> tuple[int, PlanResult]:
@@ -78,15 +89,20 @@ def plan_batch(
     reqs = [_as_request(i, r) for i, r in enumerate(requests)]
     results: list[PlanResult | None] = [None] * len(reqs)
 
-    # 1. No OMPL needed: straight shortcuts and invalid endpoints.
+    # 1. No OMPL needed: straight shortcuts and invalid endpoints, decided per scene at once.
     todo: dict[str, list[int]] = {}  # request key -> indices of identical requests
-    for i, r in enumerate(reqs):
-        quick = quick_answer(r.start, r.goal, r.obstacles, r.bounds[0], r.bounds[1], settings)
-        if quick is not None:
-            results[i] = quick
-        else:
-            key = plan_key(r.start, r.goal, r.obstacles, r.bounds[0], r.bounds[1], settings, r.seed)
-            todo.setdefault(key, []).append(i)
+    for idx in _by_scene(reqs).values():
+        first = reqs[idx[0]]
+        codes = quick_codes([reqs[i].start for i in idx], [reqs[i].goal for i in idx], first.obstacles,
+                            first.bounds[0], first.bounds[1], settings)
+        for i, code in zip(idx, codes.tolist()):
+            r = reqs[i]
+            quick = quick_result(code, r.start, r.goal)
+            if quick is not None:
+                results[i] = quick
+            else:
+                key = plan_key(r.start, r.goal, r.obstacles, r.bounds[0], r.bounds[1], settings, r.seed)
+                todo.setdefault(key, []).append(i)
 
     # 2. Cache hits.  3. Each distinct remaining request is planned once.
     pending: list[tuple[str, list[int]]] = []
@@ -120,7 +136,7 @@ def plan_batch(
                     _deliver(n, res, pending, results, cache)
                     planned(done)
             else:
-                with spawn_pool(n_workers) as pool:
+                with pool_use(n_workers) as pool:
                     for done, (n, res) in enumerate(pool.imap_unordered(plan_job, jobs, chunksize=1), 1):
                         _deliver(n, res, pending, results, cache)
                         planned(done)
@@ -128,6 +144,41 @@ def plan_batch(
             if bar is not None:
                 bar.close()
     return results  # type: ignore[return-value]
+
+
+_POOLS: dict[int, multiprocessing.pool.Pool] = {}  # worker count -> this process's planner pool
+
+
+def planner_pool(workers: int) -> multiprocessing.pool.Pool:
+    """This process's pool of `workers` planner processes (`spawn`), started on first use and kept.
+
+    A worker costs seconds to start (a fresh interpreter and its imports), and an orderly
+    shutdown waits for every worker to finish starting and then to tear its interpreter
+    down, so one pool serves every later batch and replanner of the process (`plan_batch`,
+    `bivo_jax.api.HostReplanner`) and is never joined: `close_pools` terminates it, as
+    `multiprocessing` does at exit.
+    """
+    pool = _POOLS.get(workers)
+    if pool is None:
+        pool = _POOLS[workers] = spawn_pool(workers)
+    return pool
+
+
+@contextlib.contextmanager
+def pool_use(workers: int):
+    """`planner_pool(workers)` for one batch of work; terminated if the work is abandoned
+    (an exception, an interrupt), so that no stale job keeps a worker of the next batch busy."""
+    try:
+        yield planner_pool(workers)
+    except BaseException:
+        close_pools()
+        raise
+
+
+def close_pools() -> None:
+    """Terminate every planner pool (their work collected or abandoned); later calls start new ones."""
+    while _POOLS:
+        _POOLS.popitem()[1].terminate()
 
 
 def _deliver(n: int, res: PlanResult, pending, results, cache: PlanCache | None) -> None:

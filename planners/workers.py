@@ -9,13 +9,11 @@ leaves its planner processes running.
 
 | name           | what it starts                                                  |
 |----------------|-----------------------------------------------------------------|
-| `spawn_pool`   | a `multiprocessing.Pool` (`plan_batch`'s legs)                   |
-| `spawn_executor` | a `concurrent.futures.ProcessPoolExecutor` (replans)          |
+| `spawn_pool`   | a `multiprocessing.Pool` (`planners.batch.planner_pool`: legs and replans) |
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import multiprocessing
 import os
 import threading
@@ -41,9 +39,3 @@ def spawn_pool(processes: int) -> multiprocessing.pool.Pool:
     """A `spawn` `multiprocessing.Pool` of `processes` workers that end with this process."""
     ctx = multiprocessing.get_context("spawn")
     return ctx.Pool(processes=processes, initializer=end_with_parent, initargs=(os.getpid(),))
-
-
-def spawn_executor(workers: int) -> concurrent.futures.ProcessPoolExecutor:
-    """A `spawn` `ProcessPoolExecutor` of `workers` processes that end with this process."""
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                                  initializer=end_with_parent, initargs=(os.getpid(),))
