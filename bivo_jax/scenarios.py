@@ -19,6 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from .params import Params
+from .planning import plan_legs, planning_time
 from .scene import DEFAULT_SCENE, Scene, sample_objects, trial_rng
 from .tasks import scripted_task
 
@@ -204,8 +205,6 @@ def _plan_scripted(scene: Scene, p: Params, seed: int, trials, programs_of, plan
     points become planned legs.
     """
     from planners import PlannerSettings
-
-    from .api import plan_legs, planning_time
 
     planner = planner if planner is not None else PlannerSettings()
     specs, ids, legs, starts, goals = [], [], [], [], []
