@@ -31,8 +31,9 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
+from bivo_jax.core.registry import VELOCITY_FUNCTIONS
 from bivo_jax.io import check_output_dir
-from bivo_jax.params import RESET_POINTS, VELOCITY_FUNCTIONS
+from bivo_jax.params import RESET_POINTS
 from bivo_jax.status import FINAL_STATUSES
 
 MODELS_EVERYWHERE = ("vo", "independent")

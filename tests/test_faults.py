@@ -163,6 +163,7 @@ def test_one_bar_for_every_batch_of_a_run(monkeypatch):
 KILLED = textwrap.dedent(
     """
     import sys
+    import time
     from bivo_jax.scene import Box
     from planners import plan_batch
     from sweeps.runner import run_sweep, sweep_from_mapping
@@ -172,6 +173,7 @@ KILLED = textwrap.dedent(
     def run_cell(spec, *, trial_range, progress=False):  # plans in a pool of two, as run_cell does
         plan_batch([((-0.1, 0.0, 0.1), (0.1, 0.0, 0.1), WALL, ((-0.3, -0.3, 0.0), (0.3, 0.3, 0.4)), s)
                     for s in range(*trial_range)], workers=2, progress=False)
+        time.sleep(0.5)  # a part takes a while, as a real one does: 8 parts outlast every kill's deadline
         return synthetic_run_cell(spec, trial_range=trial_range)
 
     doc = {"sweep": {"name": "k", "trials": 8, "chunk": 2, "out": sys.argv[1]}, "grid": {"model": ["vo", "hcsm"]}}
@@ -202,7 +204,7 @@ def test_sweep_killed_at_random_points_resumes_to_the_uninterrupted_rows(tmp_pat
         proc = subprocess.Popen([sys.executable, "-c", KILLED, str(killed)], cwd=REPO,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         seen: set[int] = set()
-        deadline = time.monotonic() + rng.uniform(1.0, 8.0)
+        deadline = time.monotonic() + rng.uniform(1.0, 4.0)
         while time.monotonic() < deadline and proc.poll() is None:
             seen |= descendants(proc.pid)
             time.sleep(0.05)
