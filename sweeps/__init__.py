@@ -22,7 +22,7 @@ from sweeps.runner import (
     SweepResult,
     cell_finished,
     cell_progress,
-    compute_cell,
+    compute_cells,
     consolidate_cell,
     load_cells,
     load_results,
@@ -45,7 +45,7 @@ def experiment_files() -> list[Path]:
 
 
 __all__ = [
-    "Cell", "SweepConfig", "SweepError", "SweepResult", "cell_finished", "cell_progress", "compute_cell",
+    "Cell", "SweepConfig", "SweepError", "SweepResult", "cell_finished", "cell_progress", "compute_cells",
     "consolidate_cell", "experiment_files", "load_cells", "load_results", "load_sweep", "load_sweeps",
     "make_cell", "part_ranges", "run_sweep", "sweep_from_mapping", "sweep_main",
 ]

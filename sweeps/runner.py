@@ -22,6 +22,10 @@ n_objects = 6
 
 [planner]                   # planners.PlannerSettings fields, fixed for every cell
 max_iterations = 5000
+
+[run]                       # optional
+ray = "auto"                # compute the parts on a Ray cluster: "auto" or its address
+                            # (`sweeps.cluster`; `bivo sweep --ray [ADDRESS]` overrides it)
 ```
 
 A grid value that is not a list is one value. A key may be in [grid] or in
@@ -79,7 +83,7 @@ import re
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -88,8 +92,9 @@ from bivo_jax.config import check_planner
 from bivo_jax.io import atomic_write, atomic_write_text, load_toml
 from bivo_jax.params import FIELD_KINDS, Params, coerce_value
 
-TABLES = ("sweep", "grid", "params", "planner")
+TABLES = ("sweep", "grid", "params", "planner", "run")
 SWEEP_KEYS = ("name", "description", "trials", "chunk", "out")
+RUN_KEYS = ("ray",)
 SPECIAL_KEYS = ("model", "scenario", "seed")
 SPECIAL_DEFAULTS = {"model": "vo", "scenario": "pick_and_place", "seed": 0}
 DEFAULT_TRIALS = 10_000
@@ -209,6 +214,7 @@ class SweepConfig:
     cells: tuple[Cell, ...]
     source: str = "<mapping>"
     document: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    ray: str | None = None  # [run] ray: a Ray cluster's address, or "auto" (`sweeps.cluster`)
 
 
 def _known_names(kind: str) -> tuple[str, ...] | None:
@@ -274,6 +280,13 @@ def sweep_from_mapping(
     out_dir = out if out is not None else sweep.get("out", DEFAULT_OUT)
     if not isinstance(out_dir, (str, os.PathLike)) or str(out_dir) == "":
         raise ValueError(f"{where}: out = {out_dir!r}: must be a directory path")
+    run = dict(document.get("run", {}))
+    for key in run:
+        if key not in RUN_KEYS:
+            raise ValueError(f"{where}: unknown key {key!r} in [run]; known keys: {', '.join(RUN_KEYS)}")
+    ray = run.get("ray")
+    if ray is not None and (not isinstance(ray, str) or not ray.strip()):
+        raise ValueError(f"{where}: ray = {ray!r}: must be \"auto\" or a Ray cluster's address")
 
     grid = dict(document.get("grid", {}))
     fixed = dict(document.get("params", {}))
@@ -330,7 +343,7 @@ def sweep_from_mapping(
         cells.append(cell)
     return SweepConfig(
         name=name, description=description, trials=n_trials, chunk=n_chunk, out=Path(out_dir),
-        cells=tuple(cells), source=where, document=json.loads(json.dumps(document, default=str)),
+        cells=tuple(cells), source=where, document=json.loads(json.dumps(document, default=str)), ray=ray,
     )
 
 
@@ -525,47 +538,137 @@ def _resolve_run_cell(run_cell: RunCell | None) -> RunCell:
     return fn
 
 
-def compute_cell(
+Part = tuple[Cell, int, int]  # trials [lo, hi) of one cell
+# What an executor gives back for a part: (rows, wall_s, machine or None), or the exception it raised.
+Outcome = tuple[pd.DataFrame, float, str | None] | Exception
+
+
+def compute_part(run_cell: RunCell, cell: Cell, lo: int, hi: int, progress: Any = False) -> tuple[pd.DataFrame, float]:
+    """Trials [lo, hi) of `cell`: run_cell's rows, checked (`_check_part`), and its wall time.
+
+    What every executor runs for a part, wherever it runs.
+    """
+    start = time.perf_counter()
+    df = run_cell(dict(cell.spec, params=dict(cell.spec["params"]), planner=dict(cell.spec["planner"])),
+                  trial_range=(lo, hi), progress=progress)
+    wall = time.perf_counter() - start
+    return _check_part(df, cell, lo, hi), wall
+
+
+def write_part(out: Path, cell: Cell, lo: int, hi: int, df: pd.DataFrame, wall: float) -> Path:
+    """Write the rows of trials [lo, hi) of `cell` atomically, with their compute time (the sweep's
+    process does this, wherever the part was computed)."""
+    return _write_parquet(part_path(out, cell, lo, hi), df,
+                          meta={"cell_id": cell.cell_id, "lo": lo, "hi": hi, "wall_s": wall, "written_at": _utc_now()})
+
+
+class LocalExecutor:
+    """Computes parts in this process, one after another, in the order they come (the default
+    executor; `sweeps.cluster.RayExecutor` computes them on a Ray cluster)."""
+
+    def __init__(self, run_cell: RunCell | None = None, inner_progress: Any = False):
+        self.run_cell, self.inner_progress = run_cell, inner_progress
+
+    def map(self, parts: Iterable[Part]) -> Iterator[tuple[Part, Outcome]]:
+        """Each part with its outcome, in turn; a part is taken from `parts` only once the one
+        before it is done."""
+        fn = None
+        for cell, lo, hi in parts:
+            fn = fn or _resolve_run_cell(self.run_cell)
+            try:
+                outcome = (*compute_part(fn, cell, lo, hi, self.inner_progress), None)
+            except Exception as exc:
+                outcome = exc
+            yield (cell, lo, hi), outcome
+
+
+def compute_cells(
     out: Path,
-    cell: Cell,
+    cells: Sequence[Cell],
     trials: int,
     chunk: int,
     *,
-    run_cell: RunCell | None = None,
+    executor: Any = None,
     on_part: Callable[[int], None] | None = None,
-    inner_progress: bool = False,
+    on_cell: Callable[[Cell], None] | None = None,
+    keep_going: bool = False,
     sweep: str | None = None,
-) -> str:
-    """Compute the missing parts of one cell, then consolidate it.
+    result: SweepResult | None = None,
+) -> SweepResult:
+    """Compute the missing parts of `cells` through `executor` (default `LocalExecutor()`; its
+    `map(parts)` is a generator of (part, `Outcome`), closed once done or on an error), write
+    each part here as it comes back, in whatever order, and consolidate a cell once all its parts
+    are written.
 
-    Returns "finished" (nothing to do), or "computed". `on_part(n)` is called
-    after each new part with its trial count.
+    Counts the cells finished before, computed and failed into `result` (a new one unless
+    given), also when an error ends the computation, and returns it. A part that fails raises
+    a SweepError naming its cell and trials, or with keep_going fails its cell (its later parts
+    are not started; the parts written stay, so a rerun resumes).
+    `on_part(n)` is called after each part written, with its trial count; `on_cell(cell)` when
+    the first part of a cell is handed to the executor.
     """
-    if cell_finished(out, cell, trials):
-        return "finished"
-    paths = cell_paths(out, cell)
-    paths["dir"].mkdir(parents=True, exist_ok=True)
-    spec_file = paths["dir"] / "spec.json"
-    if not spec_file.exists():
-        _write_json(spec_file, {"format": PARTIAL_FORMAT, "cell_id": cell.cell_id, "key": cell.key, "spec": cell.spec})
-    fn = None
-    for lo, hi in part_ranges(trials, chunk):
-        path = part_path(out, cell, lo, hi)
-        if path.exists():
+    executor = executor or LocalExecutor()
+    result = result if result is not None else SweepResult(name=sweep or "", out=Path(out), cells=len(cells))
+    failed: dict[str, str] = {}
+    missing: dict[str, list[tuple[int, int]]] = {}
+    machines: dict[str, set[str]] = {}
+    for cell in cells:
+        if cell_finished(out, cell, trials):
+            result.finished_before += 1
             continue
-        fn = fn or _resolve_run_cell(run_cell)
-        start = time.perf_counter()
-        df = fn(dict(cell.spec, params=dict(cell.spec["params"]), planner=dict(cell.spec["planner"])),
-                trial_range=(lo, hi), progress=inner_progress)
-        wall = time.perf_counter() - start
-        df = _check_part(df, cell, lo, hi)
-        _write_parquet(path, df, meta={"cell_id": cell.cell_id, "lo": lo, "hi": hi, "wall_s": wall,
-                                       "written_at": _utc_now()})
-        if on_part is not None:
-            on_part(hi - lo)
-    extra = {"sweep": sweep} if sweep else {}
-    consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": computed_on()})
-    return "computed"
+        paths = cell_paths(out, cell)
+        paths["dir"].mkdir(parents=True, exist_ok=True)
+        spec_file = paths["dir"] / "spec.json"
+        if not spec_file.exists():
+            _write_json(spec_file, {"format": PARTIAL_FORMAT, "cell_id": cell.cell_id, "key": cell.key,
+                                    "spec": cell.spec})
+        missing[cell.cell_id] = [r for r in part_ranges(trials, chunk) if not part_path(out, cell, *r).exists()]
+
+    def finish(cell: Cell) -> None:
+        extra = {"sweep": sweep} if sweep else {}
+        machine = "; ".join(sorted(machines.get(cell.cell_id, ()))) or computed_on()
+        consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": machine})
+        result.computed += 1
+
+    def parts() -> Iterator[Part]:
+        for cell in cells:
+            todo = missing.get(cell.cell_id)
+            if todo is None:
+                continue
+            if not todo:
+                finish(cell)
+                continue
+            if on_cell is not None:
+                on_cell(cell)
+            for lo, hi in list(todo):
+                if cell.cell_id in failed:
+                    break
+                yield cell, lo, hi
+
+    with contextlib.closing(executor.map(parts())) as outcomes:  # closed at once on an error: no part left running
+        for (cell, lo, hi), outcome in outcomes:
+            try:
+                if isinstance(outcome, Exception):
+                    raise outcome
+                df, wall, machine = outcome
+                write_part(out, cell, lo, hi, df, wall)
+            except Exception as exc:
+                message = f"trials [{lo}, {hi}): {type(exc).__name__}: {exc}"
+                if not keep_going:
+                    raise SweepError(f"{cell.cell_id}, {message}") from exc
+                if cell.cell_id not in failed:
+                    failed[cell.cell_id] = message
+                    result.failed.append((cell.cell_id, message))
+                continue
+            if machine:
+                machines.setdefault(cell.cell_id, set()).add(machine)
+            if on_part is not None:
+                on_part(hi - lo)
+            todo = missing[cell.cell_id]
+            todo.remove((lo, hi))
+            if not todo and cell.cell_id not in failed:
+                finish(cell)
+    return result
 
 
 def computed_on() -> str:
@@ -609,6 +712,7 @@ def run_sweep(
     progress: bool = True,
     keep_going: bool = False,
     inner_progress: bool = False,
+    executor: Any = None,
 ) -> SweepResult:
     """Compute every unfinished cell of `config` (see the module docstring).
 
@@ -616,7 +720,9 @@ def run_sweep(
     a fake). keep_going: a cell whose run_cell raises is recorded in
     `SweepResult.failed` and the sweep goes on; otherwise the error propagates
     (the parts written so far stay, so a rerun resumes). inner_progress is
-    passed to run_cell as `progress` (its own bars, e.g. planning).
+    passed to run_cell as `progress` (its own bars, e.g. planning). executor: where the
+    parts are computed (`compute_cells`; default `LocalExecutor(run_cell, inner_progress)`,
+    e.g. `sweeps.cluster.RayExecutor`); this process writes them either way.
     """
     from tqdm.auto import tqdm
 
@@ -649,20 +755,10 @@ def run_sweep(
             bar.update(n)
 
         try:
-            for cell in config.cells:
-                bar.set_postfix_str(cell.cell_id, refresh=True)
-                try:
-                    status = compute_cell(out, cell, config.trials, config.chunk, run_cell=run_cell,
-                                          on_part=on_part, inner_progress=inner_progress, sweep=config.name)
-                except Exception as exc:
-                    if not keep_going:
-                        raise
-                    result.failed.append((cell.cell_id, f"{type(exc).__name__}: {exc}"))
-                    continue
-                if status == "finished":
-                    result.finished_before += 1
-                else:
-                    result.computed += 1
+            compute_cells(out, config.cells, config.trials, config.chunk,
+                          executor=executor or LocalExecutor(run_cell, inner_progress), on_part=on_part,
+                          on_cell=lambda cell: bar.set_postfix_str(cell.cell_id, refresh=True),
+                          keep_going=keep_going, sweep=config.name, result=result)
         finally:
             bar.close()
             result.elapsed_s = time.perf_counter() - start
@@ -753,6 +849,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--dry-run", action="store_true", help="list the cells and how far each is; compute nothing")
     parser.add_argument("--keep-going", action="store_true", help="go on with the other cells when one fails")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--ray", nargs="?", const="auto", metavar="ADDRESS",
+                        help="compute the parts on a Ray cluster (pip install 'bivo_jax[ray]'): its address, "
+                             "or alone (\"auto\") the cluster this machine runs, a new local one if none "
+                             "(overrides [run] ray)")
     return parser
 
 
@@ -783,8 +883,12 @@ def sweep_main(argv: Sequence[str] | None = None, *, run_cell: RunCell | None = 
                 print(f"  {state:>13}  {cell.cell_id}")
             continue
         print(f"{config.name}: {len(config.cells)} cells × {config.trials} trials -> {config.out}", flush=True)
+        ray = args.ray if args.ray is not None else config.ray
         try:
-            result = run_sweep(config, run_cell=run_cell, progress=not args.no_progress, keep_going=args.keep_going)
+            with (importlib.import_module("sweeps.cluster").RayExecutor(ray, run_cell=run_cell) if ray
+                  else contextlib.nullcontext()) as executor:
+                result = run_sweep(config, run_cell=run_cell, progress=not args.no_progress,
+                                   keep_going=args.keep_going, executor=executor)
         except SweepError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1

@@ -11,6 +11,7 @@ never report them as results.
 
 from __future__ import annotations
 
+import os
 import time
 import zlib
 
@@ -33,11 +34,20 @@ def _code(text: str) -> int:
 
 
 def synthetic_run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bool = False,
-                       delay_s: float = 0.0) -> pd.DataFrame:
+                       delay_s: float = 0.0, crash_once: str | os.PathLike | None = None) -> pd.DataFrame:
     """Rows for trials [lo, hi) of `spec` (same contract as `bivo_jax.api.run_cell`).
 
-    delay_s: sleep this long per call (to test interruption).
+    delay_s: sleep this long per call (to test interruption). crash_once: a file path; the
+    first call that creates it ends its process at once (`os._exit`), as a dying worker would,
+    and the calls after it find it and go on (to test retries).
     """
+    if crash_once is not None:
+        try:
+            os.close(os.open(crash_once, os.O_CREAT | os.O_EXCL))
+        except FileExistsError:
+            pass
+        else:
+            os._exit(1)
     if delay_s:
         time.sleep(delay_s)
     lo, hi = trial_range

@@ -7,12 +7,9 @@ The simulation is `sweeps.synthetic.synthetic_run_cell` (deterministic rows per
 from __future__ import annotations
 
 import dataclasses
-import os
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pandas as pd
@@ -21,6 +18,7 @@ import pytest
 import sweeps
 from sweeps import runner
 from sweeps.synthetic import synthetic_run_cell
+from sweepkit import sigkill_once
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -120,7 +118,7 @@ def test_part_ranges():
         ({"sweep": {"trials": 0}}, "trials = 0"),
         ({"sweep": {"chunks": 5}}, "unknown key 'chunks' in \\[sweep\\]"),
         ({"params": {"model": "vo"}}, "belongs in \\[grid\\]"),
-        ({"run": {}}, "unknown table 'run'"),
+        ({"scene": {}}, "unknown table 'scene'"),
         ({"grid": {"max_time": [60, 60.0]}}, "repeated value"),  # TOML's 1 for 1.0 is the same value
         ({"planner": {"iterations": 3}}, "unknown key 'iterations' in \\[planner\\]"),
         ({"planner": {"max_iterations": 0}}, "\\[planner\\] max_iterations = 0"),
@@ -302,16 +300,7 @@ def test_sweep_killed_mid_cell_resumes_to_exactly_the_uninterrupted_rows(tmp_pat
     proc = subprocess.Popen([sys.executable, str(script), str(killed), "0.4"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     first = killed / runner.sweep_from_mapping(doc, out=killed, check_names=False).cells[0].cell_id
-    deadline = time.monotonic() + 60
-    try:
-        while not list(first.glob("part-*.parquet")):
-            assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline, "no part written within 60 s"
-            time.sleep(0.01)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL
+    sigkill_once(proc, lambda: list(first.glob("part-*.parquet")), timeout_s=60)
     parts = sorted(p.name for p in first.glob("part-*.parquet"))
     assert 1 <= len(parts) < 4  # killed mid-cell: some parts, no consolidated cell
     assert not list(killed.glob("*.json")) and runner.load_results(killed).empty
