@@ -18,7 +18,7 @@ import JAX: the planner's worker processes import `bivo_jax.scene` and never
 load JAX. `bivo_jax.runner` gives JAX's CPU backend one device per core when it
 is imported (`bivo_jax.cpu_devices`).
 
-Modules that jit (`sim`, `runner`) never import OMPL; `planners` is host-only.
+Modules that jit (`core`, `batch`, `runner`) never import OMPL; `planners` is host-only.
 """
 
 import importlib

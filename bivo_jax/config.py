@@ -11,7 +11,9 @@ A config file has up to four tables, each optional:
 |             |                                | batch_size, chunk_ticks, devices       |
 
 Everything is validated here, on the host, before anything compiles: an unknown
-table or key, or a bad value, raises a `ValueError` that names it and the file.
+table or key, or a bad value, raises a `ValueError` that names it and the file;
+so does a scene whose object box cannot hold `n_objects` objects
+(`scene.check_placeable`).
 `planners` (and so OMPL) is imported only by `RunConfig.planner_settings()` and
 by the key check of `[planner]`, never at import time.
 """
@@ -24,7 +26,7 @@ from typing import Any, Mapping
 
 from bivo_jax.io import load_toml
 from bivo_jax.params import Params
-from bivo_jax.scene import DEFAULT_SCENE, Scene
+from bivo_jax.scene import DEFAULT_SCENE, Scene, check_placeable
 
 TABLES = ("params", "scene", "planner", "run")
 RUN_KEYS = ("n_trials", "seed", "out", "workers", "batch_size", "chunk_ticks", "devices")
@@ -46,8 +48,8 @@ class RunConfig:
         batches of at most this many, of one padded size); None: the backend's
         (`api.default_batch`: 4096 on the CPU, 131 072 per device used on accelerators).
       chunk_ticks: the most ticks a device call advances a trial before returning to
-        the host (in whole loop iterations of `sim.SimConfig.motion_ticks()` ticks each);
-        None: the backend's (`sim.AUTO_SCHEDULE` chunk).
+        the host (in whole loop iterations of `batch.SimConfig.motion_ticks()` ticks each);
+        None: the backend's (`batch.AUTO_SCHEDULE` chunk).
       devices: the most devices a batch is split over (`runner.devices_for`); None:
         all of JAX's default backend (on the CPU one per core, `bivo_jax.cpu_devices`).
     """
@@ -178,6 +180,11 @@ def load_config(
         built_scene = Scene.from_mapping(scene_values) if scene_values else DEFAULT_SCENE
     except (ValueError, TypeError, KeyError) as exc:
         raise ValueError(f"{where}: [scene] {exc}") from None
+
+    try:
+        check_placeable(built_scene, built_params.n_objects, run_values["seed"], run_values["n_trials"])
+    except ValueError as exc:
+        raise ValueError(f"{where}: [params] {exc}") from None
 
     planner_values = merged("planner", planner)
     check_planner(planner_values, where)

@@ -3,7 +3,7 @@
 `Params` is a frozen dataclass that never enters `jit`. `Params.validate()`
 raises a `ValueError` that names the field, the bad value and the allowed
 range. The simulator turns a validated `Params` into tick counts and a small
-pytree of dynamic arrays (see `bivo_jax.sim.SimParams`).
+pytree of dynamic arrays (see `bivo_jax.core.types.SimParams`).
 
 | group      | fields                                                        |
 |------------|---------------------------------------------------------------|
@@ -22,11 +22,12 @@ import dataclasses
 import math
 from typing import Any, Mapping
 
-VELOCITY_FUNCTIONS = ("step", "quadratic", "natlog")
 RESET_POINTS = ("first", "last")
 DEADLOCK_SHAPES = ("box", "sphere")
 DEADLOCK_ESCAPES = ("retreat", "none")
 
+
+MAX_OBJECTS = 20  # n_objects at most (`Params.validate`)
 
 @dataclasses.dataclass(frozen=True)
 class Params:
@@ -125,7 +126,9 @@ class Params:
         number("detection_range", 0.0, 1.0)
         number("safety_radius", 0.0, self.detection_range, hi_open=True)
         number("pause_time", 0.0, 60.0, lo_open=False)
-        choice("velocity_function", VELOCITY_FUNCTIONS)
+        from .core.registry import VELOCITY_FUNCTIONS  # importing it registers the built-in ones (and loads JAX)
+
+        choice("velocity_function", tuple(VELOCITY_FUNCTIONS))
         choice("reset_point", RESET_POINTS)
         number("m", 0.0, 10.0)
         number("k_scale", 0.0, 100.0)
@@ -143,7 +146,10 @@ class Params:
         choice("deadlock_escape", DEADLOCK_ESCAPES)
         number("collision_distance", 0.0, 1.0, lo_open=False)
         number("max_time", 0.0, 3600.0)
-        integer("n_objects", 1, 32)
+        # 20: what the default table's object box holds 4 cm apart in every trial (0 of 3000 draws
+        # fail to place 20; 2 of 200 fail for 22). A scene of its own is checked when a run starts
+        # (`scene.check_placeable`).
+        integer("n_objects", 1, MAX_OBJECTS)
         if self.max_ticks < 1:
             raise ValueError(f"max_time = {self.max_time!r}: shorter than one tick (tau = {self.tau!r})")
         return self

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -12,36 +11,8 @@ import pandas as pd
 import pytest
 
 from bivo_jax import cli
-from bivo_jax import status as st
 from bivo_jax.config import RunConfig
-from bivo_jax.results import COLUMNS, to_dataframe
-
-
-@pytest.fixture
-def fake_api(monkeypatch):
-    """Install a fake `bivo_jax.api` whose runner records its calls and returns rows."""
-    calls: list[tuple[RunConfig, bool]] = []
-
-    def run_pick_and_place(config: RunConfig, progress: bool) -> pd.DataFrame:
-        calls.append((config, progress))
-        n = config.n_trials
-        trial = np.arange(n)
-        final = {
-            "status": np.where(trial % 5 == 4, st.UNRESOLVED_DEADLOCK, st.OK),
-            "end_tick": 20_000 + 100 * trial,
-            "min_separation_m": np.full(n, 0.031),
-            "planning_time_s": np.full(n, 0.2),
-        }
-        for key in ["velocity_adjustments", "adjustment_updates", "emergency_stops",
-                    "path_recalculations", "collisions_arm_arm", "collisions_arm_env"]:
-            final[key] = trial % 3
-        final["unresolved_deadlocks"] = (final["status"] == st.UNRESOLVED_DEADLOCK).astype(int)
-        return to_dataframe(final, config.params, seed=config.seed, trial_index=trial, scene=config.scene.name)
-
-    module = types.ModuleType("bivo_jax.api")
-    module.run_pick_and_place = run_pick_and_place
-    monkeypatch.setitem(sys.modules, "bivo_jax.api", module)
-    return calls
+from bivo_jax.results import COLUMNS
 
 
 def test_run_writes_files_and_prints_summary(tmp_path, fake_api, capsys):
@@ -325,7 +296,7 @@ def test_run_default_batch_is_the_backends(monkeypatch):
 
 @pytest.mark.parametrize("ticks, per_iteration, expected", [(None, 1, None), (777, 1, 777), (777, 4, 195), (1, 4, 1)])
 def test_chunk_ticks_become_the_device_calls_iterations(monkeypatch, ticks, per_iteration, expected):
-    from bivo_jax import api, runner, sim
+    from bivo_jax import api, batch, runner
 
     class Stop(Exception):
         pass
@@ -337,7 +308,7 @@ def test_chunk_ticks_become_the_device_calls_iterations(monkeypatch, ticks, per_
         raise Stop
 
     monkeypatch.setattr(runner, "simulate", fake_simulate)
-    monkeypatch.setattr(sim.SimConfig, "motion_ticks", lambda self: per_iteration)
+    monkeypatch.setattr(batch.SimConfig, "motion_ticks", lambda self: per_iteration)
     with pytest.raises(Stop):
         api.run_cell({"scenario": "double_intersection"}, trial_range=(0, 3), rows=5, chunk_ticks=ticks)
     assert seen == {"chunk": expected, "rows": 5}

@@ -13,8 +13,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("bivo_jax", "planners", "sweeps")
-# A cycle left to be broken elsewhere: the benchmark and the profilers import each other.
-KNOWN_CYCLES = [{"bivo_jax.bench", "sweeps.profile_ops", "sweeps.profile_stages"}]
+# What the jitted simulator (`bivo_jax.core`, `bivo_jax.batch`) may import besides itself:
+# host-side data only (no OMPL, pandas, files, planners or oracle).
+SIMULATOR_IMPORTS = {"bivo_jax.params", "bivo_jax.tasks", "bivo_jax.status"}
 
 
 def module_name(path: Path, root: Path) -> str:
@@ -111,5 +112,16 @@ def test_the_packages_import_no_module_that_imports_them_back():
     graph = import_graph(ROOT)
     assert {"bivo_jax.runner", "planners.batch", "sweeps.runner"} <= set(graph)  # the sources were read
     assert "bivo_jax.scene" in graph["planners.cache"] and "bivo_jax" in graph["planners.cache"]
-    unexpected = [sorted(c) for c in cycles(graph) if c not in KNOWN_CYCLES]
-    assert unexpected == []
+    assert [sorted(c) for c in cycles(graph)] == []
+
+
+def test_the_simulator_imports_no_host_only_module():
+    """`bivo_jax.core` never imports the batch layer; neither imports a host-only module."""
+    graph = import_graph(ROOT)
+    core = {m for m in graph if m.startswith("bivo_jax.core")}
+    batch = {m for m in graph if m.startswith("bivo_jax.batch")}
+    assert "bivo_jax.core.step" in core and "bivo_jax.batch.loop" in batch
+    for m in core:
+        assert graph[m] <= core | SIMULATOR_IMPORTS, m
+    for m in batch:
+        assert graph[m] <= core | batch | SIMULATOR_IMPORTS, m
