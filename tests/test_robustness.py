@@ -162,7 +162,7 @@ def test_corrupt_part_is_shown_named_and_recomputed(tmp_path, capsys, damage):
                      progress=False)
     first = config.cells[0]
     # half a cell: its first part written, then (as a crash or a bad disk would) damaged
-    runner.compute_cell(out, first, 3, 3, run_cell=Counting())
+    runner.compute_cells(out, [first], 3, 3, executor=runner.LocalExecutor(Counting()))
     part = runner.part_path(out, first, 0, 3)
     data = bytearray(part.read_bytes())
     if damage == "truncate":
