@@ -4,8 +4,8 @@ Public API:
 
 | name                   | what it is                                                  |
 |------------------------|-------------------------------------------------------------|
-| `Params`               | validated algorithm parameters (SPEC §2)                    |
-| `Scene`, `Box`, `Sphere`, `DEFAULT_SCENE` | scenes as data (SPEC §1)                 |
+| `Params`               | validated algorithm parameters (docs/model.md §2)                    |
+| `Scene`, `Box`, `Sphere`, `DEFAULT_SCENE` | scenes as data (docs/model.md §1)                 |
 | `TrialTask`, `scripted_task`, `stack_tasks` | trials on the host; bring your own paths |
 | `simulate`, `trace`    | run a padded batch on the device (`bivo_jax.runner`)        |
 | `simulate_trial`       | the NumPy oracle, one trial (`bivo_jax.oracle`)             |

@@ -43,7 +43,7 @@ def build_pick_and_place(
     progress=False,
     timings: Optional[dict] = None,
 ) -> list[TrialTask]:
-    """Sample each trial's objects and plan all of its legs (SPEC §4, `plan_legs`).
+    """Sample each trial's objects and plan all of its legs (docs/model.md §4, `plan_legs`).
 
     A leg that fails to plan keeps a placeholder straight segment and is marked
     not ok: the trial ends `planning_failed` if it ever takes that leg.
@@ -78,7 +78,7 @@ def build_pick_and_place(
 
 @dataclasses.dataclass
 class HostReplanner:
-    """Plans deadlock escapes and detours around DONE arms on the host (SPEC §6).
+    """Plans deadlock escapes and detours around DONE arms on the host (docs/model.md §6).
 
     Called by both simulators with a `ReplanRequest`; returns the new path
     from the arm's position to its goal, or None when every try failed.
@@ -236,7 +236,7 @@ def default_batch(backend: Optional[str] = None, devices: Optional[int] = None) 
 def run_pick_and_place(config, progress: bool = True, timings: Optional[dict] = None):
     """`bivo run`: plan, simulate and tabulate `config.n_trials` pick-and-place trials.
 
-    Returns the trial table (one row per trial, SPEC §8). timings: as for `run_cell`,
+    Returns the trial table (one row per trial, docs/model.md §8). timings: as for `run_cell`,
     summed over the batches.
     """
     import pandas as pd
@@ -269,7 +269,7 @@ def run_pick_and_place(config, progress: bool = True, timings: Optional[dict] = 
 
 
 def cell_params(spec: dict) -> Params:
-    """A cell's parameters: the scenario's defaults (SPEC §9), then the spec's."""
+    """A cell's parameters: the scenario's defaults (docs/model.md §9), then the spec's."""
     from .scenarios import SCENARIO_PARAMS, check_scenario
 
     scenario = check_scenario(spec.get("scenario", "pick_and_place"))
@@ -279,12 +279,12 @@ def cell_params(spec: dict) -> Params:
 def run_cell(spec: dict, *, trial_range: tuple[int, int], progress=False, workers: Optional[int] = None,
              cache=None, scene: Optional[Scene] = None, precision: str = "auto", devices: Optional[int] = None,
              rows: Optional[int] = None, chunk_ticks: Optional[int] = None, timings: Optional[dict] = None):
-    """Simulate trials [lo, hi) of one sweep cell; one row per trial (SPEC §8).
+    """Simulate trials [lo, hi) of one sweep cell; one row per trial (docs/model.md §8).
 
     spec: model ("vo", "independent", "hcsm", "sequential"), scenario
     ("pick_and_place", "double_intersection", "common_goal", "deadlock"),
     seed, params (Params fields), planner (PlannerSettings fields). Rows
-    depend on (spec, trial index) only, however the range is split (SPEC §11).
+    depend on (spec, trial index) only, however the range is split (docs/model.md §11).
     All models of one seed run on the same planned legs, so model differences
     are paired. rows: the simulated batch's rows (`runner.simulate`), at least hi - lo.
     chunk_ticks: the ticks a device call advances a trial at most (rounded up to whole

@@ -4,7 +4,7 @@ A config file has up to four tables, each optional:
 
 | table       | becomes                        | keys                                   |
 |-------------|--------------------------------|----------------------------------------|
-| `[params]`  | `bivo_jax.params.Params`       | any `Params` field (SPEC §2)           |
+| `[params]`  | `bivo_jax.params.Params`       | any `Params` field (docs/model.md §2)           |
 | `[scene]`   | `bivo_jax.scene.Scene`         | see `Scene.from_mapping`               |
 | `[planner]` | `planners.PlannerSettings`     | passed through as a dict               |
 | `[run]`     | the remaining `RunConfig` keys | n_trials, seed, out, workers,          |
@@ -40,7 +40,7 @@ class RunConfig:
       params: validated algorithm parameters.
       scene: the workspace.
       planner: keyword arguments for `planners.PlannerSettings` (may be empty).
-      n_trials: number of trials, indices 0 … n_trials-1 (SPEC §11).
+      n_trials: number of trials, indices 0 … n_trials-1 (docs/model.md §11).
       seed: sweep seed; every random draw derives from (seed, trial index).
       out: output directory.
       workers: host planning processes; None lets the runner choose.
@@ -147,7 +147,7 @@ def load_config(
 
     Each override mapping is merged over the file's table of the same name, so
     an override wins; keys whose value is None are ignored (an option not
-    given). Without a file, defaults are used (SPEC §2, the default scene).
+    given). Without a file, defaults are used (docs/model.md §2, the default scene).
 
     Raises:
       ValueError naming the file (or "overrides") and the offending table, key

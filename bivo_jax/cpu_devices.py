@@ -3,7 +3,7 @@
 JAX's CPU backend has one device by default, and XLA runs most of one device's
 simulator loop on one core. With one device per core, `runner.simulate` splits
 the batch over them (`batch.batch_sharding`), each core running its own loop on
-its own rows; no row depends on the split (SPEC §11).
+its own rows; no row depends on the split (docs/model.md §11).
 
 `bivo_jax.runner`, the module every simulator run goes through, calls
 `configure()` on import, before any JAX operation; the host-side modules

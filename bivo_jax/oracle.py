@@ -1,9 +1,9 @@
-"""A slow, readable NumPy/Python oracle of SPEC §3–§6, one trial at a time.
+"""A slow, readable NumPy/Python oracle of docs/model.md §3–§6, one trial at a time.
 
 This is the simulation the way the thesis' own code would be written: a loop
 over ticks, an `if` for every rule, float64 throughout. It exists to check the
 JAX simulator (`bivo_jax.core`, run by `bivo_jax.batch`) trial by trial, and as the executable reading
-of the SPEC: where the SPEC is silent, the decision is made here first, in a
+of docs/model.md: where docs/model.md is silent, the decision is made here first, in a
 comment, and the JAX version follows it.
 
 It also records *near-boundary comparisons*: every threshold comparison whose
@@ -41,8 +41,8 @@ from .tasks import (
     leg_object_to_bowl,
 )
 
-ARRIVAL_TOL = 1e-6  # m: an arm within 1 µm of its leg end has arrived (SPEC §6)
-GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (SPEC §5)
+ARRIVAL_TOL = 1e-6  # m: an arm within 1 µm of its leg end has arrived (docs/model.md §6)
+GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (docs/model.md §5)
 # Relative closeness logged as a near-boundary comparison: float32 arc lengths,
 # re-anchored at every prediction, drift by ~1e-7 m over a trial (hundreds of
 # re-anchors of a 0.4 m leg), so "within float32 rounding" is ~1 µm at δc.
@@ -129,7 +129,7 @@ class OracleResult:
     events: list = dataclasses.field(default_factory=list)
 
 
-# ---- velocity functions (SPEC §6; thesis eqs. 3.9–3.11, 4.2–4.6) -------------------
+# ---- velocity functions (docs/model.md §6; thesis eqs. 3.9–3.11, 4.2–4.6) -------------------
 
 
 def adjusted_distance(fn: str, x: int, mu: float, p: Params) -> float:
@@ -262,7 +262,7 @@ class Oracle:
             self.finish(st.TIMEOUT, t)
 
     def may_begin(self, a: int, t: int) -> bool:
-        """The coordination model's say at a pause end (SPEC §7; `model.oracle.may_begin`)."""
+        """The coordination model's say at a pause end (docs/model.md §7; `model.oracle.may_begin`)."""
         arm = self.arms[a]
         if self.task.mode != PICK_AND_PLACE:
             return True
@@ -303,7 +303,7 @@ class Oracle:
         arm.phase, arm.pause_end = PAUSE, t + pause
         # a zero pause ends in this same bookkeeping (the caller checks PAUSE next)
 
-    # ---- (2) collision prediction (SPEC §5) ------------------------------------
+    # ---- (2) collision prediction (docs/model.md §5) ------------------------------------
     def future(self, arm: Arm, k: np.ndarray) -> np.ndarray:
         if not arm.moving:
             return np.broadcast_to(np.asarray(arm.pos), (len(k), 3))
@@ -348,7 +348,7 @@ class Oracle:
         return k_first, k_last
 
     def choose_slow_arm(self) -> int:
-        """The arm whose goal is nearest the other arm (SPEC §6); a lone mover is slowed."""
+        """The arm whose goal is nearest the other arm (docs/model.md §6); a lone mover is slowed."""
         a1, a2 = self.arms
         if a1.moving != a2.moving:
             return 0 if a1.moving else 1

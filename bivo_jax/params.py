@@ -1,4 +1,4 @@
-"""Algorithm parameters (SPEC §2): host-side, validated before anything compiles.
+"""Algorithm parameters (docs/model.md §2): host-side, validated before anything compiles.
 
 `Params` is a frozen dataclass that never enters `jit`. `Params.validate()`
 raises a `ValueError` that names the field, the bad value and the allowed
@@ -31,7 +31,7 @@ MAX_OBJECTS = 20  # n_objects at most (`Params.validate`)
 
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """Every algorithm parameter of SPEC §2, SI units (m, s, m/s)."""
+    """Every algorithm parameter of docs/model.md §2, SI units (m, s, m/s)."""
 
     v0: float = 0.32
     tau: float = 0.0005

@@ -22,7 +22,7 @@ from .scene import Scene, leg_seed
 
 def plan_legs(scene: Scene, planner, *, seed: int, trials, legs, starts, goals, workers: Optional[int] = None,
               cache=None, progress: bool = False, timings: Optional[dict] = None):
-    """Plan leg `legs[k]` of trial `trials[k]`, from `starts[k]` to `goals[k]`, in `scene` (SPEC §4).
+    """Plan leg `legs[k]` of trial `trials[k]`, from `starts[k]` to `goals[k]`, in `scene` (docs/model.md §4).
 
     The straight shortcut and invalid endpoints are decided for all legs at once
     (`planners.legs.quick_codes`); only the legs that need OMPL get their seed

@@ -9,7 +9,7 @@ their stack frames (FileLocations / StackFrames tables) and their `jax.named_sco
 | `trace_ops`    | (HLO text, trace events) of `iters` iterations of the loop             |
 | `attribute`    | ms per iteration by function, by source line and by op                 |
 | `by_stage`     | ms per iteration by part of the iteration (`STAGES`: batch, slots, loop) |
-| `by_scope`     | ms per iteration by SPEC §6 stage (`SCOPES`, the stages' named scopes) |
+| `by_scope`     | ms per iteration by docs/model.md §6 stage (`SCOPES`, the stages' named scopes) |
 | `profile`      | `attribute` of a `trace_ops` run                                       |
 
 `sweeps.profile_ops` and `sweeps.profile_stages` print them; `bench` reports them.
@@ -109,7 +109,7 @@ def by_stage(by_op, batch: int) -> collections.Counter:
     return out
 
 
-# The stages' named scopes (`jax.named_scope` in `core` and `batch`), grouped by the SPEC §6
+# The stages' named scopes (`jax.named_scope` in `core` and `batch`), grouped by the docs/model.md §6
 # stage they belong to; an op in none of them is loop and slot control.
 SCOPES = {
     "bookkeeping": ("bookkeeping",),
@@ -125,7 +125,7 @@ def scope_map(hlo: str) -> dict[str, tuple[str, ...]]:
 
 
 def by_scope(hlo: str, trace_events: list[dict], iters: int) -> collections.Counter:
-    """ms per iteration per SPEC §6 stage (`SCOPES`, the innermost that names the op), the rest
+    """ms per iteration per docs/model.md §6 stage (`SCOPES`, the innermost that names the op), the rest
     as "control"."""
     where = scope_map(hlo)
     owner = {name: stage for stage, names in SCOPES.items() for name in names}

@@ -1,4 +1,4 @@
-"""The contract between a suspended trial and the host planner (SPEC §6).
+"""The contract between a suspended trial and the host planner (docs/model.md §6).
 
 A trial that meets a deadlock, or a goal next to an arm that is DONE, suspends
 itself and asks the host for a new path. Both simulators ask the same question

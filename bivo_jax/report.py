@@ -23,7 +23,7 @@ Sections appear when their data exists and say so when it does not:
 | Table 4.4.1            | pick_and_place, every parameter at its default, one group per model |
 | Stress scenarios       | double_intersection (with `category`), common_goal, deadlock        |
 | Sensitivity            | pick_and_place, defaults except n_objects and collision_distance    |
-| Velocity functions     | none (SPEC §6 formulas, default parameters)                         |
+| Velocity functions     | none (docs/model.md §6 formulas, default parameters)                         |
 | 3D trace               | `trace.npz` (or `*trace*.npz`) in RESULTS_DIR, see `TRACE_KEYS`     |
 
 Statistics (`bivo_jax.stats`): mean ± sd, percentile bootstrap 95 % CI of the
@@ -51,7 +51,7 @@ from bivo_jax import stats
 from bivo_jax.io import atomic_write_text, check_output_dir
 from bivo_jax.params import Params
 
-# ---- the thesis' numbers (SPEC §9, §10; thesis tables 4.2.4, 4.3.2, 4.3.4, 4.3.6, 4.4.1) ----------
+# ---- the thesis' numbers (docs/model.md §9, §10; thesis tables 4.2.4, 4.3.2, 4.3.4, 4.3.6, 4.4.1) ----------
 #
 # (mean, ±) as printed, 20 trials each. The thesis never says whether ± is a
 # standard deviation or a standard error; for the 0/1 unresolved-deadlock
@@ -546,7 +546,7 @@ def section_overview(ctx: Context) -> None:
     ctx.doc.para(
         f"{len(df):,} trials from {len(ctx.cells)} finished cells under `{ctx.results_dir}` "
         f"(last cell finished {max(finished) if finished else 'unknown'}). Every completion time counts all "
-        "trials: a trial that does not end `ok` reports the time it ended at (SPEC §8). `collisions` is "
+        "trials: a trial that does not end `ok` reports the time it ended at (docs/model.md §8). `collisions` is "
         "arm-arm plus arm-environment collision episodes. ± is one standard deviation; CI is the 95 % "
         f"percentile bootstrap interval of the mean ({ctx.n_resamples} resamples, seed {ctx.seed}). The thesis "
         f"ran {THESIS_REFERENCE['trials']} trials per condition."
@@ -726,7 +726,7 @@ def section_table_4_4_1(ctx: Context) -> None:
                            "thesis": f"{100 * THESIS_REFERENCE['task_error_reduction_vs'][key]:.2f} %",
                            "ours": f"{100 * (1 - te_vo['mean'] / te_o['mean']):.2f} %"})
     if ratios:
-        doc.table(pd.DataFrame(ratios), "Ratios (the shape a reproduction must show, SPEC §10):")
+        doc.table(pd.DataFrame(ratios), "Ratios (the shape a reproduction must show, docs/model.md §10):")
 
     bar_metrics = ["completion_time_s", "velocity_adjustments", "emergency_stops", "unresolved_deadlocks",
                    "collisions", "task_error"]
@@ -910,8 +910,8 @@ def section_sensitivity(ctx: Context) -> None:
     metrics = ["completion_time_s", "collisions", "task_error", "unresolved_deadlocks", "emergency_stops"]
     summary = ctx.summary(rows, metrics, by)
     doc.para(
-        "The thesis' text says two objects per trial, its code six (SPEC §1); it never defines when two point "
-        "arms collide (SPEC §2). `collision_distance` changes only what is counted, not how the arms move."
+        "The thesis' text says two objects per trial, its code six (docs/model.md §1); it never defines when two point "
+        "arms collide (docs/model.md §2). `collision_distance` changes only what is counted, not how the arms move."
     )
     cds = sorted(rows["collision_distance"].unique())
     objs = sorted(rows["n_objects"].unique())
@@ -994,7 +994,7 @@ def section_velocity_profiles(ctx: Context, mu: float = 0.05) -> None:
     ctx.doc.para(
         f"Distance d(x) and speed of the slowed arm for a collision point μ = {1000 * mu:g} mm ahead, default "
         f"parameters (v0 = {p.v0} m/s, τ = {p.tau} s, step speed {p.step_speed} m/s, natlog m = {p.m}), from the "
-        "formulas of SPEC §6. It reaches μ after "
+        "formulas of docs/model.md §6. It reaches μ after "
         + ", ".join(f"{arrivals[f]:.3f} s ({f})" for f in VELOCITY_ORDER)
         + "; the step function does not stop by itself."
     )
@@ -1104,7 +1104,7 @@ def section_differences(ctx: Context) -> None:
     differ = [f for f in ctx.findings if f.agrees is False]
     open_ = len(ctx.findings) - agree - len(differ)
     doc.para(
-        f"SPEC §10: what a reproduction must show is the shape — orderings, ratios, zeros — not the absolute "
+        f"docs/model.md §10: what a reproduction must show is the shape — orderings, ratios, zeros — not the absolute "
         f"times, which depend on details the thesis leaves out. Of {len(ctx.findings)} thesis claims checked "
         f"here, {agree} agree{f', {open_} ' + ('is' if open_ == 1 else 'are') + ' only reported' if open_ else ''} "
         f"and {len(differ)} "

@@ -1,4 +1,4 @@
-"""Result tables (SPEC §8): final trial states -> rows -> summaries -> files.
+"""Result tables (docs/model.md §8): final trial states -> rows -> summaries -> files.
 
 This is the host side of the seam (STYLE §7): it reads NumPy arrays (or
 anything `np.asarray` accepts, e.g. device arrays already fetched) and never
@@ -118,7 +118,7 @@ def to_dataframe(
     model: str = "vo",
     extra: Mapping[str, Any] | None = None,
 ) -> pd.DataFrame:
-    """One row per trial: metrics (SPEC §8), then every parameter, then `extra`.
+    """One row per trial: metrics (docs/model.md §8), then every parameter, then `extra`.
 
     Args:
       final: per-trial arrays, shape (B,): `status` (codes of `bivo_jax.status`),
@@ -126,7 +126,7 @@ def to_dataframe(
         and `planning_time_s` (float). Other keys are ignored.
       params: the parameters the trials ran with (one value per column).
       seed: the sweep seed.
-      trial_index: (B,) trial indices within the sweep (SPEC §11).
+      trial_index: (B,) trial indices within the sweep (docs/model.md §11).
       scene: scene name; model: coordination model (`vo`, `fsm`, `hcsm`, ...).
       extra: more columns, each a scalar or a (B,) array; names must not clash.
 

@@ -4,7 +4,7 @@
 `run_chunk` repeatedly, and between chunks serves the trials that suspended
 themselves to ask for a plan (a deadlock escape, or a detour around a DONE
 arm). A served trial resumes with its clock unchanged, so neither the chunk
-length nor the batch composition changes any trial's result (SPEC §11).
+length nor the batch composition changes any trial's result (docs/model.md §11).
 
 `trace` runs a few trials in the recording mode and returns their full
 trajectories for plots.
@@ -39,7 +39,7 @@ PRECISIONS = ("auto", "float32", "float64")
 
 def resolve_precision(precision) -> str:
     """'auto' is float64 on the CPU (as fast there, and faithful to the 1 nm and
-    1 µm thresholds of SPEC §5–§6) and float32 on accelerators."""
+    1 µm thresholds of docs/model.md §5–§6) and float32 on accelerators."""
     if not isinstance(precision, str):
         precision = np.dtype(precision).name
     if precision not in PRECISIONS:
@@ -452,7 +452,7 @@ def _serve_overlapped(state: State, tasks: Task, params: Params, replanner, tria
     """Hand new requests to a background replanner and resume the trials whose answers are in.
 
     The next device call runs while the requests are planned: a suspended trial
-    stands still, so when its answer is applied changes no row (SPEC §11), only
+    stands still, so when its answer is applied changes no row (docs/model.md §11), only
     the wall time. Blocks for every outstanding answer once no more trials run
     than wait (a device call for a handful of trials costs as much as one for
     the whole batch).
@@ -483,7 +483,7 @@ def _serve_overlapped(state: State, tasks: Task, params: Params, replanner, tria
 
 # Once at most 1/COMPACT_FACTOR of a batch of at least COMPACT_MIN rows still
 # runs, the live trials move to a batch of the next power of two. A trial's
-# result never depends on its batch (SPEC §11), so this only saves time.
+# result never depends on its batch (docs/model.md §11), so this only saves time.
 COMPACT_FACTOR = 8
 COMPACT_MIN = 256
 # A device call stops once 1/SUSPEND_SHARE of the trials that were live at its start

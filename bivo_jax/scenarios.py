@@ -1,4 +1,4 @@
-"""Stress scenarios of SPEC §9 (thesis 4.3, scaled to metres) as trial generators.
+"""Stress scenarios of docs/model.md §9 (thesis 4.3, scaled to metres) as trial generators.
 
 | scenario              | what each trial is                                             |
 |-----------------------|----------------------------------------------------------------|
@@ -7,7 +7,7 @@
 | `common_goal`         | both arms from an object position to the bowl, drop, home      |
 | `deadlock`            | arm 2 runs arm 1's leg backwards (start/goal swapped ±1 cm)    |
 
-Every trial draws from `trial_rng(seed, trial)` only (SPEC §11).
+Every trial draws from `trial_rng(seed, trial)` only (docs/model.md §11).
 `SCENARIO_PARAMS` holds the parameter defaults a scenario changes.
 """
 
@@ -25,7 +25,7 @@ from .tasks import scripted_task
 
 SCENARIOS = ("pick_and_place", "double_intersection", "common_goal", "deadlock")
 
-# SPEC §9: δc = 0.1, r_s = 0.03, deadlock_box = 0.1 for the double intersection.
+# docs/model.md §9: δc = 0.1, r_s = 0.03, deadlock_box = 0.1 for the double intersection.
 SCENARIO_PARAMS = {
     "pick_and_place": {},
     "double_intersection": {"detection_range": 0.1, "safety_radius": 0.03, "deadlock_box": 0.1},

@@ -1,6 +1,6 @@
 """Scenes are data: static obstacles, homes, bowl and object sampling ranges.
 
-The default scene is the thesis' pick-and-place table (SPEC §1), scaled from
+The default scene is the thesis' pick-and-place table (docs/model.md §1), scaled from
 the thesis' 0.1 m units to metres. A user adds a scene by building a `Scene`
 (or loading one from a TOML table with `Scene.from_mapping`); the simulator
 and the planners read nothing else.
@@ -211,14 +211,14 @@ class Scene:
 DEFAULT_SCENE = Scene()
 
 
-# A trial's random streams (SPEC §11): its scene (`trial_rng`'s default stream), the planner
+# A trial's random streams (docs/model.md §11): its scene (`trial_rng`'s default stream), the planner
 # seeds of its legs, planned before it runs, and of its replans.
 STREAM_LEGS = 1
 STREAM_REPLANS = 2
 
 
 def trial_rng(seed: int, trial_index: int, stream: int = 0) -> np.random.Generator:
-    """The random stream of one trial: depends on (seed, trial index) only (SPEC §11)."""
+    """The random stream of one trial: depends on (seed, trial index) only (docs/model.md §11)."""
     return np.random.default_rng([int(seed), int(trial_index), int(stream)])
 
 

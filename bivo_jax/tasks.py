@@ -3,8 +3,8 @@
 A `TrialTask` is one trial as plain NumPy data: a table of legs (waypoint
 polylines), and how the arms walk through it:
 
-* `pick_and_place`: objects are claimed at run time (SPEC §3); every leg the
-  trial can take is planned up front (SPEC §4) and indexed by `leg_index`.
+* `pick_and_place`: objects are claimed at run time (docs/model.md §3); every leg the
+  trial can take is planned up front (docs/model.md §4) and indexed by `leg_index`.
 * `scripted`: each arm follows a fixed list of legs with a pause after each
   (`scripted_task` builds one from polylines and pauses). Stress scenarios
   and the hand-solved tests use it; users bring their own paths with it.
@@ -243,7 +243,7 @@ def _stack_marks(tasks: Sequence[TrialTask]) -> np.ndarray:
 
 
 def hcsm_sides(objects: np.ndarray, n: int | None = None) -> np.ndarray:
-    """HCSM's side split (SPEC §7): arm 1 (home at +y) owns the objects at or above
+    """HCSM's side split (docs/model.md §7): arm 1 (home at +y) owns the objects at or above
     the median y, arm 2 the rest; padded to n entries."""
     objects = np.asarray(objects).reshape(-1, 3)
     n = len(objects) if n is None else n

@@ -1,4 +1,4 @@
-"""Host-side path planning for bivo_jax (SPEC §4, §6): OMPL lives here only.
+"""Host-side path planning for bivo_jax (docs/model.md §4, §6): OMPL lives here only.
 
 Nothing in `bivo_jax`'s jitted modules imports this package; the simulator
 hands planned polylines to the device as padded arrays.

@@ -1,4 +1,4 @@
-"""Plan many legs: shortcuts in-process, OMPL work in a process pool (SPEC §4).
+"""Plan many legs: shortcuts in-process, OMPL work in a process pool (docs/model.md §4).
 
 A trial's legs are known before it runs (homes, bowl, objects), so a sweep
 plans them all up front. Most legs are a free straight segment and never

@@ -26,7 +26,7 @@ import numpy as np
 
 from bivo_jax.scene import Box, Sphere
 
-# The SPEC's retreat margin: the retreat point lies this far beyond the exit.
+# The retreat margin of docs/model.md §6: the retreat point lies this far beyond the exit.
 RETREAT_MARGIN = 0.005
 
 
@@ -288,7 +288,7 @@ def ray_exit_box(origin, direction, center, half_extent) -> float:
     """Distance along the unit `direction` from `origin` (inside the box) to its surface.
 
     The box is axis-aligned with the same half extent on all three axes (the
-    SPEC's deadlock box). For an origin inside the box the exit is the nearest
+    the deadlock box of docs/model.md). For an origin inside the box the exit is the nearest
     face crossed: min over axes with d_i != 0 of (c_i + sign(d_i) b - o_i) / d_i.
     """
     o, d, c = _xyz(origin), _xyz(direction), _xyz(center)
@@ -316,7 +316,7 @@ def ray_exit_sphere(origin, direction, center, radius) -> float:
 
 
 def retreat_point(start, avoid_point, shape: str, half_extent: float, margin: float = RETREAT_MARGIN) -> np.ndarray:
-    """The SPEC §6 retreat target: straight away from `avoid_point`, `margin` beyond the exit.
+    """The docs/model.md §6 retreat target: straight away from `avoid_point`, `margin` beyond the exit.
 
     The direction is start - avoid_point; when the two coincide there is no
     "away", so +z is used (fixed and deterministic; up is also away from the

@@ -1,4 +1,4 @@
-"""Legs, deadlock escapes and DONE-arm replans (SPEC §4 and §6).
+"""Legs, deadlock escapes and DONE-arm replans (docs/model.md §4 and §6).
 
 * `plan_leg`: the straight segment when it is collision-free (the optimum
   RRT* converges to) unless `force_planner`; otherwise one OMPL plan.
@@ -161,7 +161,7 @@ def plan_escape(
     max_replans: int = 3,
     cache: PlanCache | None = None,
 ) -> PlanResult:
-    """Deadlock resolution (SPEC §6): replan around a temporary volume at `avoid_point`.
+    """Deadlock resolution (docs/model.md §6): replan around a temporary volume at `avoid_point`.
 
     Args:
       start: (3,) current position of the arm to replan (the fast arm), m.
@@ -243,11 +243,11 @@ def plan_around_sphere(
     max_replans: int = 1,
     cache: PlanCache | None = None,
 ) -> PlanResult:
-    """Replan a leg around a DONE arm (SPEC §6, "Common goal").
+    """Replan a leg around a DONE arm (docs/model.md §6, "Common goal").
 
     The sphere (centre `center`, radius chosen by the caller: δc + 5 mm, or
     r_s when that sphere holds the goal) is a temporary obstacle; `escape`
-    applies only if the start is inside it. One try by default: the SPEC
+    applies only if the start is inside it. One try by default: docs/model.md
     replans a leg around the same done arm at most once.
     """
     return plan_escape(start, goal, center, "sphere", radius, escape, obstacles, bounds_low, bounds_high,

@@ -1,4 +1,4 @@
-"""One OMPL plan for a point tool tip in R^3 (SPEC §4). Host side only.
+"""One OMPL plan for a point tool tip in R^3 (docs/model.md §4). Host side only.
 
 `plan_path` always runs OMPL (the straight-segment shortcut lives in
 `planners.legs.plan_leg`). It is reproducible:
@@ -249,7 +249,7 @@ def _solve(s, g, packed, low, high, settings: PlannerSettings, oseed: int, state
     if settings.simplify or path.getStateCount() > settings.max_waypoints:
         _simplify(si, path)
     points = _path_array(path)
-    # OMPL copies the states exactly, but the SPEC promises the endpoints bit for bit.
+    # OMPL copies the states exactly, but docs/model.md promises the endpoints bit for bit.
     points[0], points[-1] = s, g
     if len(points) > settings.max_waypoints:
         return failure("too_many_waypoints", f"{len(points)} waypoints > max_waypoints = {settings.max_waypoints}",

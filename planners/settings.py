@@ -90,7 +90,7 @@ def resolve_planner_class(name: str):
 
 @dataclasses.dataclass(frozen=True)
 class PlannerSettings:
-    """How one leg is planned (SPEC §4).
+    """How one leg is planned (docs/model.md §4).
 
     Attributes:
       planner: OMPL geometric planner class name (`ompl.geometric.<name>`).

@@ -5,7 +5,7 @@
 *driver*) writes each part as it comes back, with the local sweep's `runner.write_part`, in
 whatever order the tasks finish. So the files are a local sweep's, a killed driver resumes from
 the parts on disk, and the rows are those of a local run (rows depend on (spec, trial) only,
-SPEC §11).
+docs/model.md §11).
 
 Tasks. A task asks for one GPU where the cluster has GPUs, else for one CPU (`task_options`).
 The simulation runs in the task's process, and so does the part's OMPL planning, in one planner

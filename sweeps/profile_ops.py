@@ -14,7 +14,7 @@ innermost `bivo_jax` frame) and by source line, largest first, then (`--ops N`)
 the N dearest XLA ops themselves (mostly fusions) with their output shapes.
 Ops from fusions that XLA merged across functions are attributed to the fusion's root.
 
-Complements `sweeps.profile_stages` (the same trace by SPEC §6 stage): that one tells
+Complements `sweeps.profile_stages` (the same trace by docs/model.md §6 stage): that one tells
 which stage to work on, this one which lines within it. The attribution is
 `bivo_jax.profiling`'s.
 """

@@ -1,4 +1,4 @@
-"""Where the simulator's time goes, by SPEC §6 stage: the JAX profiler's trace of the jitted
+"""Where the simulator's time goes, by docs/model.md §6 stage: the JAX profiler's trace of the jitted
 loop, each XLA op's time given to the stage whose `jax.named_scope` it was traced in.
 
     python -m sweeps.profile_stages --batch 10000 [--precision float64] [--iters 50]

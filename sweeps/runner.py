@@ -62,7 +62,7 @@ its manifest says so, with at least the trials asked for (a cell is never
 shrunk: a sweep asking 2,000 trials of a cell another sweep ran with 10,000
 uses all 10,000; one asking more extends it). A rerun skips finished cells
 and the parts already written, so a killed sweep resumes without losing or
-duplicating a row (rows are deterministic per (spec, trial), SPEC §11). Part
+duplicating a row (rows are deterministic per (spec, trial), docs/model.md §11). Part
 files are kept after consolidation (a run with more trials reuses them when
 the chunk is the same). A part or a finished cell that is unreadable or fails
 its checksum counts as not computed: `--dry-run` lists it as corrupt, a rerun
@@ -235,7 +235,7 @@ def _known_names(kind: str) -> tuple[str, ...] | None:
 
 
 def scenario_defaults(scenario: str) -> dict[str, Any]:
-    """Parameter values a scenario changes (`bivo_jax.scenarios.SCENARIO_PARAMS`, SPEC §9), if known."""
+    """Parameter values a scenario changes (`bivo_jax.scenarios.SCENARIO_PARAMS`, docs/model.md §9), if known."""
     try:
         from bivo_jax.scenarios import SCENARIO_PARAMS
     except Exception:

@@ -3,7 +3,7 @@
     python -m sweeps.trace RESULTS_DIR [--trial N] [--seed S] [--model M] [--out FILE]
 
 plans one pick-and-place trial of the default parameters, runs it through the
-NumPy oracle (`bivo_jax.oracle`, the executable reading of the SPEC that the
+NumPy oracle (`bivo_jax.oracle`, the executable reading of docs/model.md that the
 JAX simulator is tested against) and writes `RESULTS_DIR/trace.npz`, which
 `bivo report RESULTS_DIR` draws. Without `--trial`, the trial is the first of
 the VO cell in RESULTS_DIR whose deadlock was resolved by a replan (so the

@@ -262,7 +262,7 @@ def test_profile_stage_of_an_op_from_its_function_and_shape():
 
 
 def test_profile_by_scope_gives_op_time_to_the_stages_named_scopes():
-    """`bivo_jax.profiling.by_scope`: an op's time goes to the SPEC §6 stage of the innermost
+    """`bivo_jax.profiling.by_scope`: an op's time goes to the docs/model.md §6 stage of the innermost
     stage scope it was traced in (`SCOPES`), the rest to "control"; nothing is patched."""
     import jax
     import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""bivo_jax.config (TOML + overrides) and Params.validate (SPEC §2)."""
+"""bivo_jax.config (TOML + overrides) and Params.validate (docs/model.md §2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Comparison models (SPEC §7) and stress scenarios (SPEC §9)."""
+"""Comparison models (docs/model.md §7) and stress scenarios (docs/model.md §9)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Tests of planners/ against the real OMPL (SPEC §4, §6).
+"""Tests of planners/ against the real OMPL (docs/model.md §4, §6).
 
 Hand-built geometries: a wall that blocks the straight segment, a goal sealed
 in a shell of boxes, a deadlock volume the start sits inside. Every path is

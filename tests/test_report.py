@@ -60,7 +60,7 @@ def test_report_has_every_section_and_thesis_numbers(full_report):
                      "Where ours differs from the thesis", "Closing note"):
         assert expected in headings
     assert "_No results" not in md
-    # Thesis numbers beside ours (SPEC §10), from the one reference dict.
+    # Thesis numbers beside ours (docs/model.md §10), from the one reference dict.
     for ref in ("13.58 ± 0.41", "12.64 ± 0.48", "10.52 ± 0.59", "9.27 ± 0.79", "11.93 ± 0.72", "3.200 ± 0.980",
                 "5.69 ± 1.63", "4.04 ± 0.81", "3.25 ± 0.23", "95.31 %"):
         assert ref in md, ref
@@ -180,7 +180,7 @@ def test_velocity_profile_arrivals_follow_spec_formulas(tmp_path):
                          cells=[], sweeps=[])
     report.section_velocity_profiles(ctx, mu=0.05)
     text = ctx.doc.markdown()
-    # SPEC §6 with defaults: step reaches 50 mm after ceil(0.05 / 0.00013) = 385 ticks; natlog after
+    # docs/model.md §6 with defaults: step reaches 50 mm after ceil(0.05 / 0.00013) = 385 ticks; natlog after
     # T ln((1+m)/m) ticks with T = -1/ln(1 - S0/K), K = 0.051.
     assert "0.193 s (step)" in text
     t_natlog = -1 / np.log(1 - 0.00016 / 0.051)

@@ -1,4 +1,4 @@
-"""Hand-solved scenes (SPEC §5–§6), each checked event by event on the JAX
+"""Hand-solved scenes (docs/model.md §5–§6), each checked event by event on the JAX
 simulator (through its trace) and on the NumPy oracle."""
 
 import functools
@@ -158,7 +158,7 @@ def _first_search(mode, one, task, sp):
 
 
 def test_block_search_finds_the_same_run_as_the_dense_check():
-    """The block-and-skip collision run equals the per-tick check (SPEC §5)."""
+    """The block-and-skip collision run equals the per-tick check (docs/model.md §5)."""
     rng = np.random.default_rng(3)
     checked = 0
     for trial in range(60):

@@ -145,7 +145,7 @@ def test_thesis_sweep_files():
     for name in ("double_intersection", "common_goal", "deadlock"):
         assert configs[name].trials >= 2000 and [c.scenario for c in configs[name].cells] == [name]
     di = configs["double_intersection"].cells[0].spec["params"]
-    assert (di["detection_range"], di["safety_radius"], di["deadlock_box"]) == (0.1, 0.03, 0.1)  # SPEC §9
+    assert (di["detection_range"], di["safety_radius"], di["deadlock_box"]) == (0.1, 0.03, 0.1)  # docs/model.md §9
     sens = configs["sensitivity"]
     assert {(c.spec["params"]["n_objects"], c.spec["params"]["collision_distance"]) for c in sens.cells} == \
         {(n, d) for n in (2, 6) for d in (0.01, 0.02, 0.03)}

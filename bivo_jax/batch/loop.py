@@ -12,8 +12,8 @@ predictions, though, need no search (`quick`), and get many more slots of their 
 Then every booked trial with no prediction due moves one tick (`_tick`: the core's
 `advance`, by `fast_forward.quiet_ticks` ticks where `SimConfig.max_skip` > 1), and,
 where `SimConfig.motion_ticks()` > 1, more ticks while its bookkeeping stays a no-op.
-Every trial has its own clock `t`, so waiting changes nothing in its result (SPEC
-§11): the same mechanism suspends a trial while the host plans a deadlock escape.
+Every trial has its own clock `t`, so waiting changes nothing in its result
+(docs/model.md §11): the same mechanism suspends a trial while the host plans a deadlock escape.
 
 | function      | what it does                                                        |
 |---------------|---------------------------------------------------------------------|

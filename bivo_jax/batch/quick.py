@@ -25,7 +25,7 @@ from .slots import on_slots
 
 # A prediction whose collision run starts at once: the arms are within δc and not departing,
 # so the run's first tick is k = 0 and, with `reset_point` first, the response needs nothing
-# else of the search (SPEC §5–§6). It is the common case, not a corner: once a slow-down has
+# else of the search (docs/model.md §5–§6). It is the common case, not a corner: once a slow-down has
 # stopped the slow arm (mu = 0), the fast arm reaches its collision point the next tick, the
 # reset asks for a new prediction, and that one starts at k = 0 again, tick after tick, until
 # the arms stop closing in (a pick-and-place trial makes ~600 predictions, ~90 % of them so).

@@ -23,7 +23,7 @@ FAST_FORWARD = 512  # a SimConfig.max_skip that fast-forwards (what the tests us
 # The loop's schedule where SimConfig leaves it automatic, per JAX backend: prediction slots
 # per iteration (B / slot_divisor), quick-prediction slots (B / quick_divisor), motion ticks
 # per iteration, the share of suspended trials that ends a device call and the most iterations of
-# one call (`chunk`; `runner.simulate`). None of them changes a row (SPEC §11); each is the fastest
+# one call (`chunk`; `runner.simulate`). None of them changes a row (docs/model.md §11); each is the fastest
 # full run measured on that backend (docs/benchmarks.md, "Schedules" and the optimisation log),
 # except the accelerators' quick_divisor (B / 8, as their prediction slots) and chunk (4096, the
 # length every call had before the CPU's was measured), not measured on a GPU yet.

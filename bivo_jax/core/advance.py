@@ -1,4 +1,4 @@
-"""SPEC §6 steps (3)–(8): one tick's motion, then the clock moves on.
+"""docs/model.md §6 steps (3)–(8): one tick's motion, then the clock moves on.
 
 | step | what `advance` does                                                        |
 |------|----------------------------------------------------------------------------|
@@ -80,7 +80,7 @@ def _taken(st_: State, new: State, live: jax.Array, wait: jax.Array, new_s: jax.
 
 def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None, window_min=None,
             ready=True) -> State:
-    """SPEC §6 steps (3)–(8), then the clock moves on: by one tick, or by k ticks that
+    """docs/model.md §6 steps (3)–(8), then the clock moves on: by one tick, or by k ticks that
     provably change nothing but the arms' positions (the batch layer's fast-forward,
     `batch.fast_forward.quiet_ticks`, which also gives window_min, the smallest
     separation of the ticks it skips).
@@ -90,7 +90,7 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
     select of the whole state afterwards would cost a third of the tick) and a
     trial whose arm left its segment is marked `seg_due`.
 
-    The baselines of SPEC §7 (a model that does not `coordinate`): no e-stop, hold, reset or deadlock;
+    The baselines of docs/model.md §7 (a model that does not `coordinate`): no e-stop, hold, reset or deadlock;
     the arms only move and are measured.
     """
     with jax.named_scope("advance"):
@@ -179,7 +179,7 @@ def _advance_free(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array
 
 def _metrics(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
              live=True) -> State:
-    """SPEC §6 step (6) at the end of tick t+k-1: collision onsets, separation minimum
+    """docs/model.md §6 step (6) at the end of tick t+k-1: collision onsets, separation minimum
     (window_min: that of the ticks a fast-forward skipped), NaN guard; only where
     the tick is taken (`live`)."""
     sep = sp.arms.separation(st_.pos)

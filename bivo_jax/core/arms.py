@@ -6,7 +6,7 @@ are traced, so an `mjx.Model` fits), seen through one interface:
 | member                   | used by                  | returns                                       |
 |--------------------------|--------------------------|-----------------------------------------------|
 | `separation(pos)`        | every stage, the search  | distance between the arms, m                  |
-| `env_collision(pos, sp)` | metrics (SPEC §6 (6))    | (2,) whether each arm touches an obstacle     |
+| `env_collision(pos, sp)` | metrics (docs/model.md §6 (6))    | (2,) whether each arm touches an obstacle     |
 | `env_clearance(pos, sp)` | fast-forwarding          | (2,) lower bound of each arm's clearance, m   |
 | `point_tips` (static)    | the search, fast-forwarding, quick predictions | whether the separation is the tool tips' distance |
 
@@ -14,7 +14,7 @@ Where `point_tips` holds, the stages take the exact shortcuts of point arms: the
 solves a pair of straight segments' stay within δc as a quadratic, fast-forwarding
 advances quiet stretches, quick predictions settle runs from two ticks.
 
-`PointArms` is SPEC's point model; the MJX volumetric model plugs in here, with
+`PointArms` is the point model of docs/model.md; the MJX volumetric model plugs in here, with
 `point_tips = False` (the stages then use only the Lipschitz bounds and dense ticks).
 """
 
@@ -51,7 +51,7 @@ class ArmModel(Protocol):
 @functools.partial(jax.tree_util.register_dataclass, data_fields=[], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class PointArms:
-    """SPEC's point arms: the tool tip is the arm (no arrays)."""
+    """The point arms of docs/model.md: the tool tip is the arm (no arrays)."""
 
     point_tips: ClassVar[bool] = True
 

@@ -1,4 +1,4 @@
-"""SPEC §6 step (1): task bookkeeping — leg ends, pauses, leg starts, object claims,
+"""docs/model.md §6 step (1): task bookkeeping — leg ends, pauses, leg starts, object claims,
 then trial completion and timeout.
 
 | function        | what it does                                                          |
@@ -121,7 +121,7 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
 
 
 def bookkeeping(structure: Structure, sp: SimParams, task: Task, st_: State) -> State:
-    """SPEC §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
+    """docs/model.md §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
     with jax.named_scope("bookkeeping"):
         mode, model = structure.mode, structure.model
         run_it = ~st_.booked & (st_.status == st.RUNNING)

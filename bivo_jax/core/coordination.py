@@ -1,10 +1,10 @@
-"""Coordination models (SPEC §7) as a registry: every model runs the same arm state
+"""Coordination models (docs/model.md §7) as a registry: every model runs the same arm state
 machines on the same legs; a model is one `CoordinationModel` in `MODELS`, the hooks
 the stages call at its decision points, and its oracle counterpart.
 
 | hook / flag           | where it acts                      | VO | Independent | HCSM | Sequential |
 |-----------------------|------------------------------------|----|-------------|------|------------|
-| `coordinates`         | predicts and responds (SPEC §5–§6) | ✓  |             |      |            |
+| `coordinates`         | predicts and responds (docs/model.md §5–§6) | ✓  |             |      |            |
 | `ends_at_home`        | arriving home makes the arm DONE   | ✓  | ✓           | ✓    | (waits for its turn) |
 | `on_arrival_home`     | an arm arrived home                |    |             |      | the turn passes |
 | `on_drop_end`         | a drop at the bowl ends            |    |             | the bowl lock is released |  |
@@ -13,7 +13,7 @@ the stages call at its decision points, and its oracle counterpart.
 | `claims_only_at_home` | after a drop it goes home first    |    |             |      | ✓          |
 | `on_bowl_leg`         | a leg to the bowl starts           |    |             | the bowl lock is taken |   |
 
-Every hook but `coordinates` acts in pick-and-place trials only (bookkeeping, SPEC §6
+Every hook but `coordinates` acts in pick-and-place trials only (bookkeeping, docs/model.md §6
 step (1)). A hook left None costs nothing: the stages test it at trace time.
 `register_model` adds a model from anywhere; `oracle` is an object with the NumPy
 oracle's counterparts (`OracleHooks`): `claimable(o, a, j)`, `may_begin(o, a, t,

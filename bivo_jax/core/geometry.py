@@ -1,4 +1,4 @@
-"""Path geometry of one trial: arc-length lookup on the padded path table (SPEC §3).
+"""Path geometry of one trial: arc-length lookup on the padded path table (docs/model.md §3).
 
 | function       | what it returns                                                  |
 |----------------|------------------------------------------------------------------|

@@ -1,4 +1,4 @@
-"""SPEC §6 step (2): collision prediction (SPEC §5) and the response to it.
+"""docs/model.md §6 step (2): collision prediction (docs/model.md §5) and the response to it.
 
 | function          | what it does                                                       |
 |-------------------|--------------------------------------------------------------------|
@@ -47,7 +47,7 @@ def choose_slow_arm(st_: State) -> jax.Array:
     return jnp.where(moving[0] != moving[1], jnp.where(moving[0], 0, 1), by_goal).astype(jnp.int32)
 
 
-# ---- (2) collision prediction (SPEC §5) ---------------------------------------------
+# ---- (2) collision prediction (docs/model.md §5) ---------------------------------------------
 
 
 def _remaining_ticks(st_: State, sp: SimParams) -> jax.Array:
@@ -60,7 +60,7 @@ def _future_distance(st_: State, task: Task, sp: SimParams, k: jax.Array):
     default speed, and its growth d[i+1] - d[i].
 
     The growth decides whether arms already within δc are departing, against a
-    threshold of 1 nm per tick (SPEC §5): far below float32 resolution of d
+    threshold of 1 nm per tick (docs/model.md §5): far below float32 resolution of d
     itself (~4 nm at 5 cm). So it is computed from the arms' displacements,
     which on a straight segment are exactly S0 along it:
     d' - d = Δr · (2 r + Δr) / (d' + d), with r the separation vector.
@@ -198,7 +198,7 @@ def search_result(st_: State, c: tuple) -> tuple:
 
 
 def collision_run(st_: State, task: Task, sp: SimParams, active=True):
-    """First contiguous run [k_first, k_last] of ticks 0..H within δc (SPEC §5).
+    """First contiguous run [k_first, k_last] of ticks 0..H within δc (docs/model.md §5).
 
     Returns (found, k_first, k_last). Exact at tick resolution: see the module
     docstring for the block-and-skip search. active=False: no search (under
@@ -237,7 +237,7 @@ def _slow_down(st_: State, slow, mu, c_fast, where, sp: SimParams) -> State:
 
 
 def predict(structure: Structure, sp: SimParams, task: Task, st_: State, active=True) -> State:
-    """SPEC §5–§6: one prediction; its outcome replaces what came before (active=False:
+    """docs/model.md §5–§6: one prediction; its outcome replaces what came before (active=False:
     the result is to be discarded, and its search is skipped)."""
     with jax.named_scope("predict"):
         st_ = predict_setup(st_)
@@ -255,7 +255,7 @@ def predict_setup(st_: State) -> State:
 
 
 def path_slow_down(st_: State, sp: SimParams, slow, k_c, where) -> tuple[State, jax.Array]:
-    """A run's response (SPEC §6): slow arm `slow` to its collision point k_c ticks ahead (mu,
+    """A run's response (docs/model.md §6): slow arm `slow` to its collision point k_c ticks ahead (mu,
     at most its remaining path), the fast arm's collision point, where `where`; and mu."""
     moving = st_.phase == MOVE
     fast = 1 - slow
@@ -267,7 +267,7 @@ def path_slow_down(st_: State, sp: SimParams, slow, k_c, where) -> tuple[State, 
 
 
 def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_first, k_last, task: Task) -> State:
-    """A prediction's outcome, given its search's collision run (SPEC §5–§6)."""
+    """A prediction's outcome, given its search's collision run (docs/model.md §5–§6)."""
     with jax.named_scope("predict_apply"):
         moving = st_.phase == MOVE
         both = moving[0] & moving[1]

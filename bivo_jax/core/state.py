@@ -2,7 +2,7 @@
 
 | function  | what it does                                                        |
 |-----------|---------------------------------------------------------------------|
-| `init_state` | the state at tick 0 (SPEC §6: both arms paused at their starts)  |
+| `init_state` | the state at tick 0 (docs/model.md §6: both arms paused at their starts)  |
 | `set_row`  | one arm's row of a per-arm field, as a select                      |
 | `anchor`   | an arm's new anchor (s = anchor_s + d(x)), mode and mu            |
 | `pick`     | one arm's row for a traced arm index, as a select                  |
@@ -66,7 +66,7 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         episode_arm=jnp.asarray(-1, jnp.int32),
         prox_arm=jnp.asarray(-1, jnp.int32),
         # the separation the tick-0 safety check compares against: arms that start within
-        # r_s have not come within it (SPEC §6), so they are not stopped for it
+        # r_s have not come within it (docs/model.md §6), so they are not stopped for it
         prev_sep=dist(task.start[0], task.start[1]),
         deadlock_ticks=i0,
         in_collision=jnp.asarray(False),

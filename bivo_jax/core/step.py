@@ -1,4 +1,4 @@
-"""One tick of one trial: the SPEC §6 stages composed (`step`).
+"""One tick of one trial: the docs/model.md §6 stages composed (`step`).
 
     step = bookkeeping (1) → predict (2), where one is due → advance (3)–(8)
 
@@ -21,7 +21,7 @@ from .types import SimParams, State, Task
 
 
 def step(structure: Structure, sp: SimParams, task: Task, state: State) -> State:
-    """SPEC §6 steps (1)–(8) for one tick of one trial, then t += 1."""
+    """docs/model.md §6 steps (1)–(8) for one tick of one trial, then t += 1."""
     new = _tick(structure, sp, task, state)
     return jax.tree.map(lambda n, o: n.astype(o.dtype), new, state)  # counters stay int32 under x64
 

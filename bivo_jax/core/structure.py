@@ -13,8 +13,8 @@ class Structure:
     """A trial's static structure: changing any field recompiles.
 
     mode: the task mode (`tasks.PICK_AND_PLACE` or scripted legs).
-    model: the coordination model (SPEC §7), an entry of `coordination.MODELS`.
-    replan_done_arm: replan an arm whose collision run is with a DONE arm (SPEC §6).
+    model: the coordination model (docs/model.md §7), an entry of `coordination.MODELS`.
+    replan_done_arm: replan an arm whose collision run is with a DONE arm (docs/model.md §6).
     """
 
     mode: int = PICK_AND_PLACE

@@ -2,11 +2,11 @@
 
 | name        | kind                 | what it holds                                             |
 |-------------|----------------------|-----------------------------------------------------------|
-| `SimParams` | traced parameters    | SPEC §2 lengths, tick counts, obstacles, the arm model; the velocity functions (static) |
+| `SimParams` | traced parameters    | docs/model.md §2 lengths, tick counts, obstacles, the arm model; the velocity functions (static) |
 | `Task`      | traced, one trial    | the planned legs as a padded path table, objects, script  |
 | `State`     | traced, one trial    | arm FSMs, the active adjustment, counters, motion cache   |
 
-Enums (`MOVE`/`PAUSE`/`DONE`, `FREE`/`ADJUSTED`, `REQ_*`) and the SPEC tolerances live here
+Enums (`MOVE`/`PAUSE`/`DONE`, `FREE`/`ADJUSTED`, `REQ_*`) and the tolerances of docs/model.md live here
 too, so every stage reads them from one place.
 """
 
@@ -22,9 +22,9 @@ from ..params import RESET_POINTS, Params
 from .arms import ArmModel, PointArms
 from .registry import VELOCITY_FUNCTIONS
 
-ARRIVAL_TOL = 1e-6  # m: an arm within 1 µm of its leg end has arrived (SPEC §6)
-GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (SPEC §5)
-# the radius of the sphere a DONE arm is replanned around (SPEC §6: δc plus 5 mm of clearance)
+ARRIVAL_TOL = 1e-6  # m: an arm within 1 µm of its leg end has arrived (docs/model.md §6)
+GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (docs/model.md §5)
+# the radius of the sphere a DONE arm is replanned around (docs/model.md §6: δc plus 5 mm of clearance)
 DONE_ARM_MARGIN = 0.005  # m
 
 MOVE, PAUSE, DONE = 0, 1, 2
@@ -133,7 +133,7 @@ class State:
     (req_arm) and the size of the volume to plan around. The volume's centre is the other
     arm's position, pos[1 - req_arm], for both kinds (a deadlock's stopped arm, a DONE arm),
     and a suspended trial does not move, so the host reads it there (`runner._requests`)
-    and it has no field. A deadlock's temporary obstacle (SPEC §6) lives only in that
+    and it has no field. A deadlock's temporary obstacle (docs/model.md §6) lives only in that
     request: no later replan and nothing in the loop treat it as an obstacle, so "removed
     by a prediction that finds no run" changes nothing that can be observed.
     """

@@ -1,4 +1,4 @@
-"""Velocity functions (SPEC §6; thesis eqs. 3.9–3.11, 4.2–4.6): how far a slowed arm
+"""Velocity functions (docs/model.md §6; thesis eqs. 3.9–3.11, 4.2–4.6): how far a slowed arm
 moves x ticks after its anchor, as a registry of entries.
 
 A velocity function is one `VelocityFunction` in `VELOCITY_FUNCTIONS`, keyed by the name
