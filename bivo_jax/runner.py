@@ -8,6 +8,10 @@ length nor the batch composition changes any trial's result (docs/model.md §11)
 
 `trace` runs a few trials in the recording mode and returns their full
 trajectories for plots.
+
+`CallLog`, given to `simulate` as `log`, records what the run did: per device call
+the trials running, the rows, loop iterations, trial-ticks advanced and seconds, and
+the host's time moving the batch to the device and results off it (benchmarks).
 """
 
 from __future__ import annotations
@@ -35,6 +39,51 @@ from .tasks import TaskArrays, padded_polylines
 cpu_devices.configure()
 
 PRECISIONS = ("auto", "float32", "float64")
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceCall:
+    """One device call of `simulate`, as a `CallLog` records it."""
+
+    running: int  # trials running at its start
+    rows: int  # batch rows (live trials, finished ones and padding)
+    devices: int  # devices the rows were split over
+    max_skip: int  # quiet ticks fast-forwarded at once (`SimConfig.max_skip`)
+    iterations: int  # loop iterations it ran (split over devices: the most any device ran)
+    trial_ticks: int  # ticks advanced, summed over the rows
+    seconds: float  # from its dispatch until its results were ready
+
+
+@dataclasses.dataclass
+class CallLog:
+    """What `simulate(..., log=CallLog())` did, filled in as it runs.
+
+    With a log every device call runs `batch.run_chunk_counted` and is waited for, and the
+    batch's move to the device is waited for, so that each is timed alone; no row changes.
+    Without one (the default) the runner adds no waits.
+
+    calls: one `DeviceCall` per device call, in order.
+    prepare_s: seconds building the device arrays (parameters, task table, initial state).
+    collect_s: seconds copying final metrics off the device into the results.
+    """
+
+    calls: list = dataclasses.field(default_factory=list)
+    prepare_s: float = 0.0
+    collect_s: float = 0.0
+
+    def run_chunk(self, cfg: batch.SimConfig, sp: SimParams, tasks: Task, state: State, chunk,
+                  max_suspended) -> State:
+        """`batch.run_chunk`, counted and timed into `calls`."""
+        t = np.asarray(state.t, np.int64)
+        running = int(np.sum(np.asarray(state.status) == st.RUNNING))
+        t0 = time.perf_counter()
+        iterations, state = batch.run_chunk_counted(cfg, sp, tasks, state, chunk, max_suspended)
+        iterations = int(iterations)  # waits for the call
+        seconds = time.perf_counter() - t0
+        ticks = int(np.asarray(state.t, np.int64).sum() - t.sum())
+        self.calls.append(DeviceCall(running=running, rows=len(t), devices=cfg.devices, max_skip=cfg.max_skip,
+                                     iterations=iterations, trial_ticks=ticks, seconds=seconds))
+        return state
 
 
 def resolve_precision(precision) -> str:
@@ -260,6 +309,7 @@ def simulate(
     max_waypoints: int = 16,
     devices: Optional[int] = None,
     rows: Optional[int] = None,
+    log: Optional[CallLog] = None,
 ) -> dict[str, np.ndarray]:
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
@@ -274,15 +324,17 @@ def simulate(
     rows: the batch's rows, at least the trials (None: as many as the trials); the rest are
       inert. Batches of different sizes given one `rows` run one compiled program (a
       compile takes seconds on the CPU). No row of the results depends on it.
+    log: a `CallLog` to record every device call and the host's prepare and collect times
+      in (None: nothing recorded, and no waits added). No row depends on it.
     """
     precision = resolve_precision(precision)
     with _x64(precision):
         return _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc,
-                         max_waypoints, devices, rows)
+                         max_waypoints, devices, rows, log)
 
 
 def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc, max_waypoints,
-              devices=None, rows=None):
+              devices=None, rows=None, log=None):
     dtype = jnp.dtype(precision)
     params.validate()
     chunk = batch.auto_schedule()["chunk"] if chunk is None else chunk
@@ -295,7 +347,12 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
                          f"{arrs.n_trials} trials")
     rows = arrs.n_trials if rows is None else int(rows)
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
+    t0 = time.perf_counter()
     sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
+    if log is not None:
+        jax.block_until_ready((sp, tasks, state))
+        log.prepare_s += time.perf_counter() - t0
+    run_chunk = batch.run_chunk if log is None else log.run_chunk
     where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
     cfg, state, tasks, where = _split(cfg, state, tasks, where, devices_for(rows, devices), rows)
     bar = shared(progress) or (Progress.start(arrs.n_trials, desc) if progress else None)
@@ -305,11 +362,11 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
     share = SUSPEND_SHARE or batch.auto_schedule()["suspend_share"]
     overlap = _overlaps(replanner)
     inflight: dict[int, tuple] = {}  # trial position -> (request, its clock, future): planning meanwhile
-    ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
+    ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices, counted=log is not None)
     if bar is not None:
         bar.phase("compiling")  # the first call compiles (unless this program was compiled before)
     while True:
-        state = batch.run_chunk(cfg, sp, tasks, state, chunk, _quotas(cfg.devices, live, where, inflight, share))
+        state = run_chunk(cfg, sp, tasks, state, chunk, _quotas(cfg.devices, live, where, inflight, share))
         if overlap:
             state, tasks = _serve_overlapped(state, tasks, params, replanner, trial_ids, where, inflight)
         else:
@@ -331,7 +388,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
         # (on an accelerator a compile takes seconds, the rest of the stragglers' iterations often less)
         if (len(where) >= COMPACT_MIN and n_live * COMPACT_FACTOR <= len(where)
                 and (ahead is None or not ahead[1].is_alive())):
-            _collect(results, state, where, ~live, arrs.n_trials)
+            _collect(results, state, where, ~live, arrs.n_trials, log)
             keep = np.nonzero(live)[0]
             size, n_dev = _straggler_layout(n_live, devices)
             if ahead is not None and ahead[0] > size:
@@ -343,10 +400,10 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
             live = np.concatenate([live, np.zeros(len(pad), bool)])
             cfg = dataclasses.replace(_straggler_cfg(cfg), devices=n_dev)
             state, tasks = batch.place(state, n_dev), batch.place(tasks, n_dev)
-            ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
+            ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices, counted=log is not None)
     if bar is not None and shared(progress) is None:
         bar.close()
-    _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials)
+    _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials, log)
     return results
 
 
@@ -513,14 +570,15 @@ def _batch_size(n_live: int) -> int:
 
 
 def _precompile_stragglers(cfg: batch.SimConfig, sp: SimParams, tasks: Task, state: State,
-                           chunk: int, devices: Optional[int] = None) -> Optional[tuple[int, threading.Thread, int]]:
-    """Start compiling `batch.run_chunk` for the next compacted batch of this one (see
-    PRECOMPILE_STRAGGLERS): (its size, the compiling thread, its devices), or None. The
-    loop compacts to that size once the thread is done; if its compile failed, the call
-    compiles then."""
+                           chunk: int, devices: Optional[int] = None,
+                           counted: bool = False) -> Optional[tuple[int, threading.Thread, int]]:
+    """Start compiling `batch.run_chunk` (`run_chunk_counted` where `counted`: a `CallLog`'s)
+    for the next compacted batch of this one (see PRECOMPILE_STRAGGLERS): (its size, the
+    compiling thread, its devices), or None. The loop compacts to that size once the thread
+    is done; if its compile failed, the call compiles then."""
     on = PRECOMPILE_STRAGGLERS if PRECOMPILE_STRAGGLERS is not None else batch.auto_schedule()["precompile_stragglers"]
     b = state.t.shape[0]
-    lower = getattr(batch.run_chunk, "lower", None)
+    lower = getattr(batch.run_chunk_counted if counted else batch.run_chunk, "lower", None)
     if not on or lower is None or b < COMPACT_MIN:
         return None
     size, n_dev = _straggler_layout(b // COMPACT_FACTOR, devices)
@@ -555,8 +613,11 @@ def _straggler_cfg(cfg: batch.SimConfig) -> batch.SimConfig:
     return cfg
 
 
-def _collect(results: dict, state: State, where: np.ndarray, rows: np.ndarray, n: int) -> None:
-    """Copy the final metrics of batch rows `rows` into `results` (indexed by trial position)."""
+def _collect(results: dict, state: State, where: np.ndarray, rows: np.ndarray, n: int,
+             log: Optional[CallLog] = None) -> None:
+    """Copy the final metrics of batch rows `rows` into `results` (indexed by trial position);
+    the time it took goes into `log.collect_s`."""
+    t0 = time.perf_counter()
     sel = rows & (where >= 0)
     if not sel.any():
         return
@@ -565,6 +626,8 @@ def _collect(results: dict, state: State, where: np.ndarray, rows: np.ndarray, n
         if k not in results:
             results[k] = np.zeros(n, v.dtype)
         results[k][where[sel]] = v[sel]
+    if log is not None:
+        log.collect_s += time.perf_counter() - t0
 
 
 def final_metrics(state: State) -> dict[str, np.ndarray]:

@@ -123,6 +123,7 @@ class PlanCache:
                 wall_s=float(meta["wall_s"]),
                 planner=meta["planner"],
                 iterations=int(meta["iterations"]),
+                motion_checks=int(meta.get("motion_checks", 0)),
                 cache_hit=True,
                 message=meta["message"],
             )
@@ -148,6 +149,7 @@ class PlanCache:
             "wall_s": float(result.wall_s),
             "planner": result.planner,
             "iterations": int(result.iterations),
+            "motion_checks": int(result.motion_checks),
             "message": result.message,
         }
 

@@ -106,8 +106,10 @@ class _ExactMotionValidator(ob.MotionValidator):
     def __init__(self, si, packed: PackedObstacles, low, high):
         super().__init__(si)
         self._packed, self._low, self._high = packed, low, high
+        self.checks = 0  # motions checked: `PlanResult.motion_checks`
 
     def checkMotion(self, s1, s2):  # noqa: N802 (OMPL's name)
+        self.checks += 1
         b = (s2[0], s2[1], s2[2])
         if not point_in_bounds(b[0], b[1], b[2], self._low, self._high):
             return False
@@ -192,7 +194,7 @@ def plan_path(
         # Cannot happen with the exact validators; never hand out a colliding path.
         warnings.warn(f"OMPL path failed the exact collision check (seed {seed}); reporting no_path")
         result = failure("no_path", "OMPL path failed the exact collision check", wall_s=result.wall_s,
-                         planner=settings.planner, iterations=result.iterations)
+                         planner=settings.planner, iterations=result.iterations, motion_checks=result.motion_checks)
     return result
 
 
@@ -240,10 +242,11 @@ def _solve(s, g, packed, low, high, settings: PlannerSettings, oseed: int, state
 
     if budget.timed_out:
         return failure("timeout", f"wall-time safety net ({settings.max_wall_s} s) hit after {iterations} iterations",
-                       iterations=iterations)
+                       iterations=iterations, motion_checks=motion_validator.checks)
     exact = status.getStatus() == ob.PlannerStatus.EXACT_SOLUTION and pdef.hasExactSolution()
     if not exact:
-        return failure("no_path", f"OMPL: {status.asString()} after {iterations} iterations", iterations=iterations)
+        return failure("no_path", f"OMPL: {status.asString()} after {iterations} iterations", iterations=iterations,
+                       motion_checks=motion_validator.checks)
 
     path = og.PathGeometric(pdef.getSolutionPath())
     if settings.simplify or path.getStateCount() > settings.max_waypoints:
@@ -253,8 +256,8 @@ def _solve(s, g, packed, low, high, settings: PlannerSettings, oseed: int, state
     points[0], points[-1] = s, g
     if len(points) > settings.max_waypoints:
         return failure("too_many_waypoints", f"{len(points)} waypoints > max_waypoints = {settings.max_waypoints}",
-                       iterations=iterations)
-    return PlanResult(path=points, status="ok", iterations=iterations)
+                       iterations=iterations, motion_checks=motion_validator.checks)
+    return PlanResult(path=points, status="ok", iterations=iterations, motion_checks=motion_validator.checks)
 
 
 def _simplify(si, path) -> None:

@@ -199,6 +199,7 @@ class PlanResult:
       planner: "straight" (shortcut), the OMPL planner name, or "" when
         nothing was planned (e.g. an invalid start).
       iterations: termination-condition polls OMPL used (0 without OMPL).
+      motion_checks: segments OMPL asked the motion validator about (0 without OMPL).
       tries: planning attempts used (escape replans; 1 otherwise).
       cache_hit: the answer came from a `PlanCache`.
       message: human-readable detail for failures.
@@ -209,6 +210,7 @@ class PlanResult:
     wall_s: float = 0.0
     planner: str = ""
     iterations: int = 0
+    motion_checks: int = 0
     tries: int = 1
     cache_hit: bool = False
     message: str = ""

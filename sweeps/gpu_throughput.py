@@ -186,55 +186,23 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None, chunk=None) -> 
     import jax
 
     from bivo_jax import batch, bench, runner
-    from bivo_jax import status as st
 
-    calls = []  # per device call: running trials at its start, batch rows, iterations, trial-ticks, seconds
-    original = batch.run_chunk
-
-    def counted(cfg_, sp, tasks, state, *rest):
-        running = int(np.sum(np.asarray(state.status) == st.RUNNING))
-        before = int(np.asarray(state.t, np.int64).sum())
+    log = runner.CallLog()  # every device call, and the host's moves of the batch to the device and off it
+    with bench.serving_timer() as serving, bench.compile_timer() as compiling:
         t0 = time.perf_counter()
-        iters, state = batch.run_chunk_counted(cfg_, sp, tasks, state, *rest)
-        iters = int(iters)  # waits for the call
-        calls.append((running, int(state.t.shape[0]), iters, int(np.asarray(state.t, np.int64).sum()) - before,
-                      time.perf_counter() - t0))
-        return state
-
-    counted.lower = batch.run_chunk_counted.lower  # what `runner._precompile_stragglers` compiles ahead
-    host = {"prepare_s": 0.0, "collect_s": 0.0}  # moving the batch to the device, and results off it
-
-    def timed(name, f):
-        def run(*args, **kwargs):
-            t0 = time.perf_counter()
-            try:
-                return jax.block_until_ready(f(*args, **kwargs))
-            finally:
-                host[name] += time.perf_counter() - t0
-        return run
-
-    originals = (runner._prepare, runner._collect)
-    batch.run_chunk = counted
-    runner._prepare, runner._collect = timed("prepare_s", runner._prepare), timed("collect_s", runner._collect)
-    try:
-        with bench.serving_timer() as serving, bench.compile_timer() as compiling:
-            t0 = time.perf_counter()
-            fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=RETREAT_STRAIGHT, precision=prec, cfg=cfg,
-                                  devices=devices, chunk=chunk)
-            wall = time.perf_counter() - t0
-    finally:
-        batch.run_chunk = original
-        runner._prepare, runner._collect = originals
+        fin = runner.simulate(arrs, p, obstacles=sc.obstacles, replanner=RETREAT_STRAIGHT, precision=prec, cfg=cfg,
+                              devices=devices, chunk=chunk, log=log)
+        wall = time.perf_counter() - t0
+    calls = log.calls
     end = np.asarray(fin["end_tick"], np.int64)
-    log = np.asarray(calls, float).reshape(-1, 5)
     out = {"full_run_s": round(wall, 2), "serve_s": round(serving["s"], 2), "device_calls": len(calls),
-           "prepare_s": round(host["prepare_s"], 2), "collect_s": round(host["collect_s"], 2),
+           "prepare_s": round(log.prepare_s, 2), "collect_s": round(log.collect_s, 2),
            "compile_s": round(compiling["s"], 2),
            "compiles": {k: [n, round(t, 2)] for k, (n, t) in
                         sorted(compiling["by_fun"].items(), key=lambda kv: -kv[1][1])[:8]},
            "suspend_share": runner.SUSPEND_SHARE or batch.auto_schedule()["suspend_share"],
            "straggler_max_skip": runner._straggler_cfg(cfg).max_skip,
-           "device_s": round(float(log[:, 4].sum()), 2), "iterations": int(log[:, 2].sum()),
+           "device_s": round(sum(c.seconds for c in calls), 2), "iterations": sum(c.iterations for c in calls),
            "full_trial_ticks_per_s": float(end.sum()) / wall, "mean_ticks_per_trial": float(end.mean()),
            "max_ticks_per_trial": int(end.max()), "predictions_per_trial": float(np.mean(fin["predictions"])),
            "replans_per_trial": float(np.mean(fin["path_recalculations"])),
@@ -244,8 +212,10 @@ def _full(arrs, p, sc, prec, cfg, log_calls=False, devices=None, chunk=None) -> 
     except Exception:  # CPU backends keep no stats
         pass
     if log_calls:
-        out["calls"] = [{"running": int(r), "rows": int(b), "iterations": int(i), "trial_ticks": int(k), "s": round(t, 3),
-                         "ticks_per_running_iteration": round(k / max(1.0, i * r), 3)} for r, b, i, k, t in log]
+        out["calls"] = [{"running": c.running, "rows": c.rows, "iterations": c.iterations, "trial_ticks": c.trial_ticks,
+                         "s": round(c.seconds, 3),
+                         "ticks_per_running_iteration": round(c.trial_ticks / max(1.0, c.iterations * c.running), 3)}
+                        for c in calls]
     return out
 
 

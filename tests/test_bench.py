@@ -288,12 +288,12 @@ def test_profile_by_scope_gives_op_time_to_the_stages_named_scopes():
 
 
 def test_gpu_throughput_full_run_accounts_for_every_tick():
-    """`sweeps.gpu_throughput`'s full run: the device calls it logs add up to every trial's
-    ticks, each call runs at least as many iterations as any trial advanced, and the
-    counted loop (`batch.run_chunk_counted`) leaves the rows of `runner.simulate` unchanged."""
+    """`sweeps.gpu_throughput`'s full run: the device calls it logs (`runner.CallLog`) add up
+    to every trial's ticks, each call runs at least as many iterations as any trial advanced,
+    and a logged run (`batch.run_chunk_counted`) gives the rows of `runner.simulate` without one."""
     import numpy as np
 
-    from bivo_jax import batch, runner
+    from bivo_jax import runner
     from bivo_jax.params import Params
     from sweeps import gpu_throughput
 
@@ -309,7 +309,16 @@ def test_gpu_throughput_full_run_accounts_for_every_tick():
                             precision="float32")
     assert out["statuses"] == {int(k): int(v) for k, v in zip(*np.unique(plain["status"], return_counts=True))}
     assert np.isclose(out["mean_ticks_per_trial"], plain["end_tick"].mean())
-    assert batch.run_chunk is not None and batch.run_chunk.__name__ == "run_chunk"  # the patch was undone
+    assert {"prepare_s", "collect_s", "device_s", "serve_s", "compile_s"} <= set(out)
+    log = runner.CallLog()
+    logged = runner.simulate(arrs, Params(), obstacles=sc.obstacles, replanner=gpu_throughput.retreat_straight,
+                             precision="float32", log=log)
+    for key, v in plain.items():
+        np.testing.assert_array_equal(logged[key], v, err_msg=key)
+    assert len(log.calls) >= 2 and sum(c.trial_ticks for c in log.calls) == plain["end_tick"].sum()
+    assert log.calls[0].running == log.calls[0].rows == 12 and all(c.devices == 1 for c in log.calls)
+    assert all(c.iterations >= 1 and c.seconds > 0 for c in log.calls)
+    assert log.prepare_s > 0 and log.collect_s > 0
 
 
 def test_stand_in_replanner_answers_many_as_one_by_one():

@@ -49,11 +49,23 @@ def write(tmp_path: Path, text: str, name: str = "c.toml") -> Path:
 
 
 @pytest.fixture
-def no_planner_check(monkeypatch):
-    """Config tests must not depend on the planners package, which another module owns."""
-    import bivo_jax.config as config
+def fake_planners(monkeypatch):
+    """A stand-in `planners` package whose PlannerSettings validates like the real one: config
+    tests do not depend on the planners package (nor on OMPL)."""
 
-    monkeypatch.setattr(config, "check_planner", lambda planner, where: None)
+    @dataclasses.dataclass(frozen=True)
+    class PlannerSettings:
+        planner: str = "RRTstar"
+        max_iterations: int = 5000
+
+        def __post_init__(self):
+            if self.max_iterations < 1:
+                raise ValueError(f"max_iterations = {self.max_iterations!r}: must be >= 1")
+
+    module = types.ModuleType("planners")
+    module.PlannerSettings = PlannerSettings
+    monkeypatch.setitem(sys.modules, "planners", module)
+    return PlannerSettings
 
 
 def test_defaults_without_file():
@@ -66,7 +78,7 @@ def test_defaults_without_file():
         cfg.seed = 1
 
 
-def test_full_file(tmp_path, no_planner_check):
+def test_full_file(tmp_path, fake_planners):
     cfg = load_config(write(tmp_path, FULL))
     assert cfg.params == Params(velocity_function="step", reset_point="last", n_objects=2, max_time=60.0)
     assert isinstance(cfg.params.max_time, float)
@@ -78,7 +90,7 @@ def test_full_file(tmp_path, no_planner_check):
     )
 
 
-def test_overrides_beat_the_file(tmp_path, no_planner_check):
+def test_overrides_beat_the_file(tmp_path, fake_planners):
     path = write(tmp_path, FULL)
     cfg = load_config(
         path,
@@ -153,25 +165,6 @@ def test_readme_config_example_loads(tmp_path):
     assert cfg.scene.to_dict() == DEFAULT_SCENE.to_dict()
     assert {"planner", "max_iterations"} <= set(cfg.planner)
     assert (cfg.n_trials, cfg.seed, cfg.out) == (1000, 0, Path("runs/latest"))
-
-
-@pytest.fixture
-def fake_planners(monkeypatch):
-    """A stand-in `planners` package whose PlannerSettings validates like the real one."""
-
-    @dataclasses.dataclass(frozen=True)
-    class PlannerSettings:
-        planner: str = "RRTstar"
-        max_iterations: int = 5000
-
-        def __post_init__(self):
-            if self.max_iterations < 1:
-                raise ValueError(f"max_iterations = {self.max_iterations!r}: must be >= 1")
-
-    module = types.ModuleType("planners")
-    module.PlannerSettings = PlannerSettings
-    monkeypatch.setitem(sys.modules, "planners", module)
-    return PlannerSettings
 
 
 def test_planner_table_is_checked_against_planner_settings(tmp_path, fake_planners):

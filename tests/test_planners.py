@@ -263,16 +263,9 @@ def test_rewiring_picks_rrtstars_neighbourhood_and_other_planners_ignore_it():
 def test_parent_choice_without_delayed_checks_grows_the_same_tree(monkeypatch):
     """`ompl_backend.DELAY_CC` (OMPL's setDelayCC) changes which motions RRT* checks,
     never the cheapest valid parent it picks: the same paths with it on and off, for both
-    neighbourhoods, while the number of motion checks differs (so the setting reaches OMPL)."""
+    neighbourhoods, while the number of motion checks (`PlanResult.motion_checks`) differs
+    (so the setting reaches OMPL)."""
     obstacles = [TABLE, WALL]
-    checks = {"n": 0}
-    check_motion = ompl_backend._ExactMotionValidator.checkMotion
-
-    def counted(self, s1, s2):
-        checks["n"] += 1
-        return check_motion(self, s1, s2)
-
-    monkeypatch.setattr(ompl_backend._ExactMotionValidator, "checkMotion", counted)
     assert ompl_backend.DELAY_CC is False
     for rewiring in ("k_nearest", "radius"):
         settings = FAST.replace(rewiring=rewiring)
@@ -280,10 +273,10 @@ def test_parent_choice_without_delayed_checks_grows_the_same_tree(monkeypatch):
             found = {}
             for delay in (False, True):
                 monkeypatch.setattr(ompl_backend, "DELAY_CC", delay)
-                checks["n"] = 0
                 res = plan_path(START, GOAL, obstacles, LO, HI, settings, seed=seed)
                 assert_valid_path(res, START, GOAL, obstacles)
-                found[delay] = (digest(res.path), res.iterations, checks["n"])
+                assert res.motion_checks > 0
+                found[delay] = (digest(res.path), res.iterations, res.motion_checks)
             assert found[False][:2] == found[True][:2], (rewiring, seed, found)
             assert found[False][2] != found[True][2], (rewiring, seed, found)
 
@@ -461,6 +454,7 @@ def test_cache_second_call_is_a_bit_identical_hit(tmp_path, monkeypatch):
     second = plan_leg(START, GOAL, [WALL], LO, HI, FAST.replace(max_wall_s=99.0), seed=6, cache=PlanCache(tmp_path))
     assert second.cache_hit and second.status == "ok"
     assert second.path.tobytes() == first.path.tobytes()
+    assert (second.iterations, second.motion_checks) == (first.iterations, first.motion_checks)
     # A different seed is a different key: a miss, so OMPL would be called.
     with pytest.raises(AssertionError, match="cache hit"):
         plan_leg(START, GOAL, [WALL], LO, HI, FAST, seed=7, cache=cache)

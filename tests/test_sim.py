@@ -157,9 +157,10 @@ def test_swapping_the_arms_swaps_nothing_in_the_counts():
 
 def test_straggler_compaction_changes_no_row(trials64, rows500, monkeypatch):
     """Moving the last live trials to a smaller batch (runner.COMPACT_*) leaves every row as
-    it was. Where the next batch's call is compiled ahead (accelerators), a batch keeps its
-    rows while that compile runs, then shrinks to the size compiled (1/COMPACT_FACTOR of its
-    rows), never to a size nobody compiled; without (the CPU), to its live trials' own size."""
+    it was. Without a compile ahead (the CPU) a batch shrinks to its live trials' own size;
+    where the next batch's call is compiled ahead (accelerators), to the size compiled
+    (1/COMPACT_FACTOR of its rows), never to a size nobody compiled. The device calls'
+    rows are read from a `runner.CallLog`."""
     from bivo_jax import runner
 
     ids = np.arange(64)
@@ -167,44 +168,28 @@ def test_straggler_compaction_changes_no_row(trials64, rows500, monkeypatch):
     monkeypatch.setattr(runner, "COMPACT_MIN", 16)
     monkeypatch.setattr(runner, "COMPACT_FACTOR", 2)
 
-    class Compiling:  # a compile ahead that is still running for the first two looks
-        def __init__(self):
-            self.looks = 2
+    def batches(log):  # rows of each batch, in order
+        rows = [c.rows for c in log.calls]
+        return [n for i, n in enumerate(rows) if i == 0 or n != rows[i - 1]]
 
-        def is_alive(self):
-            self.looks -= 1
-            return self.looks >= 0
-
-    ahead = []  # (rows of the batch, size compiled for its stragglers, its thread)
-
-    def precompile(cfg, sp, tasks, state, chunk, devices=None):
-        b = state.t.shape[0]
-        if b < runner.COMPACT_MIN:
-            return None
-        ahead.append((b, runner._batch_size(b // runner.COMPACT_FACTOR), Compiling()))
-        return ahead[-1][1:] + (1,)
-
-    calls, taken = [], []  # rows collected per batch; (rows taken, the compile ahead done then)
-    real_collect, real_take, real_precompile = runner._collect, runner._take_rows, runner._precompile_stragglers
-    monkeypatch.setattr(runner, "_collect", lambda *a: (calls.append(len(a[2])), real_collect(*a))[1])
-    monkeypatch.setattr(runner, "_precompile_stragglers", precompile)
-    monkeypatch.setattr(runner, "_take_rows", lambda s, t, rows: (taken.append((len(rows), ahead[-1][2].looks < 0)),
-                                                                  real_take(s, t, rows))[1])
-    compacted = run(trials64, ids, chunk=500)
-    assert len(calls) >= 3 and calls[1] < 64  # it did shrink the batch, more than once
-    assert all(done for _, done in taken)  # never while the compile ahead was running
-    assert [n for n, _ in taken] == [size for _, size, _ in ahead[: len(taken)]] == [32, 16, 8][: len(taken)]
+    log = runner.CallLog()
+    compacted = run(trials64, ids, chunk=500, log=log)
+    assert len(batches(log)) >= 3 and batches(log)[0] == 64  # it did shrink the batch, more than once
     for key, v in whole.items():
         np.testing.assert_array_equal(compacted[key], v, err_msg=key)
-    monkeypatch.setattr(runner, "_precompile_stragglers", real_precompile)  # the CPU's: none
-    monkeypatch.setattr(runner, "_take_rows", real_take)
+    monkeypatch.setattr(runner, "PRECOMPILE_STRAGGLERS", True)
+    ahead = runner.CallLog()
+    compiled_ahead = run(trials64, ids, chunk=500, log=ahead)
+    sizes = batches(ahead)
+    assert sizes == [64, 32, 16, 8][: len(sizes)] and len(sizes) >= 2, sizes
+    for key, v in whole.items():
+        np.testing.assert_array_equal(compiled_ahead[key], v, err_msg=f"{key}, compiled ahead")
+    monkeypatch.setattr(runner, "PRECOMPILE_STRAGGLERS", None)  # the CPU's: none
     # the accelerators' stragglers: compacted batches fast-forward quiet ticks
-    skips = []
-    real_chunk = batch.run_chunk
-    monkeypatch.setattr(batch, "run_chunk", lambda cfg, *a: (skips.append((a[2].t.shape[0], cfg.max_skip)),
-                                                          real_chunk(cfg, *a))[1])
     monkeypatch.setattr(runner, "STRAGGLER_MAX_SKIP", batch.FAST_FORWARD)
-    fast = run(trials64, ids, chunk=500)
+    log = runner.CallLog()
+    fast = run(trials64, ids, chunk=500, log=log)
+    skips = {(c.rows, c.max_skip) for c in log.calls}
     assert {k for b, k in skips if b == 64} == {1} and {k for b, k in skips if b < 64} == {batch.FAST_FORWARD}
     for key, v in whole.items():
         np.testing.assert_array_equal(fast[key], v, err_msg=f"{key}, stragglers fast-forwarded")
