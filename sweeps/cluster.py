@@ -17,13 +17,19 @@ order (the cluster's size is read again as parts finish, so nodes that join are 
 
 Each worker process turns JAX's persistent compilation cache on (`bivo_jax.xla_cache`, its
 node's `$BIVO_XLA_CACHE_DIR`), so that only the first process of a node compiles a shape.
-Ray is imported only here, and only once a `RayExecutor` is entered: a sweep without `--ray`
-never imports it.
+Ray is imported only here, and only by `check_reachable` or once a `RayExecutor` is entered:
+a sweep without `--ray` never imports it.
+
+Where Ray cannot be used (not installed, or nothing listens at the address within
+`CONNECT_TIMEOUT_S`), `check_reachable` and `RayExecutor` raise `ClusterUnavailable`, which
+`bivo sweep` prints as one line, `error: --ray: <why>`, with exit status 2, before it
+computes anything.
 """
 
 from __future__ import annotations
 
 import functools
+import socket
 from typing import Any, Iterable, Iterator, Mapping
 
 from sweeps import runner
@@ -31,6 +37,45 @@ from sweeps import runner
 MAX_RETRIES = 3
 PLANNER_WORKERS = 1
 IN_FLIGHT = 2
+# Seconds to wait for the head's port to accept a connection before the sweep gives up on it.
+CONNECT_TIMEOUT_S = 5.0
+# Addresses that name no host (`ray.init`): the cluster this machine runs, or a new local one.
+LOCAL_ADDRESSES = ("auto", "local")
+
+
+class ClusterUnavailable(Exception):
+    """Ray cannot run the sweep's parts: it is not installed, or no cluster answers at the address."""
+
+
+def _host_port(address: str) -> tuple[str, int]:
+    """(host, port) of "HOST:PORT", "[IPV6]:PORT" or "ray://HOST:PORT"."""
+    rest = address.split("://", 1)[-1].rstrip("/")
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ClusterUnavailable(f"{address!r} is not a Ray cluster's address (HOST:PORT, or \"auto\")")
+    return host.strip("[]"), int(port)
+
+
+def check_reachable(address: str, timeout_s: float | None = None) -> None:
+    """Raise `ClusterUnavailable` unless Ray imports and, for an address with a host, its port
+    accepts a TCP connection within `timeout_s` (None: `CONNECT_TIMEOUT_S`). Quick, where
+    `ray.init` would wait much longer for an absent cluster."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise ClusterUnavailable("Ray is not installed in this Python (pip install 'bivo_jax[ray]')") from None
+    except Exception as exc:  # noqa: BLE001 - a broken installation: say what broke
+        raise ClusterUnavailable(f"Ray does not import: {type(exc).__name__}: {exc}") from None
+    if address in LOCAL_ADDRESSES:
+        return
+    host, port = _host_port(address)
+    timeout_s = CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except socket.timeout:
+        raise ClusterUnavailable(f"no Ray cluster answers at {address} (no connection within {timeout_s:g} s)") from None
+    except OSError as exc:
+        raise ClusterUnavailable(f"no Ray cluster answers at {address} ({exc.strerror or exc})") from None
 
 
 @functools.cache
@@ -83,10 +128,16 @@ class RayExecutor:
         self._connected = False
 
     def __enter__(self) -> RayExecutor:
+        """Connect (raising `ClusterUnavailable` where Ray cannot be used) and print the cluster."""
+        check_reachable(self.address)
         import ray
 
         if not ray.is_initialized():
-            ray.init(address=None if self.address == "auto" else self.address)
+            try:
+                ray.init(address=None if self.address == "auto" else self.address)
+            except Exception as exc:  # noqa: BLE001 - Ray's errors for a cluster it cannot join vary
+                raise ClusterUnavailable(f"cannot join the Ray cluster at {self.address}: "
+                                         f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
             self._connected = True
         self._task = ray.remote(run_part)
         nodes = sum(1 for node in ray.nodes() if node.get("Alive"))

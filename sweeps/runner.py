@@ -961,18 +961,35 @@ def sweep_main(argv: Sequence[str] | None = None, *, run_cell: RunCell | None = 
     """`bivo sweep FILE.toml [FILE.toml …] [--trials N] [--chunk N] [--out DIR] [--dry-run] …`.
 
     Exit status 0 when every cell is finished, 1 when some failed
-    (`--keep-going`), 2 on a bad sweep file or option.
+    (`--keep-going`), 2 on a bad sweep file or option, or a Ray cluster that cannot be used
+    (`--ray`, `[run] ray`: Ray not installed, nothing answering at the address).
     """
     args = _parser().parse_args(argv)
     try:
         configs = [load_sweep(f, trials=args.trials, chunk=args.chunk, out=args.out) for f in args.files]
+    except ValueError as exc:
+        return _error(exc)
+    # where the parts are computed: None (here), or a Ray cluster's address and what gave it;
+    # a cluster that cannot be used stops the sweep before any output directory is made
+    rays = [(args.ray, "--ray") if args.ray is not None else (config.ray, f"{file}: [run] ray")
+            for file, config in zip(args.files, configs)]
+    cluster = None
+    if not args.dry_run and any(address for address, _ in rays):
+        cluster = importlib.import_module("sweeps.cluster")  # imports no Ray itself
+        for address, where in rays:
+            if address:
+                try:
+                    cluster.check_reachable(address)
+                except cluster.ClusterUnavailable as exc:
+                    return _error(f"{where}: {exc}")
+    try:
         for file, config in zip(args.files, configs):
             if not args.dry_run:
                 check_output_dir(config.out, "--out" if args.out is not None else file)
     except ValueError as exc:
         return _error(exc)
     status = 0
-    for config in configs:
+    for config, (ray, where) in zip(configs, rays):
         if args.dry_run:
             print(f"{config.name}: {len(config.cells)} cells × {config.trials} trials "
                   f"(parts of {config.chunk}) -> {config.out}")
@@ -984,15 +1001,15 @@ def sweep_main(argv: Sequence[str] | None = None, *, run_cell: RunCell | None = 
                     print(f"  {'corrupt':>13}  {path}: {problem}")
             continue
         print(f"{config.name}: {len(config.cells)} cells × {config.trials} trials -> {config.out}", flush=True)
-        ray = args.ray if args.ray is not None else config.ray
         try:
-            with (importlib.import_module("sweeps.cluster").RayExecutor(ray, run_cell=run_cell) if ray
-                  else contextlib.nullcontext()) as executor:
+            with (cluster.RayExecutor(ray, run_cell=run_cell) if ray else contextlib.nullcontext()) as executor:
                 result = run_sweep(config, run_cell=run_cell, progress=not args.no_progress,
                                    keep_going=args.keep_going, executor=executor)
         except SweepError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
+        except (cluster.ClusterUnavailable if cluster else ()) as exc:
+            return _error(f"{where}: {exc}")
         rate = f", {result.trials_per_s:.1f} trials/s" if result.trials_computed else ""
         print(f"{config.name}: {result.computed} cells computed, {result.finished_before} already finished, "
               f"{len(result.failed)} failed; {result.trials_computed} trials in {result.elapsed_s:.1f} s{rate}")

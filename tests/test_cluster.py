@@ -102,6 +102,66 @@ def test_a_local_sweep_never_imports_ray(tmp_path):
     subprocess.run([sys.executable, "-c", script], cwd=REPO, check=True, timeout=120)
 
 
+def free_port() -> int:
+    """A loopback port nobody listens on (bound, then let go)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def one_file_sweep(tmp_path, run_table: str = "") -> Path:
+    toml = tmp_path / "s.toml"
+    toml.write_text(f'[sweep]\nname = "l"\ntrials = 4\nchunk = 2\nout = "{tmp_path / "out"}"\n'
+                    f'[grid]\nscenario = "double_intersection"\n{run_table}')
+    return toml
+
+
+def test_an_address_nobody_listens_on_is_one_error_line(tmp_path, capsys, monkeypatch):
+    """`--ray HOST:PORT` where no cluster answers: `error: --ray: <why>`, exit status 2, within
+    `CONNECT_TIMEOUT_S`, and nothing computed; `[run] ray` is named with its file."""
+    import time
+
+    pytest.importorskip("ray")
+    toml = one_file_sweep(tmp_path)
+    for address, timeout in ((f"127.0.0.1:{free_port()}", 0.5), ("nowhere", 0.5)):
+        monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", timeout)
+        t0 = time.perf_counter()
+        status = runner.sweep_main([str(toml), "--ray", address, "--no-progress"], run_cell=synthetic_run_cell)
+        assert status == 2 and time.perf_counter() - t0 < timeout + 5.0
+        out, err = capsys.readouterr()
+        assert err.count("\n") == 1 and err.startswith("error: --ray: ") and "Traceback" not in err, err
+        assert (address if address != "nowhere" else "'nowhere'") in err and out == "", (out, err)
+        assert not (tmp_path / "out").exists()  # no output directory made either
+    port = free_port()
+    toml = one_file_sweep(tmp_path, f'[run]\nray = "127.0.0.1:{port}"\n')
+    assert runner.sweep_main([str(toml), "--no-progress"], run_cell=synthetic_run_cell) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {toml}: [run] ray: no Ray cluster answers at 127.0.0.1:{port}"), err
+    with pytest.raises(cluster.ClusterUnavailable, match="no Ray cluster answers"):
+        with cluster.RayExecutor(f"127.0.0.1:{port}"):
+            pass
+
+
+def test_ray_not_installed_is_one_error_line(tmp_path):
+    """`--ray` in a Python without Ray: `error: --ray: Ray is not installed …`, exit status 2,
+    no traceback, nothing computed (Ray made unimportable in a process of its own)."""
+    toml = one_file_sweep(tmp_path)
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["ray"] = None  # `import ray` raises ImportError
+        from sweeps.runner import sweep_main
+        from sweeps.synthetic import synthetic_run_cell
+        sys.exit(sweep_main([{str(toml)!r}, "--ray", "--no-progress"], run_cell=synthetic_run_cell))
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.splitlines() == ["error: --ray: Ray is not installed in this Python "
+                                        "(pip install 'bivo_jax[ray]')"], proc.stderr
+    assert proc.stdout == "" and not (tmp_path / "out").exists()
+
+
 # ---- on the cluster ---------------------------------------------------------------------------------
 
 
