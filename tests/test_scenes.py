@@ -152,7 +152,7 @@ def _first_search(mode, one, task, sp):
     once for every scene of one shape: the scenes are arguments, not constants."""
     from bivo_jax.core.bookkeeping import bookkeeping
     from bivo_jax.core.predict import collision_run
-    from bivo_jax.core.types import Structure
+    from bivo_jax.core.structure import Structure
 
     return collision_run(bookkeeping(Structure(mode=mode), sp, task, one), task, sp)
 
