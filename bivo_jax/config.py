@@ -4,7 +4,7 @@ A config file has up to five tables, each optional:
 
 | table       | becomes                        | keys                                   |
 |-------------|--------------------------------|----------------------------------------|
-| `[params]`  | `bivo_jax.params.Params`       | any `Params` field (SPEC §2)           |
+| `[params]`  | `bivo_jax.params.Params`       | any `Params` field (docs/model.md §2)           |
 | `[scene]`   | `bivo_jax.scene.Scene`         | see `Scene.from_mapping`               |
 | `[planner]` | `planners.PlannerSettings`     | passed through as a dict               |
 | `[arms]`    | `arms_config.ArmsConfig`       | model, file, ports, prediction,        |
@@ -13,7 +13,9 @@ A config file has up to five tables, each optional:
 |             |                                | batch_size, chunk_ticks, devices       |
 
 Everything is validated here, on the host, before anything compiles: an unknown
-table or key, or a bad value, raises a `ValueError` that names it and the file.
+table or key, or a bad value, raises a `ValueError` that names it and the file;
+so does a scene whose object box cannot hold `n_objects` objects
+(`scene.check_placeable`).
 `planners` (and so OMPL) is imported only by `RunConfig.planner_settings()` and
 by the key check of `[planner]`, never at import time.
 """
@@ -27,7 +29,7 @@ from typing import Any, Mapping
 from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.io import load_toml
 from bivo_jax.params import Params
-from bivo_jax.scene import DEFAULT_SCENE, Scene
+from bivo_jax.scene import DEFAULT_SCENE, Scene, check_placeable
 
 TABLES = ("params", "scene", "planner", "run", "arms")
 RUN_KEYS = ("n_trials", "seed", "out", "workers", "batch_size", "chunk_ticks", "devices")
@@ -42,7 +44,7 @@ class RunConfig:
       scene: the workspace.
       planner: keyword arguments for `planners.PlannerSettings` (may be empty).
       arms: the arm model (`[arms]`; default point arms).
-      n_trials: number of trials, indices 0 … n_trials-1 (SPEC §11).
+      n_trials: number of trials, indices 0 … n_trials-1 (docs/model.md §11).
       seed: sweep seed; every random draw derives from (seed, trial index).
       out: output directory.
       workers: host planning processes; None lets the runner choose.
@@ -151,7 +153,7 @@ def load_config(
 
     Each override mapping is merged over the file's table of the same name, so
     an override wins; keys whose value is None are ignored (an option not
-    given). Without a file, defaults are used (SPEC §2, the default scene).
+    given). Without a file, defaults are used (docs/model.md §2, the default scene).
 
     Raises:
       ValueError naming the file (or "overrides") and the offending table, key
@@ -184,6 +186,11 @@ def load_config(
         built_scene = Scene.from_mapping(scene_values) if scene_values else DEFAULT_SCENE
     except (ValueError, TypeError, KeyError) as exc:
         raise ValueError(f"{where}: [scene] {exc}") from None
+
+    try:
+        check_placeable(built_scene, built_params.n_objects, run_values["seed"], run_values["n_trials"])
+    except ValueError as exc:
+        raise ValueError(f"{where}: [params] {exc}") from None
 
     planner_values = merged("planner", planner)
     check_planner(planner_values, where)

@@ -1,9 +1,12 @@
 """`bivo report`: sweep results -> a Markdown and an HTML report beside the thesis' numbers.
 
-    bivo report RESULTS_DIR [--out docs/report] [--title TITLE] [--resamples N] [--seed S]
+    bivo report RESULTS_DIR [--out DIR] [--title TITLE] [--resamples N] [--seed S]
 
 reads every finished sweep cell under RESULTS_DIR (`sweeps.load_results`) and
-writes into `--out`:
+writes into `--out` (default: a new directory `runs/reports/<UTC time>`, so that no
+earlier report is overwritten unless asked). RESULTS_DIR without a finished
+cell, or with one whose file is unreadable or fails its checksum, is refused
+with an `error:` line naming it (exit status 2).
 
 | file          | what                                                              |
 |---------------|-------------------------------------------------------------------|
@@ -20,7 +23,7 @@ Sections appear when their data exists and say so when it does not:
 | Table 4.4.1            | pick_and_place, every parameter at its default, one group per model |
 | Stress scenarios       | double_intersection (with `category`), common_goal, deadlock        |
 | Sensitivity            | pick_and_place, defaults except n_objects and collision_distance    |
-| Velocity functions     | none (SPEC §6 formulas, default parameters)                         |
+| Velocity functions     | none (docs/model.md §6 formulas, default parameters)                         |
 | 3D trace               | `trace.npz` (or `*trace*.npz`) in RESULTS_DIR, see `TRACE_KEYS`     |
 
 Statistics (`bivo_jax.stats`): mean ± sd, percentile bootstrap 95 % CI of the
@@ -45,10 +48,10 @@ import numpy as np
 import pandas as pd
 
 from bivo_jax import stats
-from bivo_jax.io import atomic_write_text
+from bivo_jax.io import atomic_write_text, check_output_dir
 from bivo_jax.params import Params
 
-# ---- the thesis' numbers (SPEC §9, §10; thesis tables 4.2.4, 4.3.2, 4.3.4, 4.3.6, 4.4.1) ----------
+# ---- the thesis' numbers (docs/model.md §9, §10; thesis tables 4.2.4, 4.3.2, 4.3.4, 4.3.6, 4.4.1) ----------
 #
 # (mean, ±) as printed, 20 trials each. The thesis never says whether ± is a
 # standard deviation or a standard error; for the 0/1 unresolved-deadlock
@@ -543,7 +546,7 @@ def section_overview(ctx: Context) -> None:
     ctx.doc.para(
         f"{len(df):,} trials from {len(ctx.cells)} finished cells under `{ctx.results_dir}` "
         f"(last cell finished {max(finished) if finished else 'unknown'}). Every completion time counts all "
-        "trials: a trial that does not end `ok` reports the time it ended at (SPEC §8). `collisions` is "
+        "trials: a trial that does not end `ok` reports the time it ended at (docs/model.md §8). `collisions` is "
         "arm-arm plus arm-environment collision episodes. ± is one standard deviation; CI is the 95 % "
         f"percentile bootstrap interval of the mean ({ctx.n_resamples} resamples, seed {ctx.seed}). The thesis "
         f"ran {THESIS_REFERENCE['trials']} trials per condition."
@@ -723,7 +726,7 @@ def section_table_4_4_1(ctx: Context) -> None:
                            "thesis": f"{100 * THESIS_REFERENCE['task_error_reduction_vs'][key]:.2f} %",
                            "ours": f"{100 * (1 - te_vo['mean'] / te_o['mean']):.2f} %"})
     if ratios:
-        doc.table(pd.DataFrame(ratios), "Ratios (the shape a reproduction must show, SPEC §10):")
+        doc.table(pd.DataFrame(ratios), "Ratios (the shape a reproduction must show, docs/model.md §10):")
 
     bar_metrics = ["completion_time_s", "velocity_adjustments", "emergency_stops", "unresolved_deadlocks",
                    "collisions", "task_error"]
@@ -907,8 +910,8 @@ def section_sensitivity(ctx: Context) -> None:
     metrics = ["completion_time_s", "collisions", "task_error", "unresolved_deadlocks", "emergency_stops"]
     summary = ctx.summary(rows, metrics, by)
     doc.para(
-        "The thesis' text says two objects per trial, its code six (SPEC §1); it never defines when two point "
-        "arms collide (SPEC §2). `collision_distance` changes only what is counted, not how the arms move."
+        "The thesis' text says two objects per trial, its code six (docs/model.md §1); it never defines when two point "
+        "arms collide (docs/model.md §2). `collision_distance` changes only what is counted, not how the arms move."
     )
     cds = sorted(rows["collision_distance"].unique())
     objs = sorted(rows["n_objects"].unique())
@@ -991,7 +994,7 @@ def section_velocity_profiles(ctx: Context, mu: float = 0.05) -> None:
     ctx.doc.para(
         f"Distance d(x) and speed of the slowed arm for a collision point μ = {1000 * mu:g} mm ahead, default "
         f"parameters (v0 = {p.v0} m/s, τ = {p.tau} s, step speed {p.step_speed} m/s, natlog m = {p.m}), from the "
-        "formulas of SPEC §6. It reaches μ after "
+        "formulas of docs/model.md §6. It reaches μ after "
         + ", ".join(f"{arrivals[f]:.3f} s ({f})" for f in VELOCITY_ORDER)
         + "; the step function does not stop by itself."
     )
@@ -1101,7 +1104,7 @@ def section_differences(ctx: Context) -> None:
     differ = [f for f in ctx.findings if f.agrees is False]
     open_ = len(ctx.findings) - agree - len(differ)
     doc.para(
-        f"SPEC §10: what a reproduction must show is the shape — orderings, ratios, zeros — not the absolute "
+        f"docs/model.md §10: what a reproduction must show is the shape — orderings, ratios, zeros — not the absolute "
         f"times, which depend on details the thesis leaves out. Of {len(ctx.findings)} thesis claims checked "
         f"here, {agree} agree{f', {open_} ' + ('is' if open_ == 1 else 'are') + ' only reported' if open_ else ''} "
         f"and {len(differ)} "
@@ -1241,9 +1244,24 @@ SECTIONS = (
 # ---- entry points ---------------------------------------------------------------------------------
 
 
+DEFAULT_REPORTS = Path("runs") / "reports"
+
+
+def fresh_report_dir(parent: Path = DEFAULT_REPORTS) -> Path:
+    """A directory that does not exist yet under `parent`, named by the UTC time."""
+    import datetime
+
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%d-%H%M%S")
+    path, n = parent / stamp, 1
+    while path.exists():
+        n += 1
+        path = parent / f"{stamp}-{n}"
+    return path
+
+
 def build_report(
     results_dir: str | Path,
-    out: str | Path = "docs/report",
+    out: str | Path | None = None,
     *,
     title: str = "bivo_jax: the thesis' experiments reproduced",
     n_resamples: int = stats.DEFAULT_RESAMPLES,
@@ -1253,15 +1271,23 @@ def build_report(
 ) -> dict[str, Path]:
     """Write report.md, report.html and the figures for the results under `results_dir`.
 
-    `df` replaces the rows read from `results_dir` (its cell and sweep
-    manifests are still read there). `discussion`: a Markdown file inserted
-    verbatim as the report's "Discussion" section. Returns {"markdown", "html", "figures"}.
+    `out`: None for a new directory (`fresh_report_dir`). `df` replaces the rows
+    read from `results_dir` (its cell and sweep manifests are still read there).
+    `discussion`: a Markdown file inserted verbatim as the report's "Discussion"
+    section. Returns {"markdown", "html", "figures"}.
+
+    Raises ValueError naming `results_dir` when it holds no finished cell, and
+    `sweeps.SweepError` naming a cell file that is unreadable or fails its checksum,
+    before anything is written.
     """
     from sweeps.runner import load_cells, load_results, load_sweeps
 
-    results_dir, out = Path(results_dir), Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    results_dir = Path(results_dir)
     rows = load_results(results_dir) if df is None else df
+    if rows.empty:
+        raise ValueError(f"{results_dir}: no finished sweep cell here (run `bivo sweep FILE.toml` first)")
+    out = Path(out) if out is not None else fresh_report_dir()
+    out.mkdir(parents=True, exist_ok=True)
     ctx = Context(df=prepare(rows), out=out, doc=Document(title), results_dir=results_dir,
                   cells=load_cells(results_dir), sweeps=load_sweeps(results_dir), n_resamples=n_resamples, seed=seed,
                   discussion=Path(discussion) if discussion is not None else None)
@@ -1279,7 +1305,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bivo report",
                                      description="Turn sweep results into a Markdown and an HTML report.")
     parser.add_argument("results", metavar="RESULTS_DIR", help="directory of sweep results (searched recursively)")
-    parser.add_argument("--out", default="docs/report", metavar="DIR", help="output directory (default docs/report)")
+    parser.add_argument("--out", metavar="DIR",
+                        help=f"output directory (default: a new one under {DEFAULT_REPORTS}/, named by the time)")
     parser.add_argument("--title", default="bivo_jax: the thesis' experiments reproduced", help="report title")
     parser.add_argument("--resamples", type=int, default=stats.DEFAULT_RESAMPLES, metavar="N",
                         help=f"bootstrap resamples (default {stats.DEFAULT_RESAMPLES})")
@@ -1303,8 +1330,16 @@ def report_main(argv: Sequence[str] | None = None) -> int:
     if args.discussion is not None and not Path(args.discussion).is_file():
         print(f"error: --discussion {args.discussion}: no such file", file=sys.stderr)
         return 2
-    paths = build_report(results, args.out, title=args.title, n_resamples=args.resamples, seed=args.seed,
-                         discussion=args.discussion)
+    from sweeps.runner import SweepError
+
+    try:
+        if args.out is not None:
+            check_output_dir(args.out, "--out")
+        paths = build_report(results, args.out, title=args.title, n_resamples=args.resamples, seed=args.seed,
+                             discussion=args.discussion)
+    except (ValueError, SweepError) as exc:
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
     print(f"wrote {paths['markdown']}, {paths['html']} and {len(paths['figures'])} figures")
     return 0
 

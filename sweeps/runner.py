@@ -26,6 +26,10 @@ max_iterations = 5000
 [arms]                      # the arm model, fixed for every cell (docs/arms.md; default point arms)
 model = "mjx"
 prediction = "capsule"
+
+[run]                       # optional
+ray = "auto"                # compute the parts on a Ray cluster: "auto" or its address
+                            # (`sweeps.cluster`; `bivo sweep --ray [ADDRESS]` overrides it)
 ```
 
 A grid value that is not a list is one value. A key may be in [grid] or in
@@ -57,15 +61,18 @@ simulator makes existing cells stale: use a new `out`.
 | `sweeps/<name>.json`                   | the sweep: its file, cells and runs (wall times)   |
 
 Every file is written to a temporary file in its directory and renamed into
-place, and a cell's manifest is written last: a cell is finished exactly when
+place, and a cell's manifest is written last (with the SHA-256 of its Parquet
+file; parts carry Parquet page checksums): a cell is finished exactly when
 its manifest says so, with at least the trials asked for (a cell is never
 shrunk: a sweep asking 2,000 trials of a cell another sweep ran with 10,000
 uses all 10,000; one asking more extends it). A rerun skips finished cells
 and the parts already written, so a killed sweep resumes without losing or
-duplicating a row (rows are deterministic per (spec, trial), SPEC §11). Part
+duplicating a row (rows are deterministic per (spec, trial), docs/model.md §11). Part
 files are kept after consolidation (a run with more trials reuses them when
-the chunk is the same). One sweep process at a time per `out` (a lock file
-says so).
+the chunk is the same). A part or a finished cell that is unreadable or fails
+its checksum counts as not computed: `--dry-run` lists it as corrupt, a rerun
+names it and computes it again, and `load_results` refuses it by name. One
+sweep process at a time per `out` (a lock file says so).
 """
 
 from __future__ import annotations
@@ -84,18 +91,20 @@ import re
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
 from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.config import check_planner
-from bivo_jax.io import atomic_write, atomic_write_text, load_toml
+from bivo_jax.io import atomic_write, atomic_write_text, check_output_dir, load_toml
 from bivo_jax.params import FIELD_KINDS, Params, coerce_value
+from bivo_jax.progress import Progress
 
-TABLES = ("sweep", "grid", "params", "planner", "arms")
+TABLES = ("sweep", "grid", "params", "planner", "arms", "run")
 SWEEP_KEYS = ("name", "description", "trials", "chunk", "out")
+RUN_KEYS = ("ray",)
 SPECIAL_KEYS = ("model", "scenario", "seed")
 SPECIAL_DEFAULTS = {"model": "vo", "scenario": "pick_and_place", "seed": 0}
 DEFAULT_TRIALS = 10_000
@@ -223,6 +232,7 @@ class SweepConfig:
     cells: tuple[Cell, ...]
     source: str = "<mapping>"
     document: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    ray: str | None = None  # [run] ray: a Ray cluster's address, or "auto" (`sweeps.cluster`)
 
 
 def _known_names(kind: str) -> tuple[str, ...] | None:
@@ -239,7 +249,7 @@ def _known_names(kind: str) -> tuple[str, ...] | None:
 
 
 def scenario_defaults(scenario: str) -> dict[str, Any]:
-    """Parameter values a scenario changes (`bivo_jax.scenarios.SCENARIO_PARAMS`, SPEC §9), if known."""
+    """Parameter values a scenario changes (`bivo_jax.scenarios.SCENARIO_PARAMS`, docs/model.md §9), if known."""
     try:
         from bivo_jax.scenarios import SCENARIO_PARAMS
     except Exception:
@@ -288,6 +298,13 @@ def sweep_from_mapping(
     out_dir = out if out is not None else sweep.get("out", DEFAULT_OUT)
     if not isinstance(out_dir, (str, os.PathLike)) or str(out_dir) == "":
         raise ValueError(f"{where}: out = {out_dir!r}: must be a directory path")
+    run = dict(document.get("run", {}))
+    for key in run:
+        if key not in RUN_KEYS:
+            raise ValueError(f"{where}: unknown key {key!r} in [run]; known keys: {', '.join(RUN_KEYS)}")
+    ray = run.get("ray")
+    if ray is not None and (not isinstance(ray, str) or not ray.strip()):
+        raise ValueError(f"{where}: ray = {ray!r}: must be \"auto\" or a Ray cluster's address")
 
     grid = dict(document.get("grid", {}))
     fixed = dict(document.get("params", {}))
@@ -349,7 +366,7 @@ def sweep_from_mapping(
         cells.append(cell)
     return SweepConfig(
         name=name, description=description, trials=n_trials, chunk=n_chunk, out=Path(out_dir),
-        cells=tuple(cells), source=where, document=json.loads(json.dumps(document, default=str)),
+        cells=tuple(cells), source=where, document=json.loads(json.dumps(document, default=str)), ray=ray,
     )
 
 
@@ -393,9 +410,48 @@ def _write_parquet(path: Path, df: pd.DataFrame, meta: Mapping[str, Any] | None 
             schema_meta = dict(table.schema.metadata or {})
             schema_meta[PART_META_KEY] = json.dumps(meta).encode()
             table = table.replace_schema_metadata(schema_meta)
-        pq.write_table(table, tmp)
+        pq.write_table(table, tmp, write_page_checksum=True)  # verified on read: `part_problem`
 
     return atomic_write(path, write, make_parents=True)
+
+
+def _read_parquet(path: Path) -> pd.DataFrame:
+    """A Parquet file's rows, its page checksums (where written) verified."""
+    import pyarrow.parquet as pq
+
+    return pq.read_table(path, page_checksum_verification=True).to_pandas()
+
+
+def _unreadable(exc: Exception) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"[:200]
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def part_problem(path: Path, cell: Cell, lo: int, hi: int) -> str | None:
+    """Why the part file of trials [lo, hi) of `cell` is not usable (missing, unreadable,
+    a checksum that fails, other trials or another cell than its name says), or None."""
+    import pyarrow as pa
+
+    if not Path(path).exists():
+        return "missing"
+    try:
+        meta = part_metadata(path)
+        trial = _read_parquet(path)["trial"].to_numpy()
+    except (OSError, ValueError, KeyError, pa.ArrowException) as exc:
+        return f"unreadable ({_unreadable(exc)})"
+    if (meta.get("cell_id"), meta.get("lo"), meta.get("hi")) != (cell.cell_id, lo, hi):
+        return f"written for {meta.get('cell_id')} trials [{meta.get('lo')}, {meta.get('hi')})"
+    if not np.array_equal(trial, np.arange(lo, hi)):
+        return f"holds {len(trial)} rows, not trials {lo} … {hi - 1}"
+    return None
+
+
+def _warn_corrupt(path: Path, problem: str) -> None:
+    print(f"warning: {path}: {problem}; computing it again", file=sys.stderr, flush=True)
 
 
 def part_metadata(path: str | os.PathLike) -> dict:
@@ -444,25 +500,65 @@ def part_path(out: Path, cell: Cell, lo: int, hi: int) -> Path:
     return Path(out) / cell.cell_id / f"part-{lo}-{hi}.parquet"
 
 
+def cell_problem(manifest: Mapping[str, Any], parquet: Path) -> str | None:
+    """Why a finished cell's Parquet file does not match its manifest (missing, another
+    SHA-256 than the manifest records, unreadable, another row count), or None."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not Path(parquet).exists():
+        return "missing"
+    digest = manifest.get("sha256")
+    try:
+        if digest is not None:
+            return None if _sha256(parquet) == digest else "its SHA-256 is not the one its manifest records"
+        rows = pq.read_metadata(parquet).num_rows  # a manifest written before checksums
+    except (OSError, ValueError, pa.ArrowException) as exc:
+        return f"unreadable ({_unreadable(exc)})"
+    return None if rows == manifest.get("rows") else f"holds {rows} rows, its manifest {manifest.get('rows')}"
+
+
+def _finished_manifest(out: Path, cell: Cell, trials: int) -> dict | None:
+    """The manifest of `cell` when it is consolidated with at least `trials` trials."""
+    manifest = _read_json(cell_paths(out, cell)["manifest"])
+    ok = (manifest is not None and manifest.get("format") == CELL_FORMAT and manifest.get("cell_id") == cell.cell_id
+          and isinstance(manifest.get("trials"), int) and manifest["trials"] >= trials)
+    return manifest if ok else None
+
+
 def cell_finished(out: Path, cell: Cell, trials: int) -> bool:
-    """Whether `cell` is consolidated with at least `trials` trials (a cell is never shrunk)."""
-    paths = cell_paths(out, cell)
-    manifest = _read_json(paths["manifest"])
-    return (
-        manifest is not None
-        and manifest.get("format") == CELL_FORMAT
-        and manifest.get("cell_id") == cell.cell_id
-        and isinstance(manifest.get("trials"), int)
-        and manifest["trials"] >= trials
-        and paths["parquet"].exists()
-    )
+    """Whether `cell` is consolidated with at least `trials` trials (a cell is never shrunk)
+    and its Parquet file is the one its manifest describes (`cell_problem`)."""
+    manifest = _finished_manifest(out, cell, trials)
+    return manifest is not None and cell_problem(manifest, cell_paths(out, cell)["parquet"]) is None
+
+
+def corrupt_files(out: Path, cell: Cell, trials: int, chunk: int) -> list[tuple[Path, str]]:
+    """The files of `cell` that exist but cannot be used (`cell_problem`, `part_problem`),
+    with why; a rerun computes them again."""
+    bad = []
+    manifest = _finished_manifest(out, cell, trials)
+    if manifest is not None:
+        parquet = cell_paths(out, cell)["parquet"]
+        problem = cell_problem(manifest, parquet)
+        if problem is None:
+            return []
+        bad.append((parquet, problem))
+    for lo, hi in part_ranges(trials, chunk):
+        path = part_path(out, cell, lo, hi)
+        problem = part_problem(path, cell, lo, hi)
+        if problem not in (None, "missing"):
+            bad.append((path, problem))
+    return bad
 
 
 def cell_progress(out: Path, cell: Cell, trials: int, chunk: int) -> tuple[int, int]:
-    """(trials of the first `trials` already computed, trials) for one cell."""
+    """(trials of the first `trials` already computed, trials) for one cell; a part that
+    is unreadable or fails its checksum is not computed."""
     if cell_finished(out, cell, trials):
         return trials, trials
-    done = sum(hi - lo for lo, hi in part_ranges(trials, chunk) if part_path(out, cell, lo, hi).exists())
+    done = sum(hi - lo for lo, hi in part_ranges(trials, chunk)
+               if part_problem(part_path(out, cell, lo, hi), cell, lo, hi) is None)
     return done, trials
 
 
@@ -506,7 +602,7 @@ def consolidate_cell(out: Path, cell: Cell, trials: int, chunk: int, extra: Mapp
     frames, parts = [], []
     for lo, hi in part_ranges(trials, chunk):
         path = part_path(out, cell, lo, hi)
-        frames.append(pd.read_parquet(path))
+        frames.append(_read_parquet(path))
         meta = part_metadata(path)
         parts.append({"lo": lo, "hi": hi, "wall_s": meta.get("wall_s"), "written_at": meta.get("written_at")})
     df = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
@@ -516,6 +612,7 @@ def consolidate_cell(out: Path, cell: Cell, trials: int, chunk: int, extra: Mapp
     df = _spec_columns(df, cell)
     paths["manifest"].unlink(missing_ok=True)
     _write_parquet(paths["parquet"], df)
+    digest = _sha256(paths["parquet"])
     wall = [p["wall_s"] for p in parts if isinstance(p["wall_s"], (int, float))]
     manifest = {
         "format": CELL_FORMAT,
@@ -525,6 +622,7 @@ def consolidate_cell(out: Path, cell: Cell, trials: int, chunk: int, extra: Mapp
         "trials": trials,
         "chunk": chunk,
         "rows": int(len(df)),
+        "sha256": digest,
         "parts": parts,
         "compute_wall_s": float(sum(wall)) if wall else None,
         "finished_at": _utc_now(),
@@ -544,47 +642,140 @@ def _resolve_run_cell(run_cell: RunCell | None) -> RunCell:
     return fn
 
 
-def compute_cell(
+Part = tuple[Cell, int, int]  # trials [lo, hi) of one cell
+# What an executor gives back for a part: (rows, wall_s, machine or None), or the exception it raised.
+Outcome = tuple[pd.DataFrame, float, str | None] | Exception
+
+
+def compute_part(run_cell: RunCell, cell: Cell, lo: int, hi: int, progress: Any = False) -> tuple[pd.DataFrame, float]:
+    """Trials [lo, hi) of `cell`: run_cell's rows, checked (`_check_part`), and its wall time.
+
+    What every executor runs for a part, wherever it runs.
+    """
+    start = time.perf_counter()
+    df = run_cell(dict(cell.spec, params=dict(cell.spec["params"]), planner=dict(cell.spec["planner"])),
+                  trial_range=(lo, hi), progress=progress)
+    wall = time.perf_counter() - start
+    return _check_part(df, cell, lo, hi), wall
+
+
+def write_part(out: Path, cell: Cell, lo: int, hi: int, df: pd.DataFrame, wall: float) -> Path:
+    """Write the rows of trials [lo, hi) of `cell` atomically, with their compute time (the sweep's
+    process does this, wherever the part was computed)."""
+    return _write_parquet(part_path(out, cell, lo, hi), df,
+                          meta={"cell_id": cell.cell_id, "lo": lo, "hi": hi, "wall_s": wall, "written_at": _utc_now()})
+
+
+class LocalExecutor:
+    """Computes parts in this process, one after another, in the order they come (the default
+    executor; `sweeps.cluster.RayExecutor` computes them on a Ray cluster)."""
+
+    def __init__(self, run_cell: RunCell | None = None, inner_progress: Any = False):
+        self.run_cell, self.inner_progress = run_cell, inner_progress
+
+    def map(self, parts: Iterable[Part]) -> Iterator[tuple[Part, Outcome]]:
+        """Each part with its outcome, in turn; a part is taken from `parts` only once the one
+        before it is done."""
+        fn = None
+        for cell, lo, hi in parts:
+            fn = fn or _resolve_run_cell(self.run_cell)
+            try:
+                outcome = (*compute_part(fn, cell, lo, hi, self.inner_progress), None)
+            except Exception as exc:
+                outcome = exc
+            yield (cell, lo, hi), outcome
+
+
+def compute_cells(
     out: Path,
-    cell: Cell,
+    cells: Sequence[Cell],
     trials: int,
     chunk: int,
     *,
-    run_cell: RunCell | None = None,
+    executor: Any = None,
     on_part: Callable[[int], None] | None = None,
-    inner_progress: bool = False,
+    on_cell: Callable[[Cell], None] | None = None,
+    keep_going: bool = False,
     sweep: str | None = None,
-) -> str:
-    """Compute the missing parts of one cell, then consolidate it.
+    result: SweepResult | None = None,
+) -> SweepResult:
+    """Compute the missing parts of `cells` through `executor` (default `LocalExecutor()`; its
+    `map(parts)` is a generator of (part, `Outcome`), closed once done or on an error), write
+    each part here as it comes back, in whatever order, and consolidate a cell once all its parts
+    are written.
 
-    Returns "finished" (nothing to do), or "computed". `on_part(n)` is called
-    after each new part with its trial count.
+    Counts the cells finished before, computed and failed into `result` (a new one unless
+    given), also when an error ends the computation, and returns it. A part that fails raises
+    a SweepError naming its cell and trials, or with keep_going fails its cell (its later parts
+    are not started; the parts written stay, so a rerun resumes).
+    `on_part(n)` is called after each part written, with its trial count; `on_cell(cell)` when
+    the first part of a cell is handed to the executor.
     """
-    if cell_finished(out, cell, trials):
-        return "finished"
-    paths = cell_paths(out, cell)
-    paths["dir"].mkdir(parents=True, exist_ok=True)
-    spec_file = paths["dir"] / "spec.json"
-    if not spec_file.exists():
-        _write_json(spec_file, {"format": PARTIAL_FORMAT, "cell_id": cell.cell_id, "key": cell.key, "spec": cell.spec})
-    fn = None
-    for lo, hi in part_ranges(trials, chunk):
-        path = part_path(out, cell, lo, hi)
-        if path.exists():
+    executor = executor or LocalExecutor()
+    result = result if result is not None else SweepResult(name=sweep or "", out=Path(out), cells=len(cells))
+    failed: dict[str, str] = {}
+    missing: dict[str, list[tuple[int, int]]] = {}
+    machines: dict[str, set[str]] = {}
+    for cell in cells:
+        if cell_finished(out, cell, trials):
+            result.finished_before += 1
             continue
-        fn = fn or _resolve_run_cell(run_cell)
-        start = time.perf_counter()
-        df = fn(dict(cell.spec, params=dict(cell.spec["params"]), planner=dict(cell.spec["planner"])),
-                trial_range=(lo, hi), progress=inner_progress)
-        wall = time.perf_counter() - start
-        df = _check_part(df, cell, lo, hi)
-        _write_parquet(path, df, meta={"cell_id": cell.cell_id, "lo": lo, "hi": hi, "wall_s": wall,
-                                       "written_at": _utc_now()})
-        if on_part is not None:
-            on_part(hi - lo)
-    extra = {"sweep": sweep} if sweep else {}
-    consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": computed_on()})
-    return "computed"
+        for path, problem in corrupt_files(out, cell, trials, chunk):
+            _warn_corrupt(path, problem)
+        paths = cell_paths(out, cell)
+        paths["dir"].mkdir(parents=True, exist_ok=True)
+        spec_file = paths["dir"] / "spec.json"
+        if not spec_file.exists():
+            _write_json(spec_file, {"format": PARTIAL_FORMAT, "cell_id": cell.cell_id, "key": cell.key,
+                                    "spec": cell.spec})
+        missing[cell.cell_id] = [r for r in part_ranges(trials, chunk)
+                                 if part_problem(part_path(out, cell, *r), cell, *r) is not None]
+
+    def finish(cell: Cell) -> None:
+        extra = {"sweep": sweep} if sweep else {}
+        machine = "; ".join(sorted(machines.get(cell.cell_id, ()))) or computed_on()
+        consolidate_cell(out, cell, trials, chunk, extra={**extra, "machine": machine})
+        result.computed += 1
+
+    def parts() -> Iterator[Part]:
+        for cell in cells:
+            todo = missing.get(cell.cell_id)
+            if todo is None:
+                continue
+            if not todo:
+                finish(cell)
+                continue
+            if on_cell is not None:
+                on_cell(cell)
+            for lo, hi in list(todo):
+                if cell.cell_id in failed:
+                    break
+                yield cell, lo, hi
+
+    with contextlib.closing(executor.map(parts())) as outcomes:  # closed at once on an error: no part left running
+        for (cell, lo, hi), outcome in outcomes:
+            try:
+                if isinstance(outcome, Exception):
+                    raise outcome
+                df, wall, machine = outcome
+                write_part(out, cell, lo, hi, df, wall)
+            except Exception as exc:
+                message = f"trials [{lo}, {hi}): {type(exc).__name__}: {exc}"
+                if not keep_going:
+                    raise SweepError(f"{cell.cell_id}, {message}") from exc
+                if cell.cell_id not in failed:
+                    failed[cell.cell_id] = message
+                    result.failed.append((cell.cell_id, message))
+                continue
+            if machine:
+                machines.setdefault(cell.cell_id, set()).add(machine)
+            if on_part is not None:
+                on_part(hi - lo)
+            todo = missing[cell.cell_id]
+            todo.remove((lo, hi))
+            if not todo and cell.cell_id not in failed:
+                finish(cell)
+    return result
 
 
 def computed_on() -> str:
@@ -628,14 +819,19 @@ def run_sweep(
     progress: bool = True,
     keep_going: bool = False,
     inner_progress: bool = False,
+    executor: Any = None,
 ) -> SweepResult:
     """Compute every unfinished cell of `config` (see the module docstring).
 
     run_cell: the simulation, `bivo_jax.api.run_cell` unless given (tests pass
     a fake). keep_going: a cell whose run_cell raises is recorded in
     `SweepResult.failed` and the sweep goes on; otherwise the error propagates
-    (the parts written so far stay, so a rerun resumes). inner_progress is
-    passed to run_cell as `progress` (its own bars, e.g. planning).
+    (the parts written so far stay, so a rerun resumes). inner_progress: run_cell
+    gets `progress=True` (bars of its own); otherwise, with `progress`, the sweep's one
+    bar as a `bivo_jax.progress.Progress` to show its phases in (planning, compiling,
+    simulating), the trials being counted part by part. executor: where the parts are
+    computed (`compute_cells`; default `LocalExecutor(run_cell, ...)`, e.g.
+    `sweeps.cluster.RayExecutor`); this process writes them either way.
     """
     from tqdm.auto import tqdm
 
@@ -667,21 +863,13 @@ def run_sweep(
             result.trials_computed += n
             bar.update(n)
 
+        inner = inner_progress or (Progress(bar, prefix=f"{config.name}: ", counts=False) if progress else False)
+
         try:
-            for cell in config.cells:
-                bar.set_postfix_str(cell.cell_id, refresh=True)
-                try:
-                    status = compute_cell(out, cell, config.trials, config.chunk, run_cell=run_cell,
-                                          on_part=on_part, inner_progress=inner_progress, sweep=config.name)
-                except Exception as exc:
-                    if not keep_going:
-                        raise
-                    result.failed.append((cell.cell_id, f"{type(exc).__name__}: {exc}"))
-                    continue
-                if status == "finished":
-                    result.finished_before += 1
-                else:
-                    result.computed += 1
+            compute_cells(out, config.cells, config.trials, config.chunk,
+                          executor=executor or LocalExecutor(run_cell, inner), on_part=on_part,
+                          on_cell=lambda cell: bar.set_postfix_str(cell.cell_id, refresh=True),
+                          keep_going=keep_going, sweep=config.name, result=result)
         finally:
             bar.close()
             result.elapsed_s = time.perf_counter() - start
@@ -741,13 +929,17 @@ def load_results(out_dir: str | os.PathLike) -> pd.DataFrame:
     """All rows of every finished cell under `out_dir`, with `cell_id` and the spec's columns.
 
     Cells in progress are left out. `status` is a plain string column. No
-    finished cell gives an empty frame. The cells' manifests (specs, compute
+    finished cell gives an empty frame. A finished cell whose file is unreadable
+    or fails its checksum raises a SweepError naming the file. The cells' manifests (specs, compute
     times) are `load_cells(out_dir)`; they are not put in `df.attrs`, which
     pandas deep-copies on every operation.
     """
     cells = load_cells(out_dir)
     frames = []
     for manifest in cells:
+        problem = cell_problem(manifest, Path(manifest["path"]))
+        if problem is not None:
+            raise SweepError(f"{manifest['path']}: {problem}; rerun its sweep to compute the cell again")
         df = pd.read_parquet(manifest["path"])
         if len(df) != manifest.get("rows", len(df)):
             continue  # rewritten after its manifest was read: skip rather than mix
@@ -772,6 +964,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--dry-run", action="store_true", help="list the cells and how far each is; compute nothing")
     parser.add_argument("--keep-going", action="store_true", help="go on with the other cells when one fails")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--ray", nargs="?", const="auto", metavar="ADDRESS",
+                        help="compute the parts on a Ray cluster (pip install 'bivo_jax[ray]'): its address, "
+                             "or alone (\"auto\") the cluster this machine runs, a new local one if none "
+                             "(overrides [run] ray)")
     return parser
 
 
@@ -784,15 +980,35 @@ def sweep_main(argv: Sequence[str] | None = None, *, run_cell: RunCell | None = 
     """`bivo sweep FILE.toml [FILE.toml …] [--trials N] [--chunk N] [--out DIR] [--dry-run] …`.
 
     Exit status 0 when every cell is finished, 1 when some failed
-    (`--keep-going`), 2 on a bad sweep file or option.
+    (`--keep-going`), 2 on a bad sweep file or option, or a Ray cluster that cannot be used
+    (`--ray`, `[run] ray`: Ray not installed, nothing answering at the address).
     """
     args = _parser().parse_args(argv)
     try:
         configs = [load_sweep(f, trials=args.trials, chunk=args.chunk, out=args.out) for f in args.files]
     except ValueError as exc:
         return _error(exc)
+    # where the parts are computed: None (here), or a Ray cluster's address and what gave it;
+    # a cluster that cannot be used stops the sweep before any output directory is made
+    rays = [(args.ray, "--ray") if args.ray is not None else (config.ray, f"{file}: [run] ray")
+            for file, config in zip(args.files, configs)]
+    cluster = None
+    if not args.dry_run and any(address for address, _ in rays):
+        cluster = importlib.import_module("sweeps.cluster")  # imports no Ray itself
+        for address, where in rays:
+            if address:
+                try:
+                    cluster.check_reachable(address)
+                except cluster.ClusterUnavailable as exc:
+                    return _error(f"{where}: {exc}")
+    try:
+        for file, config in zip(args.files, configs):
+            if not args.dry_run:
+                check_output_dir(config.out, "--out" if args.out is not None else file)
+    except ValueError as exc:
+        return _error(exc)
     status = 0
-    for config in configs:
+    for config, (ray, where) in zip(configs, rays):
         if args.dry_run:
             print(f"{config.name}: {len(config.cells)} cells × {config.trials} trials "
                   f"(parts of {config.chunk}) -> {config.out}")
@@ -800,13 +1016,19 @@ def sweep_main(argv: Sequence[str] | None = None, *, run_cell: RunCell | None = 
                 done, total = cell_progress(config.out, cell, config.trials, config.chunk)
                 state = "finished" if cell_finished(config.out, cell, config.trials) else f"{done}/{total}"
                 print(f"  {state:>13}  {cell.cell_id}")
+                for path, problem in corrupt_files(config.out, cell, config.trials, config.chunk):
+                    print(f"  {'corrupt':>13}  {path}: {problem}")
             continue
         print(f"{config.name}: {len(config.cells)} cells × {config.trials} trials -> {config.out}", flush=True)
         try:
-            result = run_sweep(config, run_cell=run_cell, progress=not args.no_progress, keep_going=args.keep_going)
+            with (cluster.RayExecutor(ray, run_cell=run_cell) if ray else contextlib.nullcontext()) as executor:
+                result = run_sweep(config, run_cell=run_cell, progress=not args.no_progress,
+                                   keep_going=args.keep_going, executor=executor)
         except SweepError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
+        except (cluster.ClusterUnavailable if cluster else ()) as exc:
+            return _error(f"{where}: {exc}")
         rate = f", {result.trials_per_s:.1f} trials/s" if result.trials_computed else ""
         print(f"{config.name}: {result.computed} cells computed, {result.finished_before} already finished, "
               f"{len(result.failed)} failed; {result.trials_computed} trials in {result.elapsed_s:.1f} s{rate}")

@@ -24,7 +24,7 @@ from bivo_jax.tasks import scripted_task, stack_tasks
 
 P = Params()
 TOL = 1e-5  # m: MJX's distances against the C engine's (MJX computes in float32)
-# the planning volume below the ports (SPEC's bounds: x ±0.25, y ±0.30, z up to 0.40)
+# the planning volume below the ports (the default scene's bounds: x ±0.25, y ±0.30, z up to 0.40)
 LOW, HIGH = np.array([-0.25, -0.30, 0.0]), np.array([0.25, 0.30, 0.40])
 
 

@@ -12,8 +12,8 @@ predictions, though, need no search (`quick`), and get many more slots of their 
 Then every booked trial with no prediction due moves one tick (`_tick`: the core's
 `advance`, by `fast_forward.quiet_ticks` ticks where `SimConfig.max_skip` > 1), and,
 where `SimConfig.motion_ticks()` > 1, more ticks while its bookkeeping stays a no-op.
-Every trial has its own clock `t`, so waiting changes nothing in its result (SPEC
-§11): the same mechanism suspends a trial while the host plans a deadlock escape.
+Every trial has its own clock `t`, so waiting changes nothing in its result
+(docs/model.md §11): the same mechanism suspends a trial while the host plans a deadlock escape.
 An arm model that samples (`ArmModel.sample_every` > 0, e.g. MJX's shafts) is sampled
 first, in `SimConfig.sample_slots(B)` slots of its own (`_sample`): a trial due for a
 sample that found no slot does not move this iteration.
@@ -161,7 +161,6 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     bookkeeping stays a no-op (and quick predictions where due); the others wait
     for the next iteration, on their own clocks.
     """
-    b = state.t.shape[0]
     state = _sample(cfg, sp, state)
     state, due = _book_quiet(cfg, sp, state)
     state = quick_predictions(cfg, sp, tasks, state, due)

@@ -7,7 +7,7 @@ are traced, so an `mjx.Model` fits), seen through one interface:
 |--------------------------|--------------------------|-----------------------------------------------|
 | `separation(pos)`        | e-stop, hold, the search | distance between the arms the rules see, m    |
 | `tip_separation(pos)`    | metrics (docs/model.md §8) | distance between the tool tips, m             |
-| `env_collision(pos, sp)` | metrics (SPEC §6 (6))    | (2,) whether each tool tip is in an obstacle  |
+| `env_collision(pos, sp)` | metrics (docs/model.md §6 (6))    | (2,) whether each tool tip is in an obstacle  |
 | `env_clearance(pos, sp)` | fast-forwarding          | (2,) lower bound of each arm's clearance, m   |
 | `point_tips` (static)    | the search, fast-forwarding | whether the separation is the tool tips' distance |
 | `sample_every` (static)  | the stages, the batch loop | ticks between the model's own samples (0: none) |
@@ -27,7 +27,7 @@ clock has reached `next_sample`, before the tick's bookkeeping (the positions at
 tick before: docs/model.md §6 step (6)); the batch loop does it in slots of its own, and a trial due
 for a sample does not move until it is taken, so no row depends on the schedule (docs/model.md §11).
 
-`PointArms` is SPEC's point model; `mjx_arms.MjxArms` is the volumetric one (instrument
+`PointArms` is the point model of docs/model.md; `mjx_arms.MjxArms` is the volumetric one (instrument
 shafts through a remote centre of motion, stepped in MuJoCo MJX), with `point_tips = False`
 where its prediction sees the shafts (the stages then use only the Lipschitz bounds and
 dense ticks).
@@ -82,7 +82,7 @@ class ArmModel(Protocol):
 @functools.partial(jax.tree_util.register_dataclass, data_fields=[], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class PointArms:
-    """SPEC's point arms: the tool tip is the arm (no arrays)."""
+    """The point arms of docs/model.md: the tool tip is the arm (no arrays)."""
 
     point_tips: ClassVar[bool] = True
     sample_every: ClassVar[int] = 0
