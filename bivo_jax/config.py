@@ -4,15 +4,19 @@ A config file has up to five tables, each optional:
 
 | table       | becomes                        | keys                                   |
 |-------------|--------------------------------|----------------------------------------|
-| `[params]`  | `bivo_jax.params.Params`       | any `Params` field (SPEC §2)           |
+| `[params]`  | `bivo_jax.params.Params`       | any `Params` field (docs/model.md §2)           |
 | `[scene]`   | `bivo_jax.scene.Scene`         | see `Scene.from_mapping`               |
 | `[planner]` | `planners.PlannerSettings`     | passed through as a dict               |
+| `[arms]`    | `arms_config.ArmsConfig`       | model, file, ports, prediction,        |
+|             |                                | sample_every (docs/arms.md)            |
 | `[run]`     | the remaining `RunConfig` keys | n_trials, seed, out, workers,          |
 |             |                                | batch_size, chunk_ticks, devices       |
 | `[tune]`    | `bivo_jax.tune.run.TuneConfig` | read by `bivo tune` only               |
 
 Everything is validated here, on the host, before anything compiles: an unknown
-table or key, or a bad value, raises a `ValueError` that names it and the file.
+table or key, or a bad value, raises a `ValueError` that names it and the file;
+so does a scene whose object box cannot hold `n_objects` objects
+(`scene.check_placeable`).
 `planners` (and so OMPL) is imported only by `RunConfig.planner_settings()` and
 by the key check of `[planner]`, never at import time.
 """
@@ -23,11 +27,12 @@ import dataclasses
 from pathlib import Path
 from typing import Any, Mapping
 
+from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.io import load_toml
 from bivo_jax.params import Params
-from bivo_jax.scene import DEFAULT_SCENE, Scene
+from bivo_jax.scene import DEFAULT_SCENE, Scene, check_placeable
 
-TABLES = ("params", "scene", "planner", "run", "tune")
+TABLES = ("params", "scene", "planner", "run", "arms", "tune")
 RUN_KEYS = ("n_trials", "seed", "out", "workers", "batch_size", "chunk_ticks", "devices")
 
 
@@ -39,7 +44,8 @@ class RunConfig:
       params: validated algorithm parameters.
       scene: the workspace.
       planner: keyword arguments for `planners.PlannerSettings` (may be empty).
-      n_trials: number of trials, indices 0 … n_trials-1 (SPEC §11).
+      arms: the arm model (`[arms]`; default point arms).
+      n_trials: number of trials, indices 0 … n_trials-1 (docs/model.md §11).
       seed: sweep seed; every random draw derives from (seed, trial index).
       out: output directory.
       workers: host planning processes; None lets the runner choose.
@@ -56,6 +62,7 @@ class RunConfig:
     params: Params = dataclasses.field(default_factory=Params)
     scene: Scene = DEFAULT_SCENE
     planner: dict[str, Any] = dataclasses.field(default_factory=dict)
+    arms: ArmsConfig = ArmsConfig()
     n_trials: int = 1000
     seed: int = 0
     out: Path = Path("runs/latest")
@@ -141,12 +148,13 @@ def load_config(
     scene: Mapping[str, Any] | None = None,
     planner: Mapping[str, Any] | None = None,
     run: Mapping[str, Any] | None = None,
+    arms: Mapping[str, Any] | None = None,
 ) -> RunConfig:
     """Build a validated RunConfig from an optional TOML file plus overrides.
 
     Each override mapping is merged over the file's table of the same name, so
     an override wins; keys whose value is None are ignored (an option not
-    given). Without a file, defaults are used (SPEC §2, the default scene).
+    given). Without a file, defaults are used (docs/model.md §2, the default scene).
 
     Raises:
       ValueError naming the file (or "overrides") and the offending table, key
@@ -180,7 +188,17 @@ def load_config(
     except (ValueError, TypeError, KeyError) as exc:
         raise ValueError(f"{where}: [scene] {exc}") from None
 
+    try:
+        check_placeable(built_scene, built_params.n_objects, run_values["seed"], run_values["n_trials"])
+    except ValueError as exc:
+        raise ValueError(f"{where}: [params] {exc}") from None
+
     planner_values = merged("planner", planner)
     check_planner(planner_values, where)
 
-    return RunConfig(params=built_params, scene=built_scene, planner=planner_values, **run_values)
+    try:
+        built_arms = ArmsConfig.from_mapping(merged("arms", arms))
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{where}: [arms] {exc}") from None
+
+    return RunConfig(params=built_params, scene=built_scene, planner=planner_values, arms=built_arms, **run_values)

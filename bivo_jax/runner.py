@@ -4,10 +4,14 @@
 `run_chunk` repeatedly, and between chunks serves the trials that suspended
 themselves to ask for a plan (a deadlock escape, or a detour around a DONE
 arm). A served trial resumes with its clock unchanged, so neither the chunk
-length nor the batch composition changes any trial's result (SPEC §11).
+length nor the batch composition changes any trial's result (docs/model.md §11).
 
 `trace` runs a few trials in the recording mode and returns their full
 trajectories for plots.
+
+`CallLog`, given to `simulate` as `log`, records what the run did: per device call
+the trials running, the rows, loop iterations, trial-ticks advanced and seconds, and
+the host's time moving the batch to the device and results off it (benchmarks).
 """
 
 from __future__ import annotations
@@ -24,8 +28,10 @@ import numpy as np
 
 from . import batch, cpu_devices
 from . import status as st
+from .core.arms import ArmModel, PointArms
 from .core.types import COUNTERS, FREE, REQ_DEADLOCK, REQ_NONE, SimParams, State, Task
 from .params import Params
+from .progress import Progress, shared
 from .replan import ReplanBatch, Replanner, ReplanRequest
 from .tasks import TaskArrays, padded_polylines
 
@@ -36,9 +42,54 @@ cpu_devices.configure()
 PRECISIONS = ("auto", "float32", "float64")
 
 
+@dataclasses.dataclass(frozen=True)
+class DeviceCall:
+    """One device call of `simulate`, as a `CallLog` records it."""
+
+    running: int  # trials running at its start
+    rows: int  # batch rows (live trials, finished ones and padding)
+    devices: int  # devices the rows were split over
+    max_skip: int  # quiet ticks fast-forwarded at once (`SimConfig.max_skip`)
+    iterations: int  # loop iterations it ran (split over devices: the most any device ran)
+    trial_ticks: int  # ticks advanced, summed over the rows
+    seconds: float  # from its dispatch until its results were ready
+
+
+@dataclasses.dataclass
+class CallLog:
+    """What `simulate(..., log=CallLog())` did, filled in as it runs.
+
+    With a log every device call runs `batch.run_chunk_counted` and is waited for, and the
+    batch's move to the device is waited for, so that each is timed alone; no row changes.
+    Without one (the default) the runner adds no waits.
+
+    calls: one `DeviceCall` per device call, in order.
+    prepare_s: seconds building the device arrays (parameters, task table, initial state).
+    collect_s: seconds copying final metrics off the device into the results.
+    """
+
+    calls: list = dataclasses.field(default_factory=list)
+    prepare_s: float = 0.0
+    collect_s: float = 0.0
+
+    def run_chunk(self, cfg: batch.SimConfig, sp: SimParams, tasks: Task, state: State, chunk,
+                  max_suspended) -> State:
+        """`batch.run_chunk`, counted and timed into `calls`."""
+        t = np.asarray(state.t, np.int64)
+        running = int(np.sum(np.asarray(state.status) == st.RUNNING))
+        t0 = time.perf_counter()
+        iterations, state = batch.run_chunk_counted(cfg, sp, tasks, state, chunk, max_suspended)
+        iterations = int(iterations)  # waits for the call
+        seconds = time.perf_counter() - t0
+        ticks = int(np.asarray(state.t, np.int64).sum() - t.sum())
+        self.calls.append(DeviceCall(running=running, rows=len(t), devices=cfg.devices, max_skip=cfg.max_skip,
+                                     iterations=iterations, trial_ticks=ticks, seconds=seconds))
+        return state
+
+
 def resolve_precision(precision) -> str:
     """'auto' is float64 on the CPU (as fast there, and faithful to the 1 nm and
-    1 µm thresholds of SPEC §5–§6) and float32 on accelerators."""
+    1 µm thresholds of docs/model.md §5–§6) and float32 on accelerators."""
     if not isinstance(precision, str):
         precision = np.dtype(precision).name
     if precision not in PRECISIONS:
@@ -54,12 +105,12 @@ def _x64(precision: str):
 
 
 def _prepare(arrs: TaskArrays, params: Params, obstacles: Sequence, dtype, cfg: Optional[batch.SimConfig],
-             slot_waypoints: int = 32):
+             slot_waypoints: int = 32, arms: Optional[ArmModel] = None):
     from .scene import Box, Sphere
 
     boxes = [o for o in obstacles if isinstance(o, Box)]
     spheres = [o for o in obstacles if isinstance(o, Sphere)]
-    sp = SimParams.build(params, boxes, spheres, dtype)
+    sp = SimParams.build(params, boxes, spheres, dtype, arms=arms if arms is not None else PointArms())
     tasks = batch.to_device_tasks(arrs, dtype, slot_waypoints)
     cfg = cfg or batch.SimConfig(mode=arrs.mode)
     if cfg.mode != arrs.mode:
@@ -254,15 +305,19 @@ def simulate(
     cfg: Optional[batch.SimConfig] = None,
     chunk: Optional[int] = None,
     precision="auto",
-    progress: bool = False,
+    progress=False,
     desc: str = "simulating",
     max_waypoints: int = 16,
     devices: Optional[int] = None,
     rows: Optional[int] = None,
+    arms: Optional[ArmModel] = None,
+    log: Optional[CallLog] = None,
 ) -> dict[str, np.ndarray]:
     """Run every trial of a batch to its end; return the final per-trial metrics.
 
     precision: "auto" (float64 on CPU, float32 on GPU), "float32" or "float64".
+    progress: True for a bar of its own (labelled `desc`), or a `bivo_jax.progress.Progress`
+      to count finished trials on and show the phase (compiling, simulating) in.
     chunk: the most loop iterations of one device call (None: the backend's, `batch.AUTO_SCHEDULE`).
       A trial that suspends itself for a replan waits for the end of its call, so on the CPU,
       where a call's end costs little, calls are short. No row depends on it.
@@ -271,15 +326,19 @@ def simulate(
     rows: the batch's rows, at least the trials (None: as many as the trials); the rest are
       inert. Batches of different sizes given one `rows` run one compiled program (a
       compile takes seconds on the CPU). No row of the results depends on it.
+    arms: the arm model (`core.arms`; None: point arms, docs/model.md). A model's own metrics
+      (e.g. `core.mjx_arms.MjxArms`' volumetric columns) are more keys of the result.
+    log: a `CallLog` to record every device call and the host's prepare and collect times
+      in (None: nothing recorded, and no waits added). No row depends on it.
     """
     precision = resolve_precision(precision)
     with _x64(precision):
         return _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc,
-                         max_waypoints, devices, rows)
+                         max_waypoints, devices, rows, arms, log)
 
 
 def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precision, progress, desc, max_waypoints,
-              devices=None, rows=None):
+              devices=None, rows=None, arms=None, log=None):
     dtype = jnp.dtype(precision)
     params.validate()
     chunk = batch.auto_schedule()["chunk"] if chunk is None else chunk
@@ -292,23 +351,26 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
                          f"{arrs.n_trials} trials")
     rows = arrs.n_trials if rows is None else int(rows)
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
-    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
+    t0 = time.perf_counter()
+    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints, arms)
+    if log is not None:
+        jax.block_until_ready((sp, tasks, state))
+        log.prepare_s += time.perf_counter() - t0
+    run_chunk = batch.run_chunk if log is None else log.run_chunk
     where = np.arange(arrs.n_trials)  # batch row -> trial position (-1: padding)
     cfg, state, tasks, where = _split(cfg, state, tasks, where, devices_for(rows, devices), rows)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=arrs.n_trials, desc=desc, unit="trial", smoothing=0.1)
+    bar = shared(progress) or (Progress.start(arrs.n_trials, desc) if progress else None)
     results: dict[str, np.ndarray] = {}
     finished = 0
     live = where >= 0
     share = SUSPEND_SHARE or batch.auto_schedule()["suspend_share"]
     overlap = _overlaps(replanner)
     inflight: dict[int, tuple] = {}  # trial position -> (request, its clock, future): planning meanwhile
-    ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
+    ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices, counted=log is not None)
+    if bar is not None:
+        bar.phase("compiling")  # the first call compiles (unless this program was compiled before)
     while True:
-        state = batch.run_chunk(cfg, sp, tasks, state, chunk, _quotas(cfg.devices, live, where, inflight, share))
+        state = run_chunk(cfg, sp, tasks, state, chunk, _quotas(cfg.devices, live, where, inflight, share))
         if overlap:
             state, tasks = _serve_overlapped(state, tasks, params, replanner, trial_ids, where, inflight)
         else:
@@ -318,8 +380,9 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
         live = (status == st.RUNNING) | (status == st.SUSPENDED)
         now = arrs.n_trials - int(np.sum(live & (where >= 0)))
         if bar is not None:
-            bar.update(now - finished)
-            bar.set_postfix(tick=int(np.max(np.asarray(state.t))))
+            bar.phase("simulating")
+            bar.advance(now - finished)
+            bar.postfix(tick=int(np.max(np.asarray(state.t))))
         finished = now
         if now == arrs.n_trials:
             break
@@ -329,7 +392,7 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
         # (on an accelerator a compile takes seconds, the rest of the stragglers' iterations often less)
         if (len(where) >= COMPACT_MIN and n_live * COMPACT_FACTOR <= len(where)
                 and (ahead is None or not ahead[1].is_alive())):
-            _collect(results, state, where, ~live, arrs.n_trials)
+            _collect(results, state, where, ~live, arrs.n_trials, log)
             keep = np.nonzero(live)[0]
             size, n_dev = _straggler_layout(n_live, devices)
             if ahead is not None and ahead[0] > size:
@@ -341,10 +404,10 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
             live = np.concatenate([live, np.zeros(len(pad), bool)])
             cfg = dataclasses.replace(_straggler_cfg(cfg), devices=n_dev)
             state, tasks = batch.place(state, n_dev), batch.place(tasks, n_dev)
-            ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices)
-    if bar is not None:
+            ahead = _precompile_stragglers(cfg, sp, tasks, state, chunk, devices, counted=log is not None)
+    if bar is not None and shared(progress) is None:
         bar.close()
-    _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials)
+    _collect(results, state, where, np.ones(len(where), bool), arrs.n_trials, log)
     return results
 
 
@@ -450,7 +513,7 @@ def _serve_overlapped(state: State, tasks: Task, params: Params, replanner, tria
     """Hand new requests to a background replanner and resume the trials whose answers are in.
 
     The next device call runs while the requests are planned: a suspended trial
-    stands still, so when its answer is applied changes no row (SPEC §11), only
+    stands still, so when its answer is applied changes no row (docs/model.md §11), only
     the wall time. Blocks for every outstanding answer once no more trials run
     than wait (a device call for a handful of trials costs as much as one for
     the whole batch).
@@ -481,7 +544,7 @@ def _serve_overlapped(state: State, tasks: Task, params: Params, replanner, tria
 
 # Once at most 1/COMPACT_FACTOR of a batch of at least COMPACT_MIN rows still
 # runs, the live trials move to a batch of the next power of two. A trial's
-# result never depends on its batch (SPEC §11), so this only saves time.
+# result never depends on its batch (docs/model.md §11), so this only saves time.
 COMPACT_FACTOR = 8
 COMPACT_MIN = 256
 # A device call stops once 1/SUSPEND_SHARE of the trials that were live at its start
@@ -511,14 +574,15 @@ def _batch_size(n_live: int) -> int:
 
 
 def _precompile_stragglers(cfg: batch.SimConfig, sp: SimParams, tasks: Task, state: State,
-                           chunk: int, devices: Optional[int] = None) -> Optional[tuple[int, threading.Thread, int]]:
-    """Start compiling `batch.run_chunk` for the next compacted batch of this one (see
-    PRECOMPILE_STRAGGLERS): (its size, the compiling thread, its devices), or None. The
-    loop compacts to that size once the thread is done; if its compile failed, the call
-    compiles then."""
+                           chunk: int, devices: Optional[int] = None,
+                           counted: bool = False) -> Optional[tuple[int, threading.Thread, int]]:
+    """Start compiling `batch.run_chunk` (`run_chunk_counted` where `counted`: a `CallLog`'s)
+    for the next compacted batch of this one (see PRECOMPILE_STRAGGLERS): (its size, the
+    compiling thread, its devices), or None. The loop compacts to that size once the thread
+    is done; if its compile failed, the call compiles then."""
     on = PRECOMPILE_STRAGGLERS if PRECOMPILE_STRAGGLERS is not None else batch.auto_schedule()["precompile_stragglers"]
     b = state.t.shape[0]
-    lower = getattr(batch.run_chunk, "lower", None)
+    lower = getattr(batch.run_chunk_counted if counted else batch.run_chunk, "lower", None)
     if not on or lower is None or b < COMPACT_MIN:
         return None
     size, n_dev = _straggler_layout(b // COMPACT_FACTOR, devices)
@@ -553,8 +617,11 @@ def _straggler_cfg(cfg: batch.SimConfig) -> batch.SimConfig:
     return cfg
 
 
-def _collect(results: dict, state: State, where: np.ndarray, rows: np.ndarray, n: int) -> None:
-    """Copy the final metrics of batch rows `rows` into `results` (indexed by trial position)."""
+def _collect(results: dict, state: State, where: np.ndarray, rows: np.ndarray, n: int,
+             log: Optional[CallLog] = None) -> None:
+    """Copy the final metrics of batch rows `rows` into `results` (indexed by trial position);
+    the time it took goes into `log.collect_s`."""
+    t0 = time.perf_counter()
     sel = rows & (where >= 0)
     if not sel.any():
         return
@@ -563,6 +630,8 @@ def _collect(results: dict, state: State, where: np.ndarray, rows: np.ndarray, n
         if k not in results:
             results[k] = np.zeros(n, v.dtype)
         results[k][where[sel]] = v[sel]
+    if log is not None:
+        log.collect_s += time.perf_counter() - t0
 
 
 def final_metrics(state: State) -> dict[str, np.ndarray]:
@@ -572,6 +641,9 @@ def final_metrics(state: State) -> dict[str, np.ndarray]:
         out[c] = np.asarray(getattr(host, c), np.int64)
     out["min_separation_m"] = np.asarray(host.min_separation, np.float64)
     out["marks_hit"] = np.asarray(host.marks_hit, np.int64)
+    for k, v in host.arm.items():  # the arm model's own metrics (`core.arms`): none for point arms
+        if not k.startswith("_"):
+            out[k] = np.asarray(v, np.float64 if np.asarray(v).dtype.kind == "f" else np.int64)
     return out
 
 
@@ -587,6 +659,7 @@ def trace(
     precision="auto",
     max_ticks: Optional[int] = None,
     max_waypoints: int = 16,
+    arms: Optional[ArmModel] = None,
 ) -> tuple[dict[str, np.ndarray], list[dict[str, np.ndarray]]]:
     """Simulate a few trials recording every tick: (final metrics, one trajectory dict per trial).
 
@@ -598,12 +671,12 @@ def trace(
     precision = resolve_precision(precision)
     with _x64(precision):
         return _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, jnp.dtype(precision), max_ticks,
-                      max_waypoints)
+                      max_waypoints, arms)
 
 
-def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max_ticks, max_waypoints):
+def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max_ticks, max_waypoints, arms=None):
     trial_ids = np.arange(arrs.n_trials) if trial_ids is None else np.asarray(trial_ids)
-    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints)
+    sp, tasks, cfg, state = _prepare(arrs, params, obstacles, dtype, cfg, max_waypoints, arms)
     records = []
     limit = max_ticks if max_ticks is not None else params.max_ticks + 1
     while True:

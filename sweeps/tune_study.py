@@ -70,7 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from bivo_jax.params import Params
     from bivo_jax.scene import DEFAULT_SCENE
     from bivo_jax.tasks import PICK_AND_PLACE, stack_tasks
-    from bivo_jax.tune import Surrogate, descend, from_unconstrained, make_optimizer, prepare_batch, to_unconstrained
+    from bivo_jax.tune import Surrogate, descend, make_optimizer, prepare_batch, to_unconstrained
     from bivo_jax.tune.run import build_tasks, check_tune, evaluate
     from bivo_jax.tune.tuner import mean_objective
 

@@ -1,4 +1,4 @@
-"""bivo_jax.config (TOML + overrides) and Params.validate (SPEC §2)."""
+"""bivo_jax.config (TOML + overrides) and Params.validate (docs/model.md §2)."""
 
 from __future__ import annotations
 
@@ -49,11 +49,23 @@ def write(tmp_path: Path, text: str, name: str = "c.toml") -> Path:
 
 
 @pytest.fixture
-def no_planner_check(monkeypatch):
-    """Config tests must not depend on the planners package, which another module owns."""
-    import bivo_jax.config as config
+def fake_planners(monkeypatch):
+    """A stand-in `planners` package whose PlannerSettings validates like the real one: config
+    tests do not depend on the planners package (nor on OMPL)."""
 
-    monkeypatch.setattr(config, "check_planner", lambda planner, where: None)
+    @dataclasses.dataclass(frozen=True)
+    class PlannerSettings:
+        planner: str = "RRTstar"
+        max_iterations: int = 5000
+
+        def __post_init__(self):
+            if self.max_iterations < 1:
+                raise ValueError(f"max_iterations = {self.max_iterations!r}: must be >= 1")
+
+    module = types.ModuleType("planners")
+    module.PlannerSettings = PlannerSettings
+    monkeypatch.setitem(sys.modules, "planners", module)
+    return PlannerSettings
 
 
 def test_defaults_without_file():
@@ -66,7 +78,7 @@ def test_defaults_without_file():
         cfg.seed = 1
 
 
-def test_full_file(tmp_path, no_planner_check):
+def test_full_file(tmp_path, fake_planners):
     cfg = load_config(write(tmp_path, FULL))
     assert cfg.params == Params(velocity_function="step", reset_point="last", n_objects=2, max_time=60.0)
     assert isinstance(cfg.params.max_time, float)
@@ -78,7 +90,7 @@ def test_full_file(tmp_path, no_planner_check):
     )
 
 
-def test_overrides_beat_the_file(tmp_path, no_planner_check):
+def test_overrides_beat_the_file(tmp_path, fake_planners):
     path = write(tmp_path, FULL)
     cfg = load_config(
         path,
@@ -155,25 +167,6 @@ def test_readme_config_example_loads(tmp_path):
     assert (cfg.n_trials, cfg.seed, cfg.out) == (1000, 0, Path("runs/latest"))
 
 
-@pytest.fixture
-def fake_planners(monkeypatch):
-    """A stand-in `planners` package whose PlannerSettings validates like the real one."""
-
-    @dataclasses.dataclass(frozen=True)
-    class PlannerSettings:
-        planner: str = "RRTstar"
-        max_iterations: int = 5000
-
-        def __post_init__(self):
-            if self.max_iterations < 1:
-                raise ValueError(f"max_iterations = {self.max_iterations!r}: must be >= 1")
-
-    module = types.ModuleType("planners")
-    module.PlannerSettings = PlannerSettings
-    monkeypatch.setitem(sys.modules, "planners", module)
-    return PlannerSettings
-
-
 def test_planner_table_is_checked_against_planner_settings(tmp_path, fake_planners):
     cfg = load_config(write(tmp_path, "[planner]\nplanner = 'PRMstar'\n"))
     assert cfg.planner == {"planner": "PRMstar"}
@@ -188,7 +181,7 @@ def test_planner_table_is_checked_against_planner_settings(tmp_path, fake_planne
 
 def test_run_keys_match_runconfig():
     fields = {f.name for f in dataclasses.fields(RunConfig)}
-    assert set(RUN_KEYS) == fields - {"params", "scene", "planner"}
+    assert set(RUN_KEYS) == fields - {"params", "scene", "planner", "arms"}
 
 
 def test_config_imports_without_ompl():
@@ -271,3 +264,26 @@ def test_k_scale_times_one_plus_m_must_exceed_one():
 def test_from_mapping_rejects_unknown_names():
     with pytest.raises(ValueError, match="velocity"):
         Params.from_mapping({"velocity": "step"})
+
+
+@pytest.mark.parametrize("table, field", [
+    ('model = "volumetric"', "model"),
+    ('prediction = "capsule"', "prediction"),  # capsule prediction needs shafts
+    ('model = "mjx"\nports = [[0, 0.2]]', "ports"),
+    ('model = "mjx"\nsample_every = 0', "sample_every"),
+    ('model = "mjx"\nfile = "no/such.xml"', "file"),
+    ('modl = "mjx"', "modl"),
+])
+def test_an_arms_table_is_validated_naming_the_field(tmp_path, table, field):
+    with pytest.raises(ValueError) as info:
+        load_config(write(tmp_path, f"[arms]\n{table}\n", "a.toml"))
+    message = str(info.value)
+    assert "a.toml" in message and "[arms]" in message and field in message and "\n" not in message
+
+
+def test_an_arms_table_reads_its_keys(tmp_path):
+    cfg = load_config(write(tmp_path, '[arms]\nmodel = "mjx"\nprediction = "capsule"\n'
+                                      'ports = [[0, 0.21, 0.45], [0, -0.21, 0.45]]\nsample_every = 20\n', "a.toml"))
+    assert (cfg.arms.model, cfg.arms.prediction, cfg.arms.sample_every) == ("mjx", "capsule", 20)
+    assert cfg.arms.ports == ((0.0, 0.21, 0.45), (0.0, -0.21, 0.45))
+    assert load_config().arms.model == "point" and load_config().arms.columns() == {}

@@ -1,4 +1,4 @@
-"""Tests of planners/ against the real OMPL (SPEC §4, §6).
+"""Tests of planners/ against the real OMPL (docs/model.md §4, §6).
 
 Hand-built geometries: a wall that blocks the straight segment, a goal sealed
 in a shell of boxes, a deadlock volume the start sits inside. Every path is
@@ -14,6 +14,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import hypothesis
+import hypothesis.strategies as hst
 import numpy as np
 import pytest
 
@@ -120,6 +122,85 @@ def test_bounding_box_reject_changes_no_segment_answer():
     assert min(outcomes.values()) > 10_000  # both answers are common
 
 
+def _scalar_code(a, b, packed, low, high, force):
+    """The straight-shortcut decision of one leg from the scalar tests (the OMPL callbacks')."""
+    from planners.geometry import point_in_bounds, point_in_obstacles, segment_free_packed
+    from planners.legs import INVALID_GOAL, INVALID_START, NEEDS_OMPL, STRAIGHT
+
+    if not point_in_bounds(*a, low, high) or point_in_obstacles(*a, packed):
+        return INVALID_START
+    if not point_in_bounds(*b, low, high) or point_in_obstacles(*b, packed):
+        return INVALID_GOAL
+    return STRAIGHT if (not force or a == b) and segment_free_packed(a, b, packed) else NEEDS_OMPL
+
+
+@hypothesis.settings(max_examples=100, deadline=None)
+@hypothesis.given(hst.data())
+def test_quick_codes_decide_every_leg_as_the_scalar_tests_do(data):
+    """`quick_codes` (all legs of a batch at once, NumPy) gives every leg the decision that
+    the scalar point and segment tests give it, on random legs around boxes and spheres
+    whose coordinates are often a (grown) face, a bound, a sphere's extreme point, one ulp
+    beside one, or the other endpoint's: invalid start / invalid goal / straight / OMPL."""
+    from planners.geometry import pack_obstacles
+    from planners.legs import quick_codes
+
+    unit = hst.floats(0.0, 1.0)
+    obstacles = [Box((data.draw(hst.floats(-0.2, 0.2)), data.draw(hst.floats(-0.25, 0.25)), data.draw(unit) * 0.3),
+                     tuple(data.draw(hst.floats(0.0, 0.1)) for _ in range(3)))
+                 for _ in range(data.draw(hst.integers(0, 3)))]
+    obstacles += [Sphere((data.draw(hst.floats(-0.2, 0.2)), data.draw(hst.floats(-0.25, 0.25)), data.draw(unit) * 0.3),
+                         data.draw(hst.floats(0.0, 0.1))) for _ in range(data.draw(hst.integers(0, 2)))]
+    settings = PlannerSettings(clearance=data.draw(hst.sampled_from([0.0, 0.0, 0.004, 0.01])),
+                               force_planner=data.draw(hst.booleans()))
+    packed = pack_obstacles(obstacles, settings.clearance)
+    special = [sorted({LO[i], HI[i]} | {bx[i] for bx in packed.boxes} | {bx[i + 3] for bx in packed.boxes}
+                      | {sp[i] + k * sp[3] for sp in packed.spheres for k in (-1, 0, 1)}) for i in range(3)]
+
+    rng = np.random.default_rng(data.draw(hst.integers(0, 2**32 - 1)))
+
+    def coordinates(n, other=None):
+        """(n, 3): uniform, a special value, one ulp above or below one, or `other`'s."""
+        out = rng.uniform(np.subtract(LO, 0.02), np.add(HI, 0.02), (n, 3))
+        pick = rng.integers(5 if other is None else 6, size=(n, 3))
+        for i in range(3):
+            v = np.asarray(special[i])[rng.integers(len(special[i]), size=n)]
+            v = np.where(pick[:, i] == 2, np.nextafter(v, np.inf), np.where(pick[:, i] == 3, np.nextafter(v, -np.inf), v))
+            out[:, i] = np.where((pick[:, i] >= 1) & (pick[:, i] <= 3), v, out[:, i])
+            if other is not None:
+                out[:, i] = np.where(pick[:, i] == 5, other[:, i], out[:, i])
+        return out
+
+    a = coordinates(300)
+    b = coordinates(300, a)
+    starts, goals = [tuple(p) for p in a.tolist()], [tuple(p) for p in b.tolist()]
+    codes = quick_codes(a, b, obstacles, LO, HI, settings)
+    want = [_scalar_code(a, b, packed, LO, HI, settings.force_planner) for a, b in zip(starts, goals)]
+    assert codes.tolist() == want
+
+
+def test_quick_codes_on_faces_and_spheres_by_hand():
+    from planners.legs import INVALID_GOAL, INVALID_START, NEEDS_OMPL, STRAIGHT, quick_codes
+
+    box, ball = Box((0.0, 0.0, 0.1), (0.05, 0.05, 0.05)), Sphere((0.1, 0.1, 0.1), 0.03)
+    legs = {
+        ((-0.1, 0.05, 0.1), (0.1, 0.05, 0.1)): STRAIGHT,  # slides along a face
+        ((-0.1, 0.0499, 0.1), (0.1, 0.0499, 0.1)): NEEDS_OMPL,  # 0.1 mm inside
+        ((-0.05, 0.0, 0.1), (-0.2, 0.0, 0.1)): STRAIGHT,  # starts on a face, leaves
+        ((0.0, 0.0, 0.1), (0.2, 0.2, 0.2)): INVALID_START,
+        ((0.2, 0.2, 0.2), (0.1, 0.1, 0.1)): INVALID_GOAL,  # the ball's centre
+        ((0.0, 0.13, 0.1), (0.2, 0.13, 0.1)): STRAIGHT,  # tangent to the ball
+        ((0.0, 0.1299, 0.1), (0.2, 0.1299, 0.1)): NEEDS_OMPL,
+        ((0.2, 0.2, 0.2), (0.2, 0.2, 0.2)): STRAIGHT,  # start == goal
+        ((0.2, 0.2, 0.5), (0.2, 0.2, 0.2)): INVALID_START,  # above the bounds
+        ((0.2, 0.2, 0.2), (0.25, 0.2, 0.2)): INVALID_GOAL,  # on the bounds: outside
+    }
+    codes = quick_codes([a for a, _ in legs], [b for _, b in legs], [box, ball], LO, HI, PlannerSettings())
+    assert codes.tolist() == list(legs.values())
+    forced = quick_codes([a for a, _ in legs], [b for _, b in legs], [box, ball], LO, HI,
+                         PlannerSettings(force_planner=True))
+    assert forced.tolist() == [NEEDS_OMPL if c == STRAIGHT and a != b else c for (a, b), c in legs.items()]
+
+
 # ---- legs -------------------------------------------------------------------------
 
 
@@ -182,16 +263,9 @@ def test_rewiring_picks_rrtstars_neighbourhood_and_other_planners_ignore_it():
 def test_parent_choice_without_delayed_checks_grows_the_same_tree(monkeypatch):
     """`ompl_backend.DELAY_CC` (OMPL's setDelayCC) changes which motions RRT* checks,
     never the cheapest valid parent it picks: the same paths with it on and off, for both
-    neighbourhoods, while the number of motion checks differs (so the setting reaches OMPL)."""
+    neighbourhoods, while the number of motion checks (`PlanResult.motion_checks`) differs
+    (so the setting reaches OMPL)."""
     obstacles = [TABLE, WALL]
-    checks = {"n": 0}
-    check_motion = ompl_backend._ExactMotionValidator.checkMotion
-
-    def counted(self, s1, s2):
-        checks["n"] += 1
-        return check_motion(self, s1, s2)
-
-    monkeypatch.setattr(ompl_backend._ExactMotionValidator, "checkMotion", counted)
     assert ompl_backend.DELAY_CC is False
     for rewiring in ("k_nearest", "radius"):
         settings = FAST.replace(rewiring=rewiring)
@@ -199,10 +273,10 @@ def test_parent_choice_without_delayed_checks_grows_the_same_tree(monkeypatch):
             found = {}
             for delay in (False, True):
                 monkeypatch.setattr(ompl_backend, "DELAY_CC", delay)
-                checks["n"] = 0
                 res = plan_path(START, GOAL, obstacles, LO, HI, settings, seed=seed)
                 assert_valid_path(res, START, GOAL, obstacles)
-                found[delay] = (digest(res.path), res.iterations, checks["n"])
+                assert res.motion_checks > 0
+                found[delay] = (digest(res.path), res.iterations, res.motion_checks)
             assert found[False][:2] == found[True][:2], (rewiring, seed, found)
             assert found[False][2] != found[True][2], (rewiring, seed, found)
 
@@ -380,6 +454,7 @@ def test_cache_second_call_is_a_bit_identical_hit(tmp_path, monkeypatch):
     second = plan_leg(START, GOAL, [WALL], LO, HI, FAST.replace(max_wall_s=99.0), seed=6, cache=PlanCache(tmp_path))
     assert second.cache_hit and second.status == "ok"
     assert second.path.tobytes() == first.path.tobytes()
+    assert (second.iterations, second.motion_checks) == (first.iterations, first.motion_checks)
     # A different seed is a different key: a miss, so OMPL would be called.
     with pytest.raises(AssertionError, match="cache hit"):
         plan_leg(START, GOAL, [WALL], LO, HI, FAST, seed=7, cache=cache)
@@ -442,10 +517,11 @@ def test_an_ompl_worker_process_plans_without_jax():
     """A worker of `plan_batch`'s pool plans a leg with OMPL and has imported the
     planners and `bivo_jax.scene`, but not JAX (so it neither starts JAX's threads nor
     pays its import)."""
-    from planners.batch import PlanRequest, plan_job, worker_pool
+    from planners.batch import PlanRequest, plan_job
+    from planners.workers import spawn_pool
 
     job = (0, PlanRequest(START, GOAL, (TABLE, WALL), (LO, HI), 1), FAST)
-    with worker_pool(1) as pool:  # one process: the job and the look at its modules run in it
+    with spawn_pool(1) as pool:  # one process: the job and the look at its modules run in it
         [(index, result)] = pool.map(plan_job, [job])
         loaded = pool.apply(eval, (LOADED_PACKAGES,))
         scene_loaded = pool.apply(eval, ("'bivo_jax.scene' in __import__('sys').modules",))
@@ -453,6 +529,30 @@ def test_an_ompl_worker_process_plans_without_jax():
     assert_valid_path(result, START, GOAL, [TABLE, WALL])
     assert {"planners", "bivo_jax", "ompl"} <= set(loaded) and scene_loaded
     assert "jax" not in loaded and "jaxlib" not in loaded
+
+
+def test_planner_pool_is_kept_between_batches_and_ended_when_work_is_abandoned():
+    """One pool per process serves every batch and replanner (a worker costs seconds to
+    start); a replanner closed with answers still out terminates it, and the next user
+    gets a fresh one."""
+    from bivo_jax.api import HostReplanner
+    from bivo_jax.replan import ReplanRequest
+    from bivo_jax.params import Params
+    from bivo_jax.scene import DEFAULT_SCENE
+    from planners.batch import close_pools, planner_pool
+
+    pool = planner_pool(2)
+    assert planner_pool(2) is pool
+    idle = HostReplanner(DEFAULT_SCENE, Params(), workers=2)
+    idle.close()  # nothing in flight: the pool stays
+    assert planner_pool(2) is pool
+    busy = HostReplanner(DEFAULT_SCENE, Params(), workers=2)
+    busy.submit([ReplanRequest(kind="deadlock", arm=0, start=np.array([0.0, -0.1, 0.15]),
+                               goal=np.array([0.0, 0.1, 0.15]), center=np.array([0.0, 0.0, 0.15]), shape="box",
+                               size=0.05, escape="retreat", seed_index=0)])
+    busy.close()
+    assert planner_pool(2) is not pool
+    close_pools()
 
 
 def test_public_api_is_exported():

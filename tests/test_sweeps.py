@@ -7,12 +7,9 @@ The simulation is `sweeps.synthetic.synthetic_run_cell` (deterministic rows per
 from __future__ import annotations
 
 import dataclasses
-import os
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pandas as pd
@@ -21,6 +18,7 @@ import pytest
 import sweeps
 from sweeps import runner
 from sweeps.synthetic import synthetic_run_cell
+from sweepkit import sigkill_once
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -120,7 +118,7 @@ def test_part_ranges():
         ({"sweep": {"trials": 0}}, "trials = 0"),
         ({"sweep": {"chunks": 5}}, "unknown key 'chunks' in \\[sweep\\]"),
         ({"params": {"model": "vo"}}, "belongs in \\[grid\\]"),
-        ({"run": {}}, "unknown table 'run'"),
+        ({"scene": {}}, "unknown table 'scene'"),
         ({"grid": {"max_time": [60, 60.0]}}, "repeated value"),  # TOML's 1 for 1.0 is the same value
         ({"planner": {"iterations": 3}}, "unknown key 'iterations' in \\[planner\\]"),
         ({"planner": {"max_iterations": 0}}, "\\[planner\\] max_iterations = 0"),
@@ -147,7 +145,7 @@ def test_thesis_sweep_files():
     for name in ("double_intersection", "common_goal", "deadlock"):
         assert configs[name].trials >= 2000 and [c.scenario for c in configs[name].cells] == [name]
     di = configs["double_intersection"].cells[0].spec["params"]
-    assert (di["detection_range"], di["safety_radius"], di["deadlock_box"]) == (0.1, 0.03, 0.1)  # SPEC §9
+    assert (di["detection_range"], di["safety_radius"], di["deadlock_box"]) == (0.1, 0.03, 0.1)  # docs/model.md §9
     sens = configs["sensitivity"]
     assert {(c.spec["params"]["n_objects"], c.spec["params"]["collision_distance"]) for c in sens.cells} == \
         {(n, d) for n in (2, 6) for d in (0.01, 0.02, 0.03)}
@@ -302,16 +300,7 @@ def test_sweep_killed_mid_cell_resumes_to_exactly_the_uninterrupted_rows(tmp_pat
     proc = subprocess.Popen([sys.executable, str(script), str(killed), "0.4"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     first = killed / runner.sweep_from_mapping(doc, out=killed, check_names=False).cells[0].cell_id
-    deadline = time.monotonic() + 60
-    try:
-        while not list(first.glob("part-*.parquet")):
-            assert proc.poll() is None, proc.stderr.read().decode()
-            assert time.monotonic() < deadline, "no part written within 60 s"
-            time.sleep(0.01)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL
+    sigkill_once(proc, lambda: list(first.glob("part-*.parquet")), timeout_s=60)
     parts = sorted(p.name for p in first.glob("part-*.parquet"))
     assert 1 <= len(parts) < 4  # killed mid-cell: some parts, no consolidated cell
     assert not list(killed.glob("*.json")) and runner.load_results(killed).empty
@@ -358,3 +347,18 @@ def test_sweep_main(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "bad.toml" in err and "warp" in err
     assert runner.sweep_main([str(tmp_path / "missing.toml")]) == 2
+
+
+def test_an_arms_table_enters_the_specs_and_ids_of_its_cells_only():
+    doc = {"grid": {"model": ["vo", "independent"]}}
+    point = runner.sweep_from_mapping(doc, out="unused", check_names=False)
+    also_point = runner.sweep_from_mapping({**doc, "arms": {"model": "point"}}, out="unused", check_names=False)
+    mjx = runner.sweep_from_mapping({**doc, "arms": {"model": "mjx", "prediction": "capsule"}}, out="unused",
+                                    check_names=False)
+    assert [c.cell_id for c in point.cells] == [c.cell_id for c in also_point.cells]
+    assert all("arms" not in c.spec for c in point.cells)
+    assert all(c.spec["arms"] == {"model": "mjx", "prediction": "capsule", "sample_every": 10} for c in mjx.cells)
+    assert not {c.cell_id for c in mjx.cells} & {c.cell_id for c in point.cells}
+    with pytest.raises(ValueError, match=r"\[arms\] prediction = 'capsul'"):
+        runner.sweep_from_mapping({**doc, "arms": {"model": "mjx", "prediction": "capsul"}}, out="unused",
+                                  check_names=False)

@@ -5,8 +5,6 @@ to 0, the optax loop lowers the objective, and bad input is one named error.
 One compiled program serves the whole file (`Surrogate` returns the loss, its gradient and
 every trial's exact and relaxed terms), on four short scripted trials."""
 
-import subprocess
-import sys
 
 import jax
 import numpy as np

@@ -6,7 +6,7 @@ The config file is `bivo run`'s ([params], [scene], [planner]) plus a `[tune]` t
 `[tune.hyper]`. Everything is checked here, before anything compiles: a bad value raises a
 ValueError naming its field.
 
-Steps: (1) step i draws a fresh batch, trials i·B … (i+1)·B − 1 of `seed` (SPEC §11: so the
+Steps: (1) step i draws a fresh batch, trials i·B … (i+1)·B − 1 of `seed` (docs/model.md §11: so the
 run is deterministic); (2) the surrogate's loss and gradient (`tuner.Surrogate`), one optax
 update; (3) the trajectory as `trajectory.parquet` / `.csv`; (4) the tuned parameters and
 the thesis' defaults on `eval_trials` held-out trials of `eval_seed`, by the exact
