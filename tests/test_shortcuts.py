@@ -144,6 +144,6 @@ def _quick_predictions_match(trials64, cfg, dtype):
         assert np.all(np.asarray(found)[ok]) and np.all(np.asarray(k_first)[ok] == 0)
         full = predict(state, tasks)
         quick = predict_now(state, sp, tasks.marks, ok, slow)
-        for name, a in vars(full).items():
-            np.testing.assert_array_equal(np.asarray(a)[ok], np.asarray(getattr(quick, name))[ok], err_msg=name)
+        for (where, a), b in zip(jax.tree_util.tree_leaves_with_path(full), jax.tree_util.tree_leaves(quick)):
+            np.testing.assert_array_equal(np.asarray(a)[ok], np.asarray(b)[ok], err_msg=jax.tree_util.keystr(where))
     assert seen >= 10  # the case is common, so the check above is not vacuous
