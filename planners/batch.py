@@ -15,6 +15,7 @@ requests up, or what a worker planned before. Workers are started with the
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import multiprocessing.pool
 import os
@@ -179,6 +180,9 @@ def close_pools() -> None:
     """Terminate every planner pool (their work collected or abandoned); later calls start new ones."""
     while _POOLS:
         _POOLS.popitem()[1].terminate()
+
+
+atexit.register(close_pools)  # at exit, before the interpreter tears down what Pool.__del__ needs
 
 
 def _deliver(n: int, res: PlanResult, pending, results, cache: PlanCache | None) -> None:
