@@ -52,7 +52,7 @@ def soak_cells() -> list[tuple[str, str]]:
 def chunk_draws(seed: int, n_chunks: int) -> list[dict]:
     """The randomized part of each chunk: its sweep seed, velocity function and reset point."""
     rng = np.random.default_rng(seed)
-    return [{"seed": int(rng.integers(0, 2**31)), "velocity_function": str(rng.choice(VELOCITY_FUNCTIONS)),
+    return [{"seed": int(rng.integers(0, 2**31)), "velocity_function": str(rng.choice(tuple(VELOCITY_FUNCTIONS))),
              "reset_point": str(rng.choice(RESET_POINTS))} for _ in range(n_chunks)]
 
 

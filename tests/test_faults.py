@@ -229,6 +229,17 @@ def test_sweep_killed_at_random_points_resumes_to_the_uninterrupted_rows(tmp_pat
 # ---- the soak's checks --------------------------------------------------------------------------------
 
 
+def test_soak_draws_a_registered_velocity_function_and_reset_point_per_chunk():
+    from bivo_jax.core.registry import VELOCITY_FUNCTIONS
+    from bivo_jax.params import RESET_POINTS
+    from sweeps.soak import chunk_draws
+
+    draws = chunk_draws(0, 40)
+    assert draws == chunk_draws(0, 40) and len({d["seed"] for d in draws}) == 40
+    assert {d["velocity_function"] for d in draws} == set(VELOCITY_FUNCTIONS)
+    assert {d["reset_point"] for d in draws} == set(RESET_POINTS)
+
+
 def test_soak_checks_flag_each_kind_of_bad_row(tmp_path, capsys):
     from bivo_jax.scenarios import SCENARIOS
     from sweeps import soak
