@@ -415,7 +415,7 @@ def _write_parquet(path: Path, df: pd.DataFrame, meta: Mapping[str, Any] | None 
     return atomic_write(path, write, make_parents=True)
 
 
-def _read_parquet(path: Path) -> pd.DataFrame:
+def read_part(path: Path) -> pd.DataFrame:
     """A Parquet file's rows, its page checksums (where written) verified."""
     import pyarrow.parquet as pq
 
@@ -440,7 +440,7 @@ def part_problem(path: Path, cell: Cell, lo: int, hi: int) -> str | None:
         return "missing"
     try:
         meta = part_metadata(path)
-        trial = _read_parquet(path)["trial"].to_numpy()
+        trial = read_part(path)["trial"].to_numpy()
     except (OSError, ValueError, KeyError, pa.ArrowException) as exc:
         return f"unreadable ({_unreadable(exc)})"
     if (meta.get("cell_id"), meta.get("lo"), meta.get("hi")) != (cell.cell_id, lo, hi):
@@ -602,7 +602,7 @@ def consolidate_cell(out: Path, cell: Cell, trials: int, chunk: int, extra: Mapp
     frames, parts = [], []
     for lo, hi in part_ranges(trials, chunk):
         path = part_path(out, cell, lo, hi)
-        frames.append(_read_parquet(path))
+        frames.append(read_part(path))
         meta = part_metadata(path)
         parts.append({"lo": lo, "hi": hi, "wall_s": meta.get("wall_s"), "written_at": meta.get("written_at")})
     df = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]

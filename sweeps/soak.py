@@ -14,9 +14,12 @@ draws its own seed, velocity function and reset point from `--seed`. Every row m
 | no NaN       | no numeric column holds a NaN                                         |
 | VO safe      | `collisions_arm_arm == 0` for the `vo` model                          |
 
-Writes `DIR/rows.parquet` (every row, with the chunk's draws) and `DIR/summary.csv`
-(one line per cell: trials, status counts, failures of each check), prints the summary,
-and exits 0 when every check holds, else 1; a bad option exits 2
+Each chunk is a sweep cell's part (`sweeps.runner.make_cell`: the chunk's model, scenario,
+seed and draws) written atomically to `DIR/parts/` as soon as it is computed; a rerun with
+the same options reads the chunks already there (checked as `bivo sweep` checks its parts)
+and computes only the rest. Then it writes `DIR/rows.parquet` (every row, with the chunk's
+draws) and `DIR/summary.csv` (one line per cell: trials, status counts, failures of each
+check), prints the summary, and exits 0 when every check holds, else 1; a bad option exits 2
 before anything is computed.
 """
 
@@ -80,23 +83,34 @@ def summarize_soak(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(lines)
 
 
-def run_soak(trials: int, chunk: int, seed: int, workers: int | None, progress: bool) -> pd.DataFrame:
-    """Every row of the soak (see the module docstring)."""
+def run_soak(trials: int, chunk: int, seed: int, workers: int | None, progress: bool, out: Path,
+             run=None) -> pd.DataFrame:
+    """Every row of the soak (see the module docstring); chunks already in `out`/parts are read.
+    run: what computes a chunk, `api.run_cell`'s signature (default: `api.run_cell` with `workers`)."""
+    from functools import partial
+
     from tqdm.auto import tqdm
 
     from bivo_jax.api import run_cell
+    from sweeps.runner import compute_part, make_cell, part_path, part_problem, part_ranges, read_part, write_part
 
-    cells = soak_cells()
-    ranges = [(lo, min(lo + chunk, trials)) for lo in range(0, trials, chunk)]
+    ranges = part_ranges(trials, chunk)
     draws = chunk_draws(seed, len(ranges))
     frames = []
-    with tqdm(total=trials * len(cells), unit="trial", desc="soak", disable=not progress, dynamic_ncols=True) as bar:
-        for scenario, model in cells:
+    with tqdm(total=trials * len(soak_cells()), unit="trial", desc="soak", disable=not progress,
+              dynamic_ncols=True) as bar:
+        for scenario, model in soak_cells():
             bar.set_postfix_str(f"{model}/{scenario}")
             for (lo, hi), draw in zip(ranges, draws):
-                spec = {"model": model, "scenario": scenario, "seed": draw["seed"],
-                        "params": {"velocity_function": draw["velocity_function"], "reset_point": draw["reset_point"]}}
-                frames.append(run_cell(spec, trial_range=(lo, hi), workers=workers))
+                cell = make_cell(model, scenario, draw["seed"], {k: draw[k] for k in ("velocity_function", "reset_point")},
+                                 {})
+                path = part_path(Path(out) / "parts", cell, lo, hi)
+                if part_problem(path, cell, lo, hi) is None:
+                    frames.append(read_part(path))
+                else:
+                    df, wall = compute_part(run or partial(run_cell, workers=workers), cell, lo, hi)
+                    write_part(Path(out) / "parts", cell, lo, hi, df, wall)
+                    frames.append(df)
                 bar.update(hi - lo)
     return pd.concat(frames, ignore_index=True, sort=False)
 
@@ -128,7 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     xla_cache.enable()
     start = time.perf_counter()
-    df = run_soak(args.trials, args.chunk, args.seed, args.workers, not args.no_progress)
+    df = run_soak(args.trials, args.chunk, args.seed, args.workers, not args.no_progress, out)
     summary = summarize_soak(df)
     results.write_results(df, out, stem="rows")
     results.write_csv(summary, Path(out) / "summary.csv")

@@ -265,3 +265,25 @@ def test_soak_checks_flag_each_kind_of_bad_row(tmp_path, capsys):
     assert soak.main(["--out", str(tmp_path / "taken")]) == 2
     err = capsys.readouterr().err.splitlines()
     assert err[0].startswith("error: --trials: trials = 0") and err[1].startswith("error: --out: out = ")
+
+
+def test_soak_writes_each_chunk_and_a_rerun_reads_them_instead_of_computing(tmp_path):
+    from sweeps import soak
+
+    calls = []
+
+    def run(spec, *, trial_range, progress=False):
+        calls.append((spec["scenario"], spec["model"], trial_range))
+        df = synthetic_run_cell(spec, trial_range=trial_range)
+        return df.assign(scenario=spec["scenario"])
+
+    first = soak.run_soak(5, 2, 0, None, False, tmp_path, run=run)
+    n_cells = len(soak.soak_cells())
+    assert len(calls) == 3 * n_cells and len(first) == 5 * n_cells
+    assert len(list((tmp_path / "parts").rglob("part-*.parquet"))) == 3 * n_cells
+    victim = sorted((tmp_path / "parts").rglob("part-2-4.parquet"))[0]
+    victim.write_bytes(victim.read_bytes()[:100])  # a truncated chunk is computed again
+    calls.clear()
+    again = soak.run_soak(5, 2, 0, None, False, tmp_path, run=run)
+    assert len(calls) == 1 and calls[0][2] == (2, 4)
+    pd.testing.assert_frame_equal(again, first)
