@@ -284,14 +284,15 @@ def _apply_replans(state: State, tasks: Task, req_idx, ok_idx, ok_arm, pts, cum,
         pos=state.pos.at[ok_idx, ok_arm].set(start, **drop),
         seg_lo=state.seg_lo.at[ok_idx, ok_arm].set(jnp.inf, **drop),  # a new path: its segments are looked up
         seg_hi=state.seg_hi.at[ok_idx, ok_arm].set(-jnp.inf, **drop),
-        path_recalculations=state.path_recalculations.at[ok_idx].add(1, **drop),
         pending=state.pending.at[ok_idx].set(True, **drop),
         status=state.status.at[ok_idx].set(st.RUNNING, **drop),
+        counters=state.counters.replace(path_recalculations=state.counters.path_recalculations.at[ok_idx].add(1, **drop)),
     )
     return state.replace(
         status=state.status.at[fail_idx].set(fail_status, **drop),
         end_tick=state.end_tick.at[fail_idx].set(fail_tick, **drop),
-        unresolved_deadlocks=state.unresolved_deadlocks.at[fail_idx].set(fail_unres, **drop),
+        counters=state.counters.replace(
+            unresolved_deadlocks=state.counters.unresolved_deadlocks.at[fail_idx].set(fail_unres, **drop)),
     ), tasks
 
 
@@ -638,7 +639,7 @@ def final_metrics(state: State) -> dict[str, np.ndarray]:
     host = jax.device_get(state)
     out = {"status": np.asarray(host.status, np.int64), "end_tick": np.asarray(host.end_tick, np.int64)}
     for c in COUNTERS:
-        out[c] = np.asarray(getattr(host, c), np.int64)
+        out[c] = np.asarray(getattr(host.counters, c), np.int64)
     out["min_separation_m"] = np.asarray(host.min_separation, np.float64)
     out["marks_hit"] = np.asarray(host.marks_hit, np.int64)
     for k, v in host.arm.items():  # the arm model's own metrics (`core.arms`): none for point arms

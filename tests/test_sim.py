@@ -465,7 +465,7 @@ def test_slot_tiers_serve_every_due_trial_at_once(trials64):
                                                 batch.SimConfig(predict_slots=1, slot_tiers=tiers))
         assert cfg.tiers(16) == tuple(sorted(set(min(16, m) for m in tiers)))
         state = batch.run_chunk(cfg, sp, tasks, state, 1)
-        served[tiers] = int(np.sum(np.asarray(state.predictions)))
+        served[tiers] = int(np.sum(np.asarray(state.counters.predictions)))
     assert served[(1,)] == 1
     assert served[(1, 4, 16)] == 16
 

@@ -128,7 +128,7 @@ def test_first_prediction_matches_the_oracle():
         o.bookkeeping(0)
         o.predict(0)
         assert int(s.slow) == o.slow
-        assert int(s.predictions) == o.r.predictions and int(s.collisions_detected) == o.r.collisions_detected
+        assert int(s.counters.predictions) == o.r.predictions and int(s.counters.collisions_detected) == o.r.collisions_detected
         if o.slow >= 0:
             checked += 1
             assert float(s.mu[o.slow]) == pytest.approx(o.arms[o.slow].mu, abs=1e-12)
@@ -168,6 +168,6 @@ def test_estop_and_hold_match_the_oracle(case):
     o.tick(0)
     assert [bool(v) for v in new.estop] == [arm.estop for arm in o.arms]
     assert [bool(v) for v in new.held] == [arm.held for arm in o.arms]
-    assert int(new.emergency_stops) == o.r.emergency_stops and int(new.prox_arm) == o.prox_arm
+    assert int(new.counters.emergency_stops) == o.r.emergency_stops and int(new.prox_arm) == o.prox_arm
     np.testing.assert_allclose(np.asarray(new.s), [arm.s for arm in o.arms], rtol=0, atol=1e-15)
     assert any(arm.estop for arm in o.arms) == (case != "already_within")

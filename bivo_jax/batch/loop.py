@@ -213,10 +213,11 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
         before = jax.vmap(functools.partial(bookkeeping, cfg, sp))(tasks, s)
         new = _iteration(cfg, sp, tasks, s)
         valid = (before.status == st.RUNNING) & (new.t > s.t)
+        c = new.counters
         rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.slow, estop=new.estop, held=new.held,
-                   velocity_adjustments=new.velocity_adjustments, adjustment_updates=new.adjustment_updates,
-                   emergency_stops=new.emergency_stops, path_recalculations=new.path_recalculations,
-                   predictions=new.predictions, collisions_detected=new.collisions_detected, valid=valid)
+                   velocity_adjustments=c.velocity_adjustments, adjustment_updates=c.adjustment_updates,
+                   emergency_stops=c.emergency_stops, path_recalculations=c.path_recalculations,
+                   predictions=c.predictions, collisions_detected=c.collisions_detected, valid=valid)
         return new, rec
 
     return jax.lax.scan(body, state, None, length=chunk)

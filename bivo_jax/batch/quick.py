@@ -75,7 +75,7 @@ def _predict_now(st_: State, sp: SimParams, marks: jax.Array, where, slow) -> St
     """`predict` where `_quick_run_start` holds: `predict_setup`, then `predict_apply`'s path
     case with k_c = 0 (`path_slow_down`, as there), where `where`."""
     new = predict_setup(st_)
-    new = new.replace(collisions_detected=new.collisions_detected + 1)
+    new = new.replace(counters=new.counters.replace(collisions_detected=new.counters.collisions_detected + 1))
     new, mu = path_slow_down(new, sp, slow, jnp.int32(0), True)
     if marks.shape[0]:
         # `predict_apply`'s collision point, on the slow arm's cached segment (it holds s)

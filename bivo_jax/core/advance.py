@@ -55,7 +55,7 @@ def _stop(st_: State, a, where) -> State:
     return st_.replace(
         estop=st_.estop | (hit & where),
         estop_episode=st_.estop_episode | (hit & where),
-        emergency_stops=st_.emergency_stops + new_ep,
+        counters=st_.counters.replace(emergency_stops=st_.counters.emergency_stops + new_ep),
     )
 
 
@@ -164,11 +164,12 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         stopped = jnp.where(st_.estop[0], 0, 1).astype(jnp.int32)
         st_ = st_.replace(
             deadlock_ticks=jnp.where(deadlock, 0, dl),
-            velocity_adjustments=st_.velocity_adjustments - (deadlock & (st_.episode_arm >= 0)),
             episode_arm=jnp.where(deadlock, -1, st_.episode_arm),
             status=jnp.where(deadlock, st.SUSPENDED, st_.status),
             req_kind=jnp.where(deadlock, REQ_DEADLOCK, st_.req_kind),
             req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
+            counters=st_.counters.replace(
+                velocity_adjustments=st_.counters.velocity_adjustments - (deadlock & (st_.episode_arm >= 0))),
         )
         return _taken(st0, st_, live, wait, target_s, k)
 
@@ -195,8 +196,9 @@ def _metrics(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
     return st_.replace(
         min_separation=jnp.where(live, jnp.minimum(jnp.minimum(st_.min_separation, sep), window_min),
                                  st_.min_separation),
-        collisions_arm_arm=st_.collisions_arm_arm + (colliding & ~st_.in_collision & live),
         in_collision=jnp.where(live, colliding, st_.in_collision),
-        collisions_arm_env=st_.collisions_arm_env + jnp.sum(env & ~st_.in_env & live),
         in_env=jnp.where(live, env, st_.in_env),
+        counters=st_.counters.replace(
+            collisions_arm_arm=st_.counters.collisions_arm_arm + (colliding & ~st_.in_collision & live),
+            collisions_arm_env=st_.counters.collisions_arm_env + jnp.sum(env & ~st_.in_env & live)),
     )

@@ -230,9 +230,9 @@ def _slow_down(st_: State, slow, mu, c_fast, where, sp: SimParams) -> State:
     return st_.replace(
         slow=jnp.where(where, slow, st_.slow),
         c_fast=jnp.where(where, c_fast, st_.c_fast),
-        adjustment_updates=st_.adjustment_updates + where,
-        velocity_adjustments=st_.velocity_adjustments + new_episode,
         episode_arm=jnp.where(where, slow, st_.episode_arm),
+        counters=st_.counters.replace(adjustment_updates=st_.counters.adjustment_updates + where,
+                                      velocity_adjustments=st_.counters.velocity_adjustments + new_episode),
     )
 
 
@@ -248,7 +248,7 @@ def predict_setup(st_: State) -> State:
     """What a prediction does before its search."""
     with jax.named_scope("predict_setup"):
         st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32), pending=jnp.asarray(False),
-                          predictions=st_.predictions + 1)
+                          counters=st_.counters.replace(predictions=st_.counters.predictions + 1))
         for a in range(2):
             st_ = anchor(st_, a, st_.mode[a] != FREE)  # an arm already at v0 keeps its anchor
         return st_
@@ -295,7 +295,7 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
         )
         found = found & ~detoured
         path_case = found & ~done_case
-        st_ = st_.replace(collisions_detected=st_.collisions_detected + found)
+        st_ = st_.replace(counters=st_.counters.replace(collisions_detected=st_.counters.collisions_detected + found))
         st_, mu = path_slow_down(st_, sp, slow, k_c, path_case)
         if task.marks.shape[0]:
             # which crossing this response is about: the mark nearest the slow arm's collision point

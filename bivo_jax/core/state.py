@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from .. import status as st
 from ..tasks import KIND_SCRIPTED, PICK_AND_PLACE
 from .geometry import dist
-from .types import COUNTERS, FREE, PAUSE, SimParams, State, Task
+from .types import COUNTERS, FREE, PAUSE, Counters, SimParams, State, Task
 
 
 # ---- state construction -----------------------------------------------------------
@@ -77,7 +77,6 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         req_arm=i0,
         req_size=jnp.asarray(0, dtype),
         n_replans=i0,
-        **{c: i0 for c in COUNTERS},
         marks_hit=i0,
         min_separation=dist(task.start[0], task.start[1]),
         seg_a=jnp.zeros((2, 3), dtype),
@@ -88,6 +87,7 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         seg_hi=jnp.full(2, -jnp.inf, dtype),
         seg_want=z2f,
         seg_due=jnp.asarray(False),
+        counters=Counters(**{c: i0 for c in COUNTERS}),
         arm=sp.arms.init_samples(dtype),
     )
 

@@ -114,6 +114,27 @@ class Task:
 
 
 @_dataclass_pytree
+class Counters:
+    """The trial's event counts (docs/model.md §8), int32 scalars: each is a row column."""
+
+    velocity_adjustments: jax.Array
+    adjustment_updates: jax.Array
+    emergency_stops: jax.Array
+    path_recalculations: jax.Array
+    unresolved_deadlocks: jax.Array
+    collisions_arm_arm: jax.Array
+    collisions_arm_env: jax.Array
+    predictions: jax.Array
+    collisions_detected: jax.Array
+
+    def replace(self, **kw) -> "Counters":
+        return dataclasses.replace(self, **kw)
+
+
+COUNTERS = tuple(f.name for f in dataclasses.fields(Counters))  # the counters' row columns, in order
+
+
+@_dataclass_pytree
 class State:
     """One trial's dynamic state. Per-arm fields have a leading axis of 2.
 
@@ -179,15 +200,6 @@ class State:
     req_arm: jax.Array
     req_size: jax.Array
     n_replans: jax.Array
-    velocity_adjustments: jax.Array
-    adjustment_updates: jax.Array
-    emergency_stops: jax.Array
-    path_recalculations: jax.Array
-    unresolved_deadlocks: jax.Array
-    collisions_arm_arm: jax.Array
-    collisions_arm_env: jax.Array
-    predictions: jax.Array
-    collisions_detected: jax.Array
     marks_hit: jax.Array
     min_separation: jax.Array
     seg_a: jax.Array
@@ -198,20 +210,9 @@ class State:
     seg_hi: jax.Array
     seg_want: jax.Array
     seg_due: jax.Array
+    counters: Counters
     arm: dict
 
     def replace(self, **kw) -> "State":
         return dataclasses.replace(self, **kw)
 
-
-COUNTERS = (
-    "velocity_adjustments",
-    "adjustment_updates",
-    "emergency_stops",
-    "path_recalculations",
-    "unresolved_deadlocks",
-    "collisions_arm_arm",
-    "collisions_arm_env",
-    "predictions",
-    "collisions_detected",
-)
