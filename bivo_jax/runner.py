@@ -230,12 +230,13 @@ def _apply_answers(state: State, tasks: Task, idx: np.ndarray, reqs: Sequence[Re
 @jax.jit
 def _requests(state: State, rows) -> dict:
     """The request fields of batch rows `rows` (padded to a `_bucket` length: one compile per bucket).
-    The volume's centre is the other arm's position (`State`, req_*)."""
-    arm, pos = state.req_arm[rows], state.pos[rows]
+    The volume's centre is the other arm's position (`Request`)."""
+    req = state.request
+    arm, pos = req.arm[rows], state.pos[rows]
     center = jnp.take_along_axis(pos, (1 - arm)[:, None, None], axis=1)[:, 0]
-    return dict(kind=state.req_kind[rows], arm=arm, center=center,
-                size=state.req_size[rows], pos=pos, goal=state.goal[rows], t=state.t[rows],
-                n_replans=state.n_replans[rows])
+    return dict(kind=req.kind[rows], arm=arm, center=center,
+                size=req.size[rows], pos=pos, goal=state.goal[rows], t=state.t[rows],
+                n_replans=req.n_replans[rows])
 
 
 # Padded lengths of the serving's index arrays: BUCKET_MIN × 4^k. Each bucket compiles
@@ -264,8 +265,9 @@ def _apply_replans(state: State, tasks: Task, req_idx, ok_idx, ok_arm, pts, cum,
     device call would double the peak memory."""
     n_leg = tasks.legs_ok.shape[1]
     drop = dict(mode="drop")
-    state = state.replace(n_replans=state.n_replans.at[req_idx].add(1, **drop),
-                          req_kind=state.req_kind.at[req_idx].set(REQ_NONE, **drop))
+    req = state.request
+    state = state.replace(request=req.replace(n_replans=req.n_replans.at[req_idx].add(1, **drop),
+                                              kind=req.kind.at[req_idx].set(REQ_NONE, **drop)))
     tasks = dataclasses.replace(
         tasks,
         paths_pts=tasks.paths_pts.at[ok_idx, n_leg + ok_arm].set(pts, **drop),
@@ -286,7 +288,8 @@ def _apply_replans(state: State, tasks: Task, req_idx, ok_idx, ok_arm, pts, cum,
         seg_hi=state.seg_hi.at[ok_idx, ok_arm].set(-jnp.inf, **drop),
         pending=state.pending.at[ok_idx].set(True, **drop),
         status=state.status.at[ok_idx].set(st.RUNNING, **drop),
-        counters=state.counters.replace(path_recalculations=state.counters.path_recalculations.at[ok_idx].add(1, **drop)),
+        counters=state.counters.replace(
+            path_recalculations=state.counters.path_recalculations.at[ok_idx].add(1, **drop)),
     )
     return state.replace(
         status=state.status.at[fail_idx].set(fail_status, **drop),

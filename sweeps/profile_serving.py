@@ -51,9 +51,9 @@ def main(argv=None):
             sp, tasks, cfg, state = runner._prepare(arrs, p, sc.obstacles, np.dtype(args.precision), None, 16)
             jax.block_until_ready((tasks, state))
             out["prepare_s"] = round(time.perf_counter() - t0, 3)
-            state = state.replace(
+            state = state.replace(  # arm 0 replanned around arm 1
                 status=state.status.at[rows].set(st.SUSPENDED),
-                req_kind=state.req_kind.at[rows].set(REQ_DEADLOCK))  # arm 0 replanned around arm 1
+                request=state.request.replace(kind=state.request.kind.at[rows].set(REQ_DEADLOCK)))
             jax.block_until_ready(state)
             us = {}
 

@@ -564,7 +564,8 @@ def test_serving_answers_each_suspended_trial():
     kind = np.where(rows % 3 == 0, core.types.REQ_DONE_ARM, core.types.REQ_DEADLOCK)
     arm = rows % 2
     state = state.replace(status=jnp.where(asks, st.SUSPENDED, state.status).astype(state.status.dtype),
-                          req_kind=jnp.asarray(kind, state.req_kind.dtype), req_arm=jnp.asarray(arm, state.req_arm.dtype))
+                          request=state.request.replace(kind=jnp.asarray(kind, state.request.kind.dtype),
+                                                        arm=jnp.asarray(arm, state.request.arm.dtype)))
     before = jax_tree_np(state)
     asked = []
 
@@ -580,7 +581,8 @@ def test_serving_answers_each_suspended_trial():
     n_leg = arrs.legs_ok.shape[1]
     for i in rows:
         if not asks[i]:
-            assert after.status[i] == before.status[i] and after.n_replans[i] == before.n_replans[i]
+            assert after.status[i] == before.status[i]
+            assert after.request.n_replans[i] == before.request.n_replans[i]
         elif (i + 100) % 7 == 0:
             assert after.status[i] == (st.PLANNING_FAILED if kind[i] == core.types.REQ_DONE_ARM else st.UNRESOLVED_DEADLOCK)
             assert after.end_tick[i] == before.t[i]
@@ -591,7 +593,7 @@ def test_serving_answers_each_suspended_trial():
                                                            center=before.pos[i, 1 - arm[i]].astype(float)))())
             want = padded_polylines([req_path], paths_pts.shape[-2])[0][0]
             np.testing.assert_allclose(paths_pts[i, n_leg + arm[i]], want, rtol=1e-6, atol=1e-7)
-            assert after.n_replans[i] == before.n_replans[i] + 1 and after.s[i, arm[i]] == 0
+            assert after.request.n_replans[i] == before.request.n_replans[i] + 1 and after.s[i, arm[i]] == 0
 
 
 def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
@@ -612,10 +614,10 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
     rows = np.arange(b)
     kind = np.where(rows % 3 == 0, core.types.REQ_DONE_ARM, core.types.REQ_DEADLOCK)
     state = state.replace(status=jnp.where(rows % 4 != 1, st.SUSPENDED, state.status).astype(state.status.dtype),
-                          req_kind=jnp.asarray(kind, state.req_kind.dtype),
-                          req_arm=jnp.asarray(rows % 2, state.req_arm.dtype),
-                          req_size=jnp.asarray(0.01 * rows, state.req_size.dtype),
-                          n_replans=jnp.asarray(rows % 5, state.n_replans.dtype))
+                          request=state.request.replace(kind=jnp.asarray(kind, state.request.kind.dtype),
+                                                        arm=jnp.asarray(rows % 2, state.request.arm.dtype),
+                                                        size=jnp.asarray(0.01 * rows, state.request.size.dtype),
+                                                        n_replans=jnp.asarray(rows % 5, state.request.n_replans.dtype)))
     host = jax_tree_np(state)
     idx = np.nonzero(host.status == st.SUSPENDED)[0]
     reqs, ticks = runner._read_requests(state, idx, P, idx + 1000)

@@ -166,8 +166,8 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
             deadlock_ticks=jnp.where(deadlock, 0, dl),
             episode_arm=jnp.where(deadlock, -1, st_.episode_arm),
             status=jnp.where(deadlock, st.SUSPENDED, st_.status),
-            req_kind=jnp.where(deadlock, REQ_DEADLOCK, st_.req_kind),
-            req_arm=jnp.where(deadlock, 1 - stopped, st_.req_arm),
+            request=st_.request.replace(kind=jnp.where(deadlock, REQ_DEADLOCK, st_.request.kind),
+                                        arm=jnp.where(deadlock, 1 - stopped, st_.request.arm)),
             counters=st_.counters.replace(
                 velocity_adjustments=st_.counters.velocity_adjustments - (deadlock & (st_.episode_arm >= 0))),
         )

@@ -289,9 +289,9 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
         st_ = st_.replace(
             done_replanned=jnp.where(done_case, st_.done_replanned.at[slow].set(True), st_.done_replanned),
             status=jnp.where(ask, st.SUSPENDED, st_.status),
-            req_kind=jnp.where(ask, REQ_DONE_ARM, st_.req_kind),
-            req_arm=jnp.where(ask, slow, st_.req_arm),
-            req_size=jnp.where(ask, radius, st_.req_size),
+            request=st_.request.replace(kind=jnp.where(ask, REQ_DONE_ARM, st_.request.kind),
+                                        arm=jnp.where(ask, slow, st_.request.arm),
+                                        size=jnp.where(ask, radius, st_.request.size)),
         )
         found = found & ~detoured
         path_case = found & ~done_case

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from .. import status as st
 from ..tasks import KIND_SCRIPTED, PICK_AND_PLACE
 from .geometry import dist
-from .types import COUNTERS, FREE, PAUSE, Counters, SimParams, State, Task
+from .types import COUNTERS, FREE, PAUSE, Counters, Request, SimParams, State, Task
 
 
 # ---- state construction -----------------------------------------------------------
@@ -73,10 +73,6 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         in_env=f2,
         pending=jnp.asarray(False),
         booked=jnp.asarray(False),
-        req_kind=i0,
-        req_arm=i0,
-        req_size=jnp.asarray(0, dtype),
-        n_replans=i0,
         marks_hit=i0,
         min_separation=dist(task.start[0], task.start[1]),
         seg_a=jnp.zeros((2, 3), dtype),
@@ -87,6 +83,7 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         seg_hi=jnp.full(2, -jnp.inf, dtype),
         seg_want=z2f,
         seg_due=jnp.asarray(False),
+        request=Request(kind=i0, arm=i0, size=jnp.asarray(0, dtype), n_replans=i0),
         counters=Counters(**{c: i0 for c in COUNTERS}),
         arm=sp.arms.init_samples(dtype),
     )

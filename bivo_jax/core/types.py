@@ -114,6 +114,28 @@ class Task:
 
 
 @_dataclass_pytree
+class Request:
+    """A suspended trial's request to the host planner (docs/model.md §6), int32 scalars but `size`.
+
+    kind: REQ_* (REQ_NONE once answered); arm: the arm to replan; size: the size of the
+    volume to plan around; n_replans: the requests answered so far (a replan's seed).
+    The volume's centre is the other arm's position for both kinds (a deadlock's stopped
+    arm, a DONE arm), and a suspended trial does not move, so the host reads it there
+    (`runner._requests`) and it has no field. A deadlock's temporary obstacle lives only
+    in that request: no later replan and nothing in the loop treat it as an obstacle, so
+    "removed by a prediction that finds no run" changes nothing that can be observed.
+    """
+
+    kind: jax.Array
+    arm: jax.Array
+    size: jax.Array
+    n_replans: jax.Array
+
+    def replace(self, **kw) -> "Request":
+        return dataclasses.replace(self, **kw)
+
+
+@_dataclass_pytree
 class Counters:
     """The trial's event counts (docs/model.md §8), int32 scalars: each is a row column."""
 
@@ -151,13 +173,7 @@ class State:
     whose step leaves it waits (seg_due) for the next gathered step to look up
     the segment at seg_want, so the motion itself never gathers from the path table.
     arm: the arm model's own metrics (`ArmModel.init_samples`; `{}` for point arms).
-    req_*: a suspended trial's request to the host planner: its kind, the arm to replan
-    (req_arm) and the size of the volume to plan around. The volume's centre is the other
-    arm's position, pos[1 - req_arm], for both kinds (a deadlock's stopped arm, a DONE arm),
-    and a suspended trial does not move, so the host reads it there (`runner._requests`)
-    and it has no field. A deadlock's temporary obstacle (docs/model.md §6) lives only in that
-    request: no later replan and nothing in the loop treat it as an obstacle, so "removed
-    by a prediction that finds no run" changes nothing that can be observed.
+    request: a suspended trial's request to the host planner (`Request`).
     """
 
     phase: jax.Array
@@ -196,10 +212,6 @@ class State:
     in_env: jax.Array
     pending: jax.Array
     booked: jax.Array
-    req_kind: jax.Array
-    req_arm: jax.Array
-    req_size: jax.Array
-    n_replans: jax.Array
     marks_hit: jax.Array
     min_separation: jax.Array
     seg_a: jax.Array
@@ -210,6 +222,7 @@ class State:
     seg_hi: jax.Array
     seg_want: jax.Array
     seg_due: jax.Array
+    request: Request
     counters: Counters
     arm: dict
 

@@ -173,7 +173,7 @@ def exact_terms(sp: SimParams, state: State, tau: float) -> dict[str, jax.Array]
     return dict(
         time_s=tick.astype(dtype) * tau,
         emergency_stops=state.counters.emergency_stops.astype(dtype),
-        deadlock=((state.status == st.SUSPENDED) & (state.req_kind == REQ_DEADLOCK)).astype(dtype),
+        deadlock=((state.status == st.SUSPENDED) & (state.request.kind == REQ_DEADLOCK)).astype(dtype),
         separation_short=jnp.maximum(sp.safety_radius - state.min_separation, 0) / sp.safety_radius,
     )
 
