@@ -284,10 +284,11 @@ def _apply_replans(state: State, tasks: Task, req_idx, ok_idx, ok_arm, pts, cum,
         mode=state.mode.at[ok_idx, ok_arm].set(FREE, **drop),
         mu=state.mu.at[ok_idx, ok_arm].set(0, **drop),
         pos=state.pos.at[ok_idx, ok_arm].set(start, **drop),
-        seg_lo=state.seg_lo.at[ok_idx, ok_arm].set(jnp.inf, **drop),  # a new path: its segments are looked up
-        seg_hi=state.seg_hi.at[ok_idx, ok_arm].set(-jnp.inf, **drop),
-        pending=state.pending.at[ok_idx].set(True, **drop),
         status=state.status.at[ok_idx].set(st.RUNNING, **drop),
+        sched=state.sched.replace(
+            seg_lo=state.sched.seg_lo.at[ok_idx, ok_arm].set(jnp.inf, **drop),  # a new path: its segments are looked up
+            seg_hi=state.sched.seg_hi.at[ok_idx, ok_arm].set(-jnp.inf, **drop),
+            pending=state.sched.pending.at[ok_idx].set(True, **drop)),
         counters=state.counters.replace(
             path_recalculations=state.counters.path_recalculations.at[ok_idx].add(1, **drop)),
     )

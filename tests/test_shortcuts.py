@@ -39,22 +39,22 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
     due_fn = jax.jit(jax.vmap(lambda s: batch.loop.booking_due(s, sp, cfg.model)))
     checked = events = 0
 
-    def same_rows(a, b):  # field name -> per trial: is the field unchanged?
-        return {name: np.asarray(x == y).reshape(32, -1).all(axis=1)
-                for name, x, y in zip(a.__dataclass_fields__, jax.tree.leaves(a), jax.tree.leaves(b))}
+    def same_rows(a, b):  # field path (".sched.booked") -> per trial: is the field unchanged?
+        return {jax.tree_util.keystr(path): np.asarray(x == y).reshape(32, -1).all(axis=1)
+                for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b))}
 
     for state, tasks in _through_a_run(sp, cfg, tasks, state):
         due = np.asarray(due_fn(state))
-        quiet = ~due & (np.asarray(state.status) == st.RUNNING) & ~np.asarray(state.booked)
+        quiet = ~due & (np.asarray(state.status) == st.RUNNING) & ~np.asarray(state.sched.booked)
         # a trial not running, or already booked this tick, comes out whole: every write
         # is masked where it is made (no select of the whole state afterwards)
-        passive = (np.asarray(state.status) != st.RUNNING) | np.asarray(state.booked)
+        passive = (np.asarray(state.status) != st.RUNNING) | np.asarray(state.sched.booked)
         for name, same in same_rows(state, book(state, tasks)).items():
-            if name != "booked":
+            if name != ".sched.booked":
                 assert same[quiet].all(), f"{model}: bookkeeping changed {name} where booking_due is False"
             assert same[passive].all(), f"{model}: bookkeeping changed {name} of a trial not running or booked"
         # and every trial made so: all booked, booked at the tick limit, or all suspended
-        all_booked = state.replace(booked=jnp.ones_like(state.booked))
+        all_booked = state.replace(sched=state.sched.replace(booked=jnp.ones_like(state.sched.booked)))
         for how, forced in [("booked", all_booked),
                             ("booked at the tick limit", all_booked.replace(t=jnp.full_like(state.t, sp.max_ticks))),
                             ("suspended", state.replace(status=jnp.full_like(state.status, st.SUSPENDED)))]:
@@ -83,7 +83,7 @@ def test_state_invariants_the_tick_relies_on(trials64):
             assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
             off_v0 = np.asarray(state.mode) != core.types.FREE
             is_slow = np.asarray(state.slow)[:, None] == np.arange(2)
-            awaiting = np.asarray(state.pending)[:, None]
+            awaiting = np.asarray(state.sched.pending)[:, None]
             assert not (off_v0 & ~is_slow & ~awaiting)[running].any(), "an arm off v0 that is neither slow nor re-anchored"
             off_v0_seen += int(off_v0[running].sum())
             estop_seen += int(estop[running].sum())

@@ -128,7 +128,8 @@ def test_first_prediction_matches_the_oracle():
         o.bookkeeping(0)
         o.predict(0)
         assert int(s.slow) == o.slow
-        assert int(s.counters.predictions) == o.r.predictions and int(s.counters.collisions_detected) == o.r.collisions_detected
+        assert int(s.counters.predictions) == o.r.predictions
+        assert int(s.counters.collisions_detected) == o.r.collisions_detected
         if o.slow >= 0:
             checked += 1
             assert float(s.mu[o.slow]) == pytest.approx(o.arms[o.slow].mu, abs=1e-12)
@@ -157,7 +158,8 @@ def test_estop_and_hold_match_the_oracle(case):
         state = state.replace(s=jnp.asarray(s_arc), anchor_s=jnp.asarray(s_arc), x=jnp.zeros(2, jnp.int32), pos=pos,
                               mode=jnp.asarray(mode, jnp.int32), mu=jnp.asarray(mu), slow=jnp.asarray(slow, jnp.int32),
                               c_fast=jnp.asarray(0.2 if slow >= 0 else jnp.inf), prev_sep=jnp.asarray(prev),
-                              pending=jnp.asarray(False), seg_want=jnp.asarray(s_arc), seg_due=jnp.asarray(True))
+                              sched=state.sched.replace(pending=jnp.asarray(False), seg_want=jnp.asarray(s_arc),
+                                                        seg_due=jnp.asarray(True)))
         state = refresh_segments(state, dtask)
         new = _advance(cfg, sp, dtask, state)
     for a, arm in enumerate(o.arms):

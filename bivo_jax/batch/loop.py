@@ -69,23 +69,23 @@ def booking_due(st_: State, sp: SimParams, model: CoordinationModel = VO) -> jax
     over = (st_.phase == PAUSE) & (t >= st_.pause_end)
     starting = over & ((t == st_.pause_end) | ~start_blocked(model, st_))
     event = jnp.any(arrived | starting) | jnp.all(st_.phase == DONE) | (t >= sp.max_ticks)
-    return ~st_.booked & (st_.status == st.RUNNING) & event
+    return ~st_.sched.booked & (st_.status == st.RUNNING) & event
 
 
 def _book_quiet(cfg: SimConfig, sp: SimParams, state: State) -> tuple[State, jax.Array]:
     """Mark booked every running trial whose bookkeeping is a no-op; return the
     state and the trials whose bookkeeping is due."""
     due = jax.vmap(booking_due, in_axes=(0, None, None))(state, sp, cfg.model)
-    quiet = (state.status == st.RUNNING) & ~state.booked & ~due
-    return state.replace(booked=state.booked | quiet), due
+    quiet = (state.status == st.RUNNING) & ~state.sched.booked & ~due
+    return state.replace(sched=state.sched.replace(booked=state.sched.booked | quiet)), due
 
 
 def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     """Steps (3)–(8) for every trial that is booked and has no prediction due."""
     coordinate = cfg.model.coordinates
     if not coordinate:  # the baselines never predict: a leg start's request is void
-        state = state.replace(pending=jnp.zeros_like(state.pending))
-    ready = (state.status == st.RUNNING) & state.booked & ~state.pending
+        state = state.replace(sched=state.sched.replace(pending=jnp.zeros_like(state.sched.pending)))
+    ready = (state.status == st.RUNNING) & state.sched.booked & ~state.sched.pending
     if sp.arms.sample_every:  # a trial due for a sample waits for it (`_sample`)
         ready = ready & ~jax.vmap(sample_due, in_axes=(None, 0))(sp, state)
     # a tick whose step leaves an arm's cached segment is not taken: it waits for the lookup
@@ -126,7 +126,7 @@ def _book_and_predict(cfg: SimConfig, sp: SimParams, tasks: Task, sub: State, ro
     sub = jax.vmap(book)(sub, rows)
     if not cfg.model.coordinates:  # the baselines never predict
         return sub
-    due = (sub.status == st.RUNNING) & sub.pending
+    due = (sub.status == st.RUNNING) & sub.sched.pending
     pre = jax.vmap(predict_setup)(sub)
     found, k_first, k_last = search_slots(cfg, sp, tasks, pre, rows, due)
     new = jax.vmap(lambda p, i, f, k1, k2: predict_apply(p, sp, cfg.replan_done_arm, f, k1, k2, slot_task(tasks, i)))(
@@ -164,9 +164,9 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     state = _sample(cfg, sp, state)
     state, due = _book_quiet(cfg, sp, state)
     state = quick_predictions(cfg, sp, tasks, state, due)
-    due = due | ((state.status == st.RUNNING) & state.seg_due)
+    due = due | ((state.status == st.RUNNING) & state.sched.seg_due)
     if cfg.model.coordinates:
-        due = due | ((state.status == st.RUNNING) & state.pending)
+        due = due | ((state.status == st.RUNNING) & state.sched.pending)
     state = _gathered(cfg, sp, tasks, state, due)
     state = _tick(cfg, sp, tasks, state)
 

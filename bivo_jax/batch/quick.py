@@ -50,9 +50,10 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     every moving arm's cached segment holds its arc lengths at k = 0 and k = 1, so each
     position is the one `_future_distance` computes from the path table."""
     moving = st_.phase == MOVE
-    seg = (st_.seg_a, st_.seg_b, st_.seg_c0, st_.seg_c1)
+    c = st_.sched
+    seg = (c.seg_a, c.seg_b, c.seg_c0, c.seg_c1)
     s1 = jnp.minimum(st_.s + sp.s0, st_.path_len)
-    held = (st_.seg_lo <= st_.s) & (st_.s < st_.seg_hi) & (st_.seg_lo <= s1) & (s1 < st_.seg_hi)
+    held = (c.seg_lo <= st_.s) & (st_.s < c.seg_hi) & (c.seg_lo <= s1) & (s1 < c.seg_hi)
     p0 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, st_.s), st_.pos)
     p1 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, s1), st_.pos)
     if sp.arms.point_tips:
@@ -79,7 +80,8 @@ def _predict_now(st_: State, sp: SimParams, marks: jax.Array, where, slow) -> St
     new, mu = path_slow_down(new, sp, slow, jnp.int32(0), True)
     if marks.shape[0]:
         # `predict_apply`'s collision point, on the slow arm's cached segment (it holds s)
-        cp = on_segment(tuple(x[slow] for x in (new.seg_a, new.seg_b, new.seg_c0, new.seg_c1)), new.s[slow] + mu)
+        c = new.sched
+        cp = on_segment(tuple(x[slow] for x in (c.seg_a, c.seg_b, c.seg_c0, c.seg_c1)), new.s[slow] + mu)
         m = jnp.argmin(dist(marks, cp[None, :])).astype(jnp.int32)
         new = new.replace(marks_hit=new.marks_hit | (1 << m))
     return merge(where, new, st_)
@@ -93,7 +95,8 @@ def quick_predictions(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, 
         k = cfg.quick_slots(due.shape[0])
         if not cfg.model.coordinates or not k:
             return state
-        cand = state.pending & state.booked & ~due & ~state.seg_due & (state.status == st.RUNNING)
+        c = state.sched
+        cand = c.pending & c.booked & ~due & ~c.seg_due & (state.status == st.RUNNING)
 
         def quick(sub, rows):
             ok, slow = jax.vmap(_quick_run_start, in_axes=(0, None))(sub, sp)

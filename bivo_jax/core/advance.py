@@ -33,19 +33,19 @@ def cached_points(st_: State, new_s: jax.Array, need: jax.Array) -> tuple[jax.Ar
     whether an arm that needs its position (`need`) is off its segment (a miss:
     the tick waits for the lookup). A non-finite arc length is never a miss: its
     NaN position ends the trial as a numerical error."""
-    seg = (st_.seg_a, st_.seg_b, st_.seg_c0, st_.seg_c1)
-    pos = jax.vmap(on_segment)(seg, new_s)
-    hit = (st_.seg_lo <= new_s) & (new_s < st_.seg_hi)
+    c = st_.sched
+    pos = jax.vmap(on_segment)((c.seg_a, c.seg_b, c.seg_c0, c.seg_c1), new_s)
+    hit = (c.seg_lo <= new_s) & (new_s < c.seg_hi)
     return pos, jnp.any(need & jnp.isfinite(new_s) & ~hit)
 
 
 def refresh_segments(st_: State, task: Task) -> State:
     """The gathered step's lookup for a tick that missed: each arm's segment at seg_want."""
-    segs = [path_segment(task, st_.path[a], st_.seg_want[a]) for a in range(2)]
-    new = st_.replace(**{f"seg_{n}": jnp.stack([g[i] for g in segs]) for i, n in enumerate(("a", "b", "c0", "c1", "lo",
-                                                                                               "hi"))},
-                      seg_due=jnp.asarray(False))
-    return merge(st_.seg_due, new, st_)
+    segs = [path_segment(task, st_.path[a], st_.sched.seg_want[a]) for a in range(2)]
+    new = st_.replace(sched=st_.sched.replace(
+        **{f"seg_{n}": jnp.stack([g[i] for g in segs]) for i, n in enumerate(("a", "b", "c0", "c1", "lo", "hi"))},
+        seg_due=jnp.asarray(False)))
+    return merge(st_.sched.seg_due, new, st_)
 
 
 def _stop(st_: State, a, where) -> State:
@@ -74,8 +74,9 @@ def _step_targets(st_: State, sp: SimParams, k: jax.Array, coordinate: bool, rea
 def _taken(st_: State, new: State, live: jax.Array, wait: jax.Array, new_s: jax.Array, k: jax.Array) -> State:
     """The end of a tick: the clock moves on by k where it was taken; a waiting
     trial asks for the segments at its targets."""
-    return new.replace(t=st_.t + live * k, booked=st_.booked & ~live, seg_due=wait,
-                       seg_want=jnp.where(wait, new_s, st_.seg_want))
+    return new.replace(t=st_.t + live * k,
+                       sched=new.sched.replace(booked=st_.sched.booked & ~live, seg_due=wait,
+                                               seg_want=jnp.where(wait, new_s, st_.sched.seg_want)))
 
 
 def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None, window_min=None,
@@ -155,7 +156,7 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
             estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop),
             slow=jnp.where(reset, -1, st_.slow),
             c_fast=jnp.where(reset, jnp.inf, st_.c_fast),
-            pending=st_.pending | reset,
+            sched=st_.sched.replace(pending=st_.sched.pending | reset),
         )
         # (8) deadlock timer: one arm stopped by the safety rule, the other held by it
         blocked = (st_.estop[0] & st_.held[1]) | (st_.estop[1] & st_.held[0])

@@ -29,7 +29,7 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
                   model: CoordinationModel) -> State:
     t = st_.t
     # every write below is masked by an event of a running trial not yet booked this tick
-    running = (st_.status == st.RUNNING) & ~st_.booked
+    running = (st_.status == st.RUNNING) & ~st_.sched.booked
     p_steps = task.script_legs.shape[1]
     n_obj = task.objects.shape[0]
     # leg end
@@ -43,7 +43,7 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
         slow=jnp.where(arrived & (st_.slow == a), -1, st_.slow),
         estop=set_row(st_.estop, a, False, arrived),
         prox_arm=jnp.where(arrived & (st_.prox_arm == a), -1, st_.prox_arm),
-        pending=st_.pending | arrived,
+        sched=st_.sched.replace(pending=st_.sched.pending | arrived),
     )
     st_ = anchor(st_, a, arrived)
     kind = st_.kind[a]
@@ -113,9 +113,9 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
         s=set_row(st_.s, a, 0, start),
         done_replanned=set_row(st_.done_replanned, a, False, start),
         pos=set_row(st_.pos, a, task.paths_pts[safe_leg, 0], start),
-        pending=st_.pending | done | start,
-        seg_lo=set_row(st_.seg_lo, a, jnp.inf, start),
-        seg_hi=set_row(st_.seg_hi, a, -jnp.inf, start),
+        sched=st_.sched.replace(pending=st_.sched.pending | done | start,
+                                seg_lo=set_row(st_.sched.seg_lo, a, jnp.inf, start),
+                                seg_hi=set_row(st_.sched.seg_hi, a, -jnp.inf, start)),
     )
     return anchor(st_, a, start)
 
@@ -124,7 +124,7 @@ def bookkeeping(structure: Structure, sp: SimParams, task: Task, st_: State) -> 
     """docs/model.md §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
     with jax.named_scope("bookkeeping"):
         mode, model = structure.mode, structure.model
-        run_it = ~st_.booked & (st_.status == st.RUNNING)
+        run_it = ~st_.sched.booked & (st_.status == st.RUNNING)
         # arm 1, then arm 2, as one loop body with a traced arm index: the state machine is
         # compiled once instead of twice (a third of the loop's compile), and runs faster too.
         # Every write is masked by `run_it` where it is made (`_bookkeep_arm`'s events), so a
@@ -133,4 +133,4 @@ def bookkeeping(structure: Structure, sp: SimParams, task: Task, st_: State) -> 
         both_done = jnp.all(new.phase == DONE)
         new = finish(new, st.OK, new.t, both_done & run_it)
         new = finish(new, st.TIMEOUT, new.t, (new.t >= sp.max_ticks) & run_it)
-        return new.replace(booked=st_.booked | run_it)
+        return new.replace(sched=new.sched.replace(booked=st_.sched.booked | run_it))

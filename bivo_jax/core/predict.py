@@ -247,7 +247,8 @@ def predict(structure: Structure, sp: SimParams, task: Task, st_: State, active=
 def predict_setup(st_: State) -> State:
     """What a prediction does before its search."""
     with jax.named_scope("predict_setup"):
-        st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32), pending=jnp.asarray(False),
+        st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32),
+                          sched=st_.sched.replace(pending=jnp.asarray(False)),
                           counters=st_.counters.replace(predictions=st_.counters.predictions + 1))
         for a in range(2):
             st_ = anchor(st_, a, st_.mode[a] != FREE)  # an arm already at v0 keeps its anchor

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from .. import status as st
 from ..tasks import KIND_SCRIPTED, PICK_AND_PLACE
 from .geometry import dist
-from .types import COUNTERS, FREE, PAUSE, Counters, Request, SimParams, State, Task
+from .types import COUNTERS, FREE, PAUSE, Counters, Request, Sched, SimParams, State, Task
 
 
 # ---- state construction -----------------------------------------------------------
@@ -71,20 +71,22 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         deadlock_ticks=i0,
         in_collision=jnp.asarray(False),
         in_env=f2,
-        pending=jnp.asarray(False),
-        booked=jnp.asarray(False),
         marks_hit=i0,
         min_separation=dist(task.start[0], task.start[1]),
-        seg_a=jnp.zeros((2, 3), dtype),
-        seg_b=jnp.zeros((2, 3), dtype),
-        seg_c0=z2f,
-        seg_c1=z2f,
-        seg_lo=jnp.full(2, jnp.inf, dtype),
-        seg_hi=jnp.full(2, -jnp.inf, dtype),
-        seg_want=z2f,
-        seg_due=jnp.asarray(False),
         request=Request(kind=i0, arm=i0, size=jnp.asarray(0, dtype), n_replans=i0),
         counters=Counters(**{c: i0 for c in COUNTERS}),
+        sched=Sched(
+            pending=jnp.asarray(False),
+            booked=jnp.asarray(False),
+            seg_a=jnp.zeros((2, 3), dtype),
+            seg_b=jnp.zeros((2, 3), dtype),
+            seg_c0=z2f,
+            seg_c1=z2f,
+            seg_lo=jnp.full(2, jnp.inf, dtype),
+            seg_hi=jnp.full(2, -jnp.inf, dtype),
+            seg_want=z2f,
+            seg_due=jnp.asarray(False),
+        ),
         arm=sp.arms.init_samples(dtype),
     )
 

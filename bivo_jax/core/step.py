@@ -47,17 +47,17 @@ def _tick(structure: Structure, sp: SimParams, task: Task, state: State) -> Stat
     state = sample_arms(sp, state)
     state = bookkeeping(structure, sp, task, state)
     if structure.model.coordinates:
-        due = (state.status == st.RUNNING) & state.pending
+        due = (state.status == st.RUNNING) & state.sched.pending
         # active=due: under vmap (a `select` of both branches) a trial not due adds no search trips
         state = jax.lax.cond(due, lambda s: predict(structure, sp, task, s, active=due), lambda s: s, state)
     else:  # the baselines never predict: a leg start's request is void
-        state = state.replace(pending=jnp.zeros_like(state.pending))
+        state = state.replace(sched=state.sched.replace(pending=jnp.zeros_like(state.sched.pending)))
     state = _move(structure, sp, task, refresh_segments(state, task))
     # a step that left an arm's cached segment was not taken: look the segment up, and take it
-    return jax.lax.cond(state.seg_due, lambda s: _move(structure, sp, task, refresh_segments(s, task)),
+    return jax.lax.cond(state.sched.seg_due, lambda s: _move(structure, sp, task, refresh_segments(s, task)),
                         lambda s: s, state)
 
 
 def _move(structure: Structure, sp: SimParams, task: Task, state: State) -> State:
-    ready = (state.status == st.RUNNING) & state.booked & ~state.pending
+    ready = (state.status == st.RUNNING) & state.sched.booked & ~state.sched.pending
     return advance(structure, sp, task, state, ready=ready)

@@ -157,6 +157,35 @@ COUNTERS = tuple(f.name for f in dataclasses.fields(Counters))  # the counters' 
 
 
 @_dataclass_pytree
+class Sched:
+    """The schedule: which stage is due, and the motion's segment cache. The batch layer
+    schedules its slots by them (docs/architecture.md); the stages read and write them
+    where they must, and `step` composes the stages by them.
+
+    booked: this tick's bookkeeping has run; pending: a prediction is due (docs/model.md §6:
+    at a leg's start or end, a velocity reset, a replan).
+    seg_* (per arm, a leading arm axis): the `path_segment` the motion last used, valid for
+    arc lengths in [seg_lo, seg_hi) of the current path (empty after a path change); a
+    tick whose step leaves it waits (seg_due) for the next gathered step to look up the
+    segment at seg_want, so the motion itself never gathers from the path table.
+    """
+
+    pending: jax.Array
+    booked: jax.Array
+    seg_a: jax.Array
+    seg_b: jax.Array
+    seg_c0: jax.Array
+    seg_c1: jax.Array
+    seg_lo: jax.Array
+    seg_hi: jax.Array
+    seg_want: jax.Array
+    seg_due: jax.Array
+
+    def replace(self, **kw) -> "Sched":
+        return dataclasses.replace(self, **kw)
+
+
+@_dataclass_pytree
 class State:
     """One trial's dynamic state. Per-arm fields have a leading axis of 2.
 
@@ -167,13 +196,9 @@ class State:
     vf_aux (2,): the velocity function's `aux` of mu (`velocity.velocity_aux`), written with it.
     slow: arm slowed by the active adjustment (-1 none); c_fast: the fast
     arm's collision point as arc length (inf: no path reset).
-    booked: this tick's bookkeeping has run; pending: a prediction is due.
-    seg_* (per arm): the `path_segment` the motion last used, valid for arc lengths
-    in [seg_lo, seg_hi) of the current path (empty after a path change); a tick
-    whose step leaves it waits (seg_due) for the next gathered step to look up
-    the segment at seg_want, so the motion itself never gathers from the path table.
     arm: the arm model's own metrics (`ArmModel.init_samples`; `{}` for point arms).
     request: a suspended trial's request to the host planner (`Request`).
+    sched: when the stages run, and the motion's segment cache (`Sched`).
     """
 
     phase: jax.Array
@@ -210,20 +235,11 @@ class State:
     deadlock_ticks: jax.Array
     in_collision: jax.Array
     in_env: jax.Array
-    pending: jax.Array
-    booked: jax.Array
     marks_hit: jax.Array
     min_separation: jax.Array
-    seg_a: jax.Array
-    seg_b: jax.Array
-    seg_c0: jax.Array
-    seg_c1: jax.Array
-    seg_lo: jax.Array
-    seg_hi: jax.Array
-    seg_want: jax.Array
-    seg_due: jax.Array
     request: Request
     counters: Counters
+    sched: Sched
     arm: dict
 
     def replace(self, **kw) -> "State":
