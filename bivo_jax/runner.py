@@ -644,7 +644,7 @@ def final_metrics(state: State) -> dict[str, np.ndarray]:
     out = {"status": np.asarray(host.status, np.int64), "end_tick": np.asarray(host.end_tick, np.int64)}
     for c in COUNTERS:
         out[c] = np.asarray(getattr(host.counters, c), np.int64)
-    out["min_separation_m"] = np.asarray(host.min_separation, np.float64)
+    out["min_separation_m"] = np.asarray(host.pair.min_separation, np.float64)
     out["marks_hit"] = np.asarray(host.marks_hit, np.int64)
     for k, v in host.arm.items():  # the arm model's own metrics (`core.arms`): none for point arms
         if not k.startswith("_"):

@@ -82,7 +82,7 @@ def test_state_invariants_the_tick_relies_on(trials64):
             estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
             assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
             off_v0 = np.asarray(state.mode) != core.types.FREE
-            is_slow = np.asarray(state.slow)[:, None] == np.arange(2)
+            is_slow = np.asarray(state.pair.slow)[:, None] == np.arange(2)
             awaiting = np.asarray(state.sched.pending)[:, None]
             assert not (off_v0 & ~is_slow & ~awaiting)[running].any(), "an arm off v0 that is neither slow nor re-anchored"
             off_v0_seen += int(off_v0[running].sum())

@@ -127,13 +127,13 @@ def test_first_prediction_matches_the_oracle():
         o = oracle.Oracle(task, P)
         o.bookkeeping(0)
         o.predict(0)
-        assert int(s.slow) == o.slow
+        assert int(s.pair.slow) == o.slow
         assert int(s.counters.predictions) == o.r.predictions
         assert int(s.counters.collisions_detected) == o.r.collisions_detected
         if o.slow >= 0:
             checked += 1
             assert float(s.mu[o.slow]) == pytest.approx(o.arms[o.slow].mu, abs=1e-12)
-            assert float(s.c_fast) == pytest.approx(o.c_fast, abs=1e-12)  # inf: no path reset
+            assert float(s.pair.c_fast) == pytest.approx(o.c_fast, abs=1e-12)  # inf: no path reset
     assert checked >= 3
 
 
@@ -156,8 +156,9 @@ def test_estop_and_hold_match_the_oracle(case):
         mode = np.array([FREE, ADJUSTED if slow == 1 else FREE])
         pos = jnp.stack([arm_point(dtask, state.path[a], jnp.asarray(s_arc[a])) for a in range(2)])
         state = state.replace(s=jnp.asarray(s_arc), anchor_s=jnp.asarray(s_arc), x=jnp.zeros(2, jnp.int32), pos=pos,
-                              mode=jnp.asarray(mode, jnp.int32), mu=jnp.asarray(mu), slow=jnp.asarray(slow, jnp.int32),
-                              c_fast=jnp.asarray(0.2 if slow >= 0 else jnp.inf), prev_sep=jnp.asarray(prev),
+                              mode=jnp.asarray(mode, jnp.int32), mu=jnp.asarray(mu),
+                              pair=state.pair.replace(slow=jnp.asarray(slow, jnp.int32), prev_sep=jnp.asarray(prev),
+                                                      c_fast=jnp.asarray(0.2 if slow >= 0 else jnp.inf)),
                               sched=state.sched.replace(pending=jnp.asarray(False), seg_want=jnp.asarray(s_arc),
                                                         seg_due=jnp.asarray(True)))
         state = refresh_segments(state, dtask)
@@ -170,6 +171,6 @@ def test_estop_and_hold_match_the_oracle(case):
     o.tick(0)
     assert [bool(v) for v in new.estop] == [arm.estop for arm in o.arms]
     assert [bool(v) for v in new.held] == [arm.held for arm in o.arms]
-    assert int(new.counters.emergency_stops) == o.r.emergency_stops and int(new.prox_arm) == o.prox_arm
+    assert int(new.counters.emergency_stops) == o.r.emergency_stops and int(new.pair.prox_arm) == o.prox_arm
     np.testing.assert_allclose(np.asarray(new.s), [arm.s for arm in o.arms], rtol=0, atol=1e-15)
     assert any(arm.estop for arm in o.arms) == (case != "already_within")

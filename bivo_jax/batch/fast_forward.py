@@ -82,11 +82,11 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
             stops_short = (st_.anchor_s[a] + st_.mu[a] < st_.path_len[a] - ARRIVAL_TOL - 2 * margin) & ~free[a]
             bounds.append(jnp.where(stops_short, inf, room(to_end, speed[a])))
             bounds.append(room(segs[a][5] - 2 * margin - st_.s[a], speed[a]))  # stays on its segment
-        slow = st_.slow
+        slow, c_fast = st_.pair.slow, st_.pair.c_fast
         fast = jnp.clip(1 - slow, 0, 1)
-        resets = (slow >= 0) & jnp.isfinite(st_.c_fast)
+        resets = (slow >= 0) & jnp.isfinite(c_fast)
         if coordinate:
-            bounds.append(jnp.where(resets, room(st_.c_fast - ARRIVAL_TOL - 2 * margin - st_.s[fast], speed[fast]), inf))
+            bounds.append(jnp.where(resets, room(c_fast - ARRIVAL_TOL - 2 * margin - st_.s[fast], speed[fast]), inf))
         k = 1 + jnp.min(jnp.stack(bounds))  # ticks t+1 … t+k-1 within every bound
         k = jnp.clip(jnp.nan_to_num(k, nan=1.0, posinf=k_max), 1, k_max).astype(jnp.int32)
         # a pause ends at pause_end; an overdue one (its leg start held back) only stays
@@ -133,7 +133,7 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
         ok &= jnp.all((travel <= 0) | (clear > travel + margin))
         ok &= jnp.all(jnp.isfinite(st_.pos)) & jnp.all(jnp.isfinite(st_.path_len)) & jnp.all(jnp.isfinite(s_j))
         if coordinate:
-            ok &= ~resets | ~moving[fast] | (s_j[fast] < st_.c_fast - ARRIVAL_TOL)
-            ok &= ~jnp.any(st_.estop) & (st_.prox_arm < 0)
+            ok &= ~resets | ~moving[fast] | (s_j[fast] < c_fast - ARRIVAL_TOL)
+            ok &= ~jnp.any(st_.estop) & (st_.pair.prox_arm < 0)
         k = jnp.where(ok, k, 1)
         return k, jnp.where(k > 1, window_min, inf)

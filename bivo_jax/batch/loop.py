@@ -214,7 +214,7 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
         new = _iteration(cfg, sp, tasks, s)
         valid = (before.status == st.RUNNING) & (new.t > s.t)
         c = new.counters
-        rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.slow, estop=new.estop, held=new.held,
+        rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.pair.slow, estop=new.estop, held=new.held,
                    velocity_adjustments=c.velocity_adjustments, adjustment_updates=c.adjustment_updates,
                    emergency_stops=c.emergency_stops, path_recalculations=c.path_recalculations,
                    predictions=c.predictions, collisions_detected=c.collisions_detected, valid=valid)

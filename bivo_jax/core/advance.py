@@ -108,18 +108,19 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         # the adjusted trials' rule (the slow arm stops within the safety radius) and the
         # others' (a proximity release, then a proximity stop) never meet in one trial, so
         # the two stops are one `_stop` of the arm each rule picks
-        adj = st_.slow >= 0
+        pair = st_.pair
+        adj = pair.slow >= 0
         adj_stop = adj & (sep <= sp.safety_radius) & live
-        release = ~adj & (st_.prox_arm >= 0) & (sep > sp.detection_range) & live
-        st_ = st_.replace(
-            estop=jnp.where(release, st_.estop & (jnp.arange(2) != st_.prox_arm), st_.estop),
-            prox_arm=jnp.where(release, -1, st_.prox_arm),
-        )
+        release = ~adj & (pair.prox_arm >= 0) & (sep > sp.detection_range) & live
+        pair = pair.replace(prox_arm=jnp.where(release, -1, pair.prox_arm))
+        st_ = st_.replace(estop=jnp.where(release, st_.estop & (jnp.arange(2) != st_.pair.prox_arm), st_.estop),
+                          pair=pair)
         cand = choose_slow_arm(st_)
-        prox = ~adj & (st_.prox_arm < 0) & (st_.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius) & pick(moving, cand)
-        prox &= live
-        st_ = _stop(st_, jnp.where(adj, st_.slow, cand), adj_stop | prox)
-        st_ = st_.replace(prox_arm=jnp.where(prox, cand, st_.prox_arm), prev_sep=jnp.where(live, sep, st_.prev_sep))
+        prox = ~adj & (pair.prox_arm < 0) & (pair.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius)
+        prox &= pick(moving, cand) & live
+        st_ = _stop(st_, jnp.where(adj, pair.slow, cand), adj_stop | prox)
+        st_ = st_.replace(pair=pair.replace(prox_arm=jnp.where(prox, cand, pair.prox_arm),
+                                            prev_sep=jnp.where(live, sep, pair.prev_sep)))
         # (4) step lengths from the velocity functions, then the fast-arm hold
         # (an arm that cannot move is never held, so the hold reads its target only where it can)
         can = moving & ~st_.estop & live
@@ -143,10 +144,11 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         # (6) metrics
         st_ = _metrics(st_, sp, k, window_min, live)
         # (7) velocity reset: the fast arm advanced to or past its collision point
-        slow = st_.slow
+        pair = st_.pair
+        slow = pair.slow
         fast = jnp.clip(1 - slow, 0, 1)
-        reached = pick(st_.s, fast) >= st_.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
-        reset = (slow >= 0) & jnp.isfinite(st_.c_fast) & pick(advanced, fast) & reached
+        reached = pick(st_.s, fast) >= pair.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
+        reset = (slow >= 0) & jnp.isfinite(pair.c_fast) & pick(advanced, fast) & reached
         safe_slow = jnp.clip(slow, 0, 1)
         # The slow arm's return to v0 is not written here: the prediction the reset asks for
         # (`pending`) re-anchors every arm not at v0 (`predict_setup`) before the trial moves
@@ -154,23 +156,23 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         # too would cost five selects over the whole batch on every tick.
         st_ = st_.replace(
             estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop),
-            slow=jnp.where(reset, -1, st_.slow),
-            c_fast=jnp.where(reset, jnp.inf, st_.c_fast),
+            pair=pair.replace(slow=jnp.where(reset, -1, slow), c_fast=jnp.where(reset, jnp.inf, pair.c_fast)),
             sched=st_.sched.replace(pending=st_.sched.pending | reset),
         )
         # (8) deadlock timer: one arm stopped by the safety rule, the other held by it
         blocked = (st_.estop[0] & st_.held[1]) | (st_.estop[1] & st_.held[0])
-        dl = jnp.where(live, jnp.where(blocked, st_.deadlock_ticks + 1, 0), st_.deadlock_ticks)
+        pair = st_.pair
+        dl = jnp.where(live, jnp.where(blocked, pair.deadlock_ticks + 1, 0), pair.deadlock_ticks)
         deadlock = (dl >= sp.deadlock_ticks) & (st_.status == st.RUNNING) & live
         stopped = jnp.where(st_.estop[0], 0, 1).astype(jnp.int32)
         st_ = st_.replace(
-            deadlock_ticks=jnp.where(deadlock, 0, dl),
-            episode_arm=jnp.where(deadlock, -1, st_.episode_arm),
+            pair=pair.replace(deadlock_ticks=jnp.where(deadlock, 0, dl),
+                              episode_arm=jnp.where(deadlock, -1, pair.episode_arm)),
             status=jnp.where(deadlock, st.SUSPENDED, st_.status),
             request=st_.request.replace(kind=jnp.where(deadlock, REQ_DEADLOCK, st_.request.kind),
                                         arm=jnp.where(deadlock, 1 - stopped, st_.request.arm)),
             counters=st_.counters.replace(
-                velocity_adjustments=st_.counters.velocity_adjustments - (deadlock & (st_.episode_arm >= 0))),
+                velocity_adjustments=st_.counters.velocity_adjustments - (deadlock & (pair.episode_arm >= 0))),
         )
         return _taken(st0, st_, live, wait, target_s, k)
 
@@ -194,12 +196,14 @@ def _metrics(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
     st_ = finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite & live)
     colliding = sep < sp.collision_distance
     env = sp.arms.env_collision(st_.pos, sp)
+    pair = st_.pair
     return st_.replace(
-        min_separation=jnp.where(live, jnp.minimum(jnp.minimum(st_.min_separation, sep), window_min),
-                                 st_.min_separation),
-        in_collision=jnp.where(live, colliding, st_.in_collision),
+        pair=pair.replace(
+            min_separation=jnp.where(live, jnp.minimum(jnp.minimum(pair.min_separation, sep), window_min),
+                                     pair.min_separation),
+            in_collision=jnp.where(live, colliding, pair.in_collision)),
         in_env=jnp.where(live, env, st_.in_env),
         counters=st_.counters.replace(
-            collisions_arm_arm=st_.counters.collisions_arm_arm + (colliding & ~st_.in_collision & live),
+            collisions_arm_arm=st_.counters.collisions_arm_arm + (colliding & ~pair.in_collision & live),
             collisions_arm_env=st_.counters.collisions_arm_env + jnp.sum(env & ~st_.in_env & live)),
     )

@@ -35,14 +35,15 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
     # leg end
     arrived = running & (st_.phase[a] == MOVE) & (st_.path_len[a] - st_.s[a] <= ARRIVAL_TOL)
     last_pt = st_.goal[a]
+    pair = st_.pair
     st_ = st_.replace(
         s=set_row(st_.s, a, st_.path_len[a], arrived),
         pos=set_row(st_.pos, a, last_pt, arrived),
-        episode_arm=jnp.where(arrived & (st_.episode_arm == a), -1, st_.episode_arm),
-        c_fast=jnp.where(arrived & (st_.slow == a), jnp.inf, st_.c_fast),
-        slow=jnp.where(arrived & (st_.slow == a), -1, st_.slow),
         estop=set_row(st_.estop, a, False, arrived),
-        prox_arm=jnp.where(arrived & (st_.prox_arm == a), -1, st_.prox_arm),
+        pair=pair.replace(episode_arm=jnp.where(arrived & (pair.episode_arm == a), -1, pair.episode_arm),
+                          c_fast=jnp.where(arrived & (pair.slow == a), jnp.inf, pair.c_fast),
+                          slow=jnp.where(arrived & (pair.slow == a), -1, pair.slow),
+                          prox_arm=jnp.where(arrived & (pair.prox_arm == a), -1, pair.prox_arm)),
         sched=st_.sched.replace(pending=st_.sched.pending | arrived),
     )
     st_ = anchor(st_, a, arrived)

@@ -226,11 +226,11 @@ def search_trips(st_: State, task: Task, sp: SimParams, c: tuple,
 
 def _slow_down(st_: State, slow, mu, c_fast, where, sp: SimParams) -> State:
     st_ = anchor(st_, slow, where, ADJUSTED, mu, velocity_aux(mu, sp))  # slow: a traced arm index
-    new_episode = where & (st_.episode_arm != slow)
+    pair = st_.pair
+    new_episode = where & (pair.episode_arm != slow)
     return st_.replace(
-        slow=jnp.where(where, slow, st_.slow),
-        c_fast=jnp.where(where, c_fast, st_.c_fast),
-        episode_arm=jnp.where(where, slow, st_.episode_arm),
+        pair=pair.replace(slow=jnp.where(where, slow, pair.slow), c_fast=jnp.where(where, c_fast, pair.c_fast),
+                          episode_arm=jnp.where(where, slow, pair.episode_arm)),
         counters=st_.counters.replace(adjustment_updates=st_.counters.adjustment_updates + where,
                                       velocity_adjustments=st_.counters.velocity_adjustments + new_episode),
     )
@@ -247,7 +247,7 @@ def predict(structure: Structure, sp: SimParams, task: Task, st_: State, active=
 def predict_setup(st_: State) -> State:
     """What a prediction does before its search."""
     with jax.named_scope("predict_setup"):
-        st_ = st_.replace(estop=jnp.zeros(2, bool), prox_arm=jnp.asarray(-1, jnp.int32),
+        st_ = st_.replace(estop=jnp.zeros(2, bool), pair=st_.pair.replace(prox_arm=jnp.asarray(-1, jnp.int32)),
                           sched=st_.sched.replace(pending=jnp.asarray(False)),
                           counters=st_.counters.replace(predictions=st_.counters.predictions + 1))
         for a in range(2):
@@ -307,8 +307,7 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
         slow_cg = jnp.where(rem[0] >= rem[1], 0, 1).astype(jnp.int32)
         st_ = _slow_down(st_, slow_cg, rem[slow_cg], jnp.asarray(jnp.inf, rem.dtype), common, sp)
         clear = ~found & ~common
-        return st_.replace(
-            slow=jnp.where(clear, -1, st_.slow),
-            c_fast=jnp.where(clear, jnp.inf, st_.c_fast),
-            episode_arm=jnp.where(clear, -1, st_.episode_arm),
-        )
+        pair = st_.pair
+        return st_.replace(pair=pair.replace(slow=jnp.where(clear, -1, pair.slow),
+                                             c_fast=jnp.where(clear, jnp.inf, pair.c_fast),
+                                             episode_arm=jnp.where(clear, -1, pair.episode_arm)))

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from .. import status as st
 from ..tasks import KIND_SCRIPTED, PICK_AND_PLACE
 from .geometry import dist
-from .types import COUNTERS, FREE, PAUSE, Counters, Request, Sched, SimParams, State, Task
+from .types import COUNTERS, FREE, PAUSE, Counters, PairState, Request, Sched, SimParams, State, Task
 
 
 # ---- state construction -----------------------------------------------------------
@@ -61,18 +61,20 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         t=i0,
         status=jnp.asarray(st.RUNNING, jnp.int32),
         end_tick=i0,
-        slow=jnp.asarray(-1, jnp.int32),
-        c_fast=inf,
-        episode_arm=jnp.asarray(-1, jnp.int32),
-        prox_arm=jnp.asarray(-1, jnp.int32),
-        # the separation the tick-0 safety check compares against: arms that start within
-        # r_s have not come within it (docs/model.md §6), so they are not stopped for it
-        prev_sep=dist(task.start[0], task.start[1]) if sp.arms.point_tips else sp.arms.separation(task.start),
-        deadlock_ticks=i0,
-        in_collision=jnp.asarray(False),
         in_env=f2,
         marks_hit=i0,
-        min_separation=dist(task.start[0], task.start[1]),
+        pair=PairState(
+            slow=jnp.asarray(-1, jnp.int32),
+            c_fast=inf,
+            episode_arm=jnp.asarray(-1, jnp.int32),
+            prox_arm=jnp.asarray(-1, jnp.int32),
+            # the separation the tick-0 safety check compares against: arms that start within
+            # r_s have not come within it (docs/model.md §6), so they are not stopped for it
+            prev_sep=dist(task.start[0], task.start[1]) if sp.arms.point_tips else sp.arms.separation(task.start),
+            deadlock_ticks=i0,
+            in_collision=jnp.asarray(False),
+            min_separation=dist(task.start[0], task.start[1]),
+        ),
         request=Request(kind=i0, arm=i0, size=jnp.asarray(0, dtype), n_replans=i0),
         counters=Counters(**{c: i0 for c in COUNTERS}),
         sched=Sched(

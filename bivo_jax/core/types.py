@@ -114,6 +114,32 @@ class Task:
 
 
 @_dataclass_pytree
+class PairState:
+    """What belongs to the pair of arms, not to either (scalars of the trial; arm indices
+    are -1 for none).
+
+    slow: the arm slowed by the active adjustment; c_fast: the fast arm's collision point
+    as arc length (inf: no path reset); episode_arm: the slowed arm of the velocity
+    adjustment episode under way (docs/model.md §8); prox_arm: the arm stopped by the
+    proximity rule; prev_sep: the separation at the previous tick's start (the safety
+    check's); deadlock_ticks: the deadlock timer; in_collision: the arms are within the
+    collision distance (an onset is counted); min_separation: the smallest separation so far.
+    """
+
+    slow: jax.Array
+    c_fast: jax.Array
+    episode_arm: jax.Array
+    prox_arm: jax.Array
+    prev_sep: jax.Array
+    deadlock_ticks: jax.Array
+    in_collision: jax.Array
+    min_separation: jax.Array
+
+    def replace(self, **kw) -> "PairState":
+        return dataclasses.replace(self, **kw)
+
+
+@_dataclass_pytree
 class Request:
     """A suspended trial's request to the host planner (docs/model.md §6), int32 scalars but `size`.
 
@@ -194,8 +220,7 @@ class State:
     kind (2,): the current leg's KIND_* (what arriving means).
     s (2,): arc length along it; anchor_s, x, mode, mu: s = anchor_s + d(x);
     vf_aux (2,): the velocity function's `aux` of mu (`velocity.velocity_aux`), written with it.
-    slow: arm slowed by the active adjustment (-1 none); c_fast: the fast
-    arm's collision point as arc length (inf: no path reset).
+    pair: the pair of arms' adjustment, stops and separation (`PairState`).
     arm: the arm model's own metrics (`ArmModel.init_samples`; `{}` for point arms).
     request: a suspended trial's request to the host planner (`Request`).
     sched: when the stages run, and the motion's segment cache (`Sched`).
@@ -227,16 +252,9 @@ class State:
     t: jax.Array
     status: jax.Array
     end_tick: jax.Array
-    slow: jax.Array
-    c_fast: jax.Array
-    episode_arm: jax.Array
-    prox_arm: jax.Array
-    prev_sep: jax.Array
-    deadlock_ticks: jax.Array
-    in_collision: jax.Array
     in_env: jax.Array
     marks_hit: jax.Array
-    min_separation: jax.Array
+    pair: PairState
     request: Request
     counters: Counters
     sched: Sched

@@ -135,7 +135,8 @@ def surrogate_rollout(structure: Structure, sp: SimParams, task: Task, state: St
 
 def _soft_shortfall(sp: SimParams, state: State, temperature):
     """T-softplus(r_s − min d) / r_s: within T log 2 / r_s of max(0, r_s − min d) / r_s."""
-    return temperature * jax.nn.softplus((sp.safety_radius - state.min_separation) / temperature) / sp.safety_radius
+    shortfall = sp.safety_radius - state.pair.min_separation
+    return temperature * jax.nn.softplus(shortfall / temperature) / sp.safety_radius
 
 
 def trial_terms(sp: SimParams, state: State, tally: Tally, tau: float, temperature,
@@ -174,7 +175,7 @@ def exact_terms(sp: SimParams, state: State, tau: float) -> dict[str, jax.Array]
         time_s=tick.astype(dtype) * tau,
         emergency_stops=state.counters.emergency_stops.astype(dtype),
         deadlock=((state.status == st.SUSPENDED) & (state.request.kind == REQ_DEADLOCK)).astype(dtype),
-        separation_short=jnp.maximum(sp.safety_radius - state.min_separation, 0) / sp.safety_radius,
+        separation_short=jnp.maximum(sp.safety_radius - state.pair.min_separation, 0) / sp.safety_radius,
     )
 
 
