@@ -26,7 +26,7 @@ Methodology (docs/benchmarks.md repeats it for readers of the numbers):
   compile time), a warm-up of `warmup` iterations that drains the tick-0
   prediction burst, then `iterations` iterations in chunks of `chunk`, each
   call closed by `block_until_ready`. trial-ticks = the sum over trials of
-  the advance of their clocks `state.t` (a trial waiting for a prediction slot,
+  the advance of their clocks `state.trial.t` (a trial waiting for a prediction slot,
   suspended or finished does not advance). Between chunks suspended trials are
   served by `runner._serve_replans` with `stand_in_replanner` (deterministic,
   no OMPL), whose host time is reported apart (`serve_s`).
@@ -358,7 +358,7 @@ def _finished(state) -> "Any":
 
     from . import status as st
 
-    s = np.asarray(state.status)
+    s = np.asarray(state.trial.status)
     return (s != st.RUNNING) & (s != st.SUSPENDED)
 
 
@@ -506,13 +506,13 @@ def bench_simulator(arrs, batch: int, settings: BenchSettings, params=None, obst
 
         def advance(state, tasks, n):
             """n loop iterations on the device, then host serving: (state, tasks, device s, serve s, ticks, slots)."""
-            t_before = np.asarray(state.t).astype(np.int64)
-            running = int(np.sum(np.asarray(state.status) == st.RUNNING))
+            t_before = np.asarray(state.trial.t).astype(np.int64)
+            running = int(np.sum(np.asarray(state.trial.status) == st.RUNNING))
             t0 = time.perf_counter()
             state = compiled(sp, tasks, state, n)
             jax.block_until_ready(state)
             dt = time.perf_counter() - t0
-            ticks = int(np.sum(np.asarray(state.t).astype(np.int64) - t_before))
+            ticks = int(np.sum(np.asarray(state.trial.t).astype(np.int64) - t_before))
             t0 = time.perf_counter()
             state, tasks = runner._serve_replans(state, tasks, params, replanner, trial_ids)
             state, tasks = place(state, n_dev), place(tasks, n_dev)

@@ -75,13 +75,13 @@ class CallLog:
     def run_chunk(self, cfg: batch.SimConfig, sp: SimParams, tasks: Task, state: State, chunk,
                   max_suspended) -> State:
         """`batch.run_chunk`, counted and timed into `calls`."""
-        t = np.asarray(state.t, np.int64)
-        running = int(np.sum(np.asarray(state.status) == st.RUNNING))
+        t = np.asarray(state.trial.t, np.int64)
+        running = int(np.sum(np.asarray(state.trial.status) == st.RUNNING))
         t0 = time.perf_counter()
         iterations, state = batch.run_chunk_counted(cfg, sp, tasks, state, chunk, max_suspended)
         iterations = int(iterations)  # waits for the call
         seconds = time.perf_counter() - t0
-        ticks = int(np.asarray(state.t, np.int64).sum() - t.sum())
+        ticks = int(np.asarray(state.trial.t, np.int64).sum() - t.sum())
         self.calls.append(DeviceCall(running=running, rows=len(t), devices=cfg.devices, max_skip=cfg.max_skip,
                                      iterations=iterations, trial_ticks=ticks, seconds=seconds))
         return state
@@ -162,7 +162,7 @@ def _reports_serving(serve):
 def _serve_replans(state: State, tasks: Task, params: Params, replanner: Optional[Replanner],
                    trial_ids: np.ndarray) -> tuple[State, Task]:
     """Plan for every suspended trial on the host (and wait), then resume or end it."""
-    idx = np.nonzero(np.asarray(state.status) == st.SUSPENDED)[0]
+    idx = np.nonzero(np.asarray(state.trial.status) == st.SUSPENDED)[0]
     if len(idx) == 0:
         return state, tasks
     reqs, ticks = _read_requests(state, idx, params, trial_ids[idx])
@@ -205,7 +205,7 @@ def _apply_answers(state: State, tasks: Task, idx: np.ndarray, reqs: Sequence[Re
         "fail_idx": idx[fail], "fail_status": np.where(unresolved, st.UNRESOLVED_DEADLOCK, st.PLANNING_FAILED),
         "fail_tick": np.asarray(ticks)[fail], "fail_unres": unresolved.astype(np.int32),
     }
-    b = state.t.shape[0]
+    b = state.trial.t.shape[0]
     size = _bucket(len(idx))
 
     def padded(values, shape, dtype_, fill=0):
@@ -235,7 +235,7 @@ def _requests(state: State, rows) -> dict:
     arm, pos = req.arm[rows], state.pos[rows]
     center = jnp.take_along_axis(pos, (1 - arm)[:, None, None], axis=1)[:, 0]
     return dict(kind=req.kind[rows], arm=arm, center=center,
-                size=req.size[rows], pos=pos, goal=state.goal[rows], t=state.t[rows],
+                size=req.size[rows], pos=pos, goal=state.goal[rows], t=state.trial.t[rows],
                 n_replans=req.n_replans[rows])
 
 
@@ -284,7 +284,7 @@ def _apply_replans(state: State, tasks: Task, req_idx, ok_idx, ok_arm, pts, cum,
         mode=state.mode.at[ok_idx, ok_arm].set(FREE, **drop),
         mu=state.mu.at[ok_idx, ok_arm].set(0, **drop),
         pos=state.pos.at[ok_idx, ok_arm].set(start, **drop),
-        status=state.status.at[ok_idx].set(st.RUNNING, **drop),
+        trial=state.trial.replace(status=state.trial.status.at[ok_idx].set(st.RUNNING, **drop)),
         sched=state.sched.replace(
             seg_lo=state.sched.seg_lo.at[ok_idx, ok_arm].set(jnp.inf, **drop),  # a new path: its segments are looked up
             seg_hi=state.sched.seg_hi.at[ok_idx, ok_arm].set(-jnp.inf, **drop),
@@ -293,8 +293,8 @@ def _apply_replans(state: State, tasks: Task, req_idx, ok_idx, ok_arm, pts, cum,
             path_recalculations=state.counters.path_recalculations.at[ok_idx].add(1, **drop)),
     )
     return state.replace(
-        status=state.status.at[fail_idx].set(fail_status, **drop),
-        end_tick=state.end_tick.at[fail_idx].set(fail_tick, **drop),
+        trial=state.trial.replace(status=state.trial.status.at[fail_idx].set(fail_status, **drop),
+                                  end_tick=state.trial.end_tick.at[fail_idx].set(fail_tick, **drop)),
         counters=state.counters.replace(
             unresolved_deadlocks=state.counters.unresolved_deadlocks.at[fail_idx].set(fail_unres, **drop)),
     ), tasks
@@ -381,13 +381,13 @@ def _simulate(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, precisi
         else:
             state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids[np.maximum(where, 0)])
         state, tasks = batch.place(state, cfg.devices), batch.place(tasks, cfg.devices)
-        status = np.asarray(state.status)
+        status = np.asarray(state.trial.status)
         live = (status == st.RUNNING) | (status == st.SUSPENDED)
         now = arrs.n_trials - int(np.sum(live & (where >= 0)))
         if bar is not None:
             bar.phase("simulating")
             bar.advance(now - finished)
-            bar.postfix(tick=int(np.max(np.asarray(state.t))))
+            bar.postfix(tick=int(np.max(np.asarray(state.trial.t))))
         finished = now
         if now == arrs.n_trials:
             break
@@ -463,8 +463,9 @@ def _split(cfg: batch.SimConfig, state: State, tasks: Task, where: np.ndarray, n
     if extra:
         idx = np.concatenate([np.arange(len(where)), np.zeros(extra, np.int64)]).astype(np.int32)
         state, tasks = _take_rows(state, tasks, idx)
-        state = state.replace(status=jnp.where(jnp.arange(len(idx)) >= len(where), st.OK,
-                                               state.status).astype(state.status.dtype))
+        status = state.trial.status
+        state = state.replace(trial=state.trial.replace(
+            status=jnp.where(jnp.arange(len(idx)) >= len(where), st.OK, status).astype(status.dtype)))
         where = np.concatenate([where, np.full(extra, -1)])
     return cfg, batch.place(state, n_dev), batch.place(tasks, n_dev), where
 
@@ -523,7 +524,7 @@ def _serve_overlapped(state: State, tasks: Task, params: Params, replanner, tria
     than wait (a device call for a handful of trials costs as much as one for
     the whole batch).
     """
-    status = np.asarray(state.status)
+    status = np.asarray(state.trial.status)
     suspended = np.nonzero(status == st.SUSPENDED)[0]
     new = suspended[~np.isin(where[suspended], np.fromiter(inflight, np.int64, len(inflight)))]
     if len(new):
@@ -586,7 +587,7 @@ def _precompile_stragglers(cfg: batch.SimConfig, sp: SimParams, tasks: Task, sta
     compiling thread, its devices), or None. The loop compacts to that size once the thread
     is done; if its compile failed, the call compiles then."""
     on = PRECOMPILE_STRAGGLERS if PRECOMPILE_STRAGGLERS is not None else batch.auto_schedule()["precompile_stragglers"]
-    b = state.t.shape[0]
+    b = state.trial.t.shape[0]
     lower = getattr(batch.run_chunk_counted if counted else batch.run_chunk, "lower", None)
     if not on or lower is None or b < COMPACT_MIN:
         return None
@@ -641,11 +642,11 @@ def _collect(results: dict, state: State, where: np.ndarray, rows: np.ndarray, n
 
 def final_metrics(state: State) -> dict[str, np.ndarray]:
     host = jax.device_get(state)
-    out = {"status": np.asarray(host.status, np.int64), "end_tick": np.asarray(host.end_tick, np.int64)}
+    out = {"status": np.asarray(host.trial.status, np.int64), "end_tick": np.asarray(host.trial.end_tick, np.int64)}
     for c in COUNTERS:
         out[c] = np.asarray(getattr(host.counters, c), np.int64)
     out["min_separation_m"] = np.asarray(host.pair.min_separation, np.float64)
-    out["marks_hit"] = np.asarray(host.marks_hit, np.int64)
+    out["marks_hit"] = np.asarray(host.trial.marks_hit, np.int64)
     for k, v in host.arm.items():  # the arm model's own metrics (`core.arms`): none for point arms
         if not k.startswith("_"):
             out[k] = np.asarray(v, np.float64 if np.asarray(v).dtype.kind == "f" else np.int64)
@@ -688,8 +689,8 @@ def _trace(arrs, params, obstacles, replanner, trial_ids, cfg, chunk, dtype, max
         state, rec = batch.trace_chunk(cfg, sp, tasks, state, chunk)
         records.append(jax.device_get(rec))
         state, tasks = _serve_replans(state, tasks, params, replanner, trial_ids)
-        status = np.asarray(state.status)
-        if np.all((status != st.RUNNING) & (status != st.SUSPENDED)) or np.min(np.asarray(state.t)) > limit:
+        status = np.asarray(state.trial.status)
+        if np.all((status != st.RUNNING) & (status != st.SUSPENDED)) or np.min(np.asarray(state.trial.t)) > limit:
             break
     cat = {k: np.concatenate([r[k] for r in records], axis=0) for k in records[0]}
     trajs = []

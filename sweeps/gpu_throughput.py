@@ -168,12 +168,12 @@ def _steady(cfg, sp, tasks, state, prec, iters, warm, b) -> dict:
         out["compile_s"] = round(time.perf_counter() - t0, 2)
         state = batch.run_chunk(cfg, sp, tasks, state, warm)
         jax.block_until_ready(state)
-        before = int(np.asarray(state.t, np.int64).sum())
+        before = int(np.asarray(state.trial.t, np.int64).sum())
         t0 = time.perf_counter()
         state = batch.run_chunk(cfg, sp, tasks, state, iters)
         jax.block_until_ready(state)
         el = time.perf_counter() - t0
-        ticks = int(np.asarray(state.t, np.int64).sum()) - before
+        ticks = int(np.asarray(state.trial.t, np.int64).sum()) - before
         out["trial_ticks_per_s"] = ticks / el
         out["iterations_per_s"] = iters / el
         out["ticks_per_iteration"] = ticks / (iters * b)

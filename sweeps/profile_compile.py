@@ -49,9 +49,9 @@ def _programs(cfg, sp, tasks, state):
     from bivo_jax.core.bookkeeping import bookkeeping
     from bivo_jax.core.predict import predict_setup
 
-    b = state.t.shape[0]
+    b = state.trial.t.shape[0]
     k = cfg.slots(b)
-    due = state.status == st.RUNNING
+    due = state.trial.status == st.RUNNING
 
     def slots(s):
         return jax.tree.map(lambda x: x[:k], s)

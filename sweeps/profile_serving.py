@@ -52,7 +52,7 @@ def main(argv=None):
             jax.block_until_ready((tasks, state))
             out["prepare_s"] = round(time.perf_counter() - t0, 3)
             state = state.replace(  # arm 0 replanned around arm 1
-                status=state.status.at[rows].set(st.SUSPENDED),
+                trial=state.trial.replace(status=state.trial.status.at[rows].set(st.SUSPENDED)),
                 request=state.request.replace(kind=state.request.kind.at[rows].set(REQ_DEADLOCK)))
             jax.block_until_ready(state)
             us = {}
@@ -62,7 +62,7 @@ def main(argv=None):
                 return time.perf_counter()
 
             t = time.perf_counter()
-            idx = np.nonzero(np.asarray(state.status) == st.SUSPENDED)[0]
+            idx = np.nonzero(np.asarray(state.trial.status) == st.SUSPENDED)[0]
             reqs, ticks = runner._read_requests(state, idx, p, idx)
             t = lap("read_us", t)
             paths = RETREAT_STRAIGHT.plan_many(reqs)
@@ -72,7 +72,7 @@ def main(argv=None):
             state, tasks = runner._apply_answers(state, tasks, idx, reqs, ticks, paths)
             jax.block_until_ready((state, tasks))
             lap("apply_us", t)
-            assert np.all(np.asarray(state.status)[rows] == st.RUNNING), "every forced request was answered"
+            assert np.all(np.asarray(state.trial.status)[rows] == st.RUNNING), "every forced request was answered"
             out.update(us)
             out["per_request_us"] = round(us["read_us"] + us["plan_us"] + us["apply_us"], 3)
             print(json.dumps(out), flush=True)

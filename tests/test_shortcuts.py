@@ -21,7 +21,7 @@ def _through_a_run(sp, cfg, tasks, state, points=40, chunk=437):
     call's replans served by `retreat_straight`."""
     for _ in range(points):
         state = batch.run_chunk(cfg, sp, tasks, state, chunk)
-        state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(state.t.shape[0]))
+        state, tasks = runner._serve_replans(state, tasks, P, retreat_straight, np.arange(state.trial.t.shape[0]))
         yield state, tasks
 
 
@@ -45,19 +45,20 @@ def test_skipped_bookkeeping_is_a_no_op(trials64, model):
 
     for state, tasks in _through_a_run(sp, cfg, tasks, state):
         due = np.asarray(due_fn(state))
-        quiet = ~due & (np.asarray(state.status) == st.RUNNING) & ~np.asarray(state.sched.booked)
+        quiet = ~due & (np.asarray(state.trial.status) == st.RUNNING) & ~np.asarray(state.sched.booked)
         # a trial not running, or already booked this tick, comes out whole: every write
         # is masked where it is made (no select of the whole state afterwards)
-        passive = (np.asarray(state.status) != st.RUNNING) | np.asarray(state.sched.booked)
+        passive = (np.asarray(state.trial.status) != st.RUNNING) | np.asarray(state.sched.booked)
         for name, same in same_rows(state, book(state, tasks)).items():
             if name != ".sched.booked":
                 assert same[quiet].all(), f"{model}: bookkeeping changed {name} where booking_due is False"
             assert same[passive].all(), f"{model}: bookkeeping changed {name} of a trial not running or booked"
         # and every trial made so: all booked, booked at the tick limit, or all suspended
         all_booked = state.replace(sched=state.sched.replace(booked=jnp.ones_like(state.sched.booked)))
-        for how, forced in [("booked", all_booked),
-                            ("booked at the tick limit", all_booked.replace(t=jnp.full_like(state.t, sp.max_ticks))),
-                            ("suspended", state.replace(status=jnp.full_like(state.status, st.SUSPENDED)))]:
+        trial = state.trial
+        at_limit = all_booked.replace(trial=trial.replace(t=jnp.full_like(trial.t, sp.max_ticks)))
+        suspended = state.replace(trial=trial.replace(status=jnp.full_like(trial.status, st.SUSPENDED)))
+        for how, forced in [("booked", all_booked), ("booked at the tick limit", at_limit), ("suspended", suspended)]:
             for name, same in same_rows(forced, book(forced, tasks)).items():
                 assert same.all(), f"{model}: bookkeeping of {how} trials changed {name}"
         checked += int(quiet.sum())
@@ -78,7 +79,7 @@ def test_state_invariants_the_tick_relies_on(trials64):
         sp, tasks, cfg, state = _prepared(trials64[:32], batch.SimConfig(max_skip=1), jnp.float64)
         assert state.s.dtype == jnp.float64
         for state, _ in _through_a_run(sp, cfg, tasks, state):
-            running = np.asarray(state.status) == st.RUNNING
+            running = np.asarray(state.trial.status) == st.RUNNING
             estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
             assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
             off_v0 = np.asarray(state.mode) != core.types.FREE
@@ -111,7 +112,7 @@ def test_fast_forward_changes_no_row(trials64, model, precision):
         for k in (1, 512):
             sp, tasks, c, state = runner._prepare(stack_tasks(trials64[:24], 8), P, DEFAULT_SCENE.obstacles,
                                                   jnp.dtype(precision), cfg(k), 16)
-            clocks[k] = np.asarray(batch.run_chunk(c, sp, tasks, state, 1500).t).sum()
+            clocks[k] = np.asarray(batch.run_chunk(c, sp, tasks, state, 1500).trial.t).sum()
     assert clocks[512] > 1.2 * clocks[1]
 
 
@@ -136,7 +137,7 @@ def _quick_predictions_match(trials64, cfg, dtype):
     seen = 0
     for state, tasks in _through_a_run(sp, cfg, tasks, state, points=25, chunk=701):
         ok, slow = quick_start(state, sp)
-        ok = np.asarray(ok) & (np.asarray(state.status) == st.RUNNING)
+        ok = np.asarray(ok) & (np.asarray(state.trial.status) == st.RUNNING)
         if not ok.any():
             continue
         seen += int(ok.sum())

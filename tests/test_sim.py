@@ -369,7 +369,7 @@ def test_rows_do_not_depend_on_the_device_count(trials64, rows500, monkeypatch):
     real_chunk = batch.run_chunk
 
     def chunk(cfg, sp, tasks, state, *a):
-        calls.append((state.t.shape[0], cfg.devices, len(state.t.sharding.device_set)))
+        calls.append((state.trial.t.shape[0], cfg.devices, len(state.trial.t.sharding.device_set)))
         return real_chunk(cfg, sp, tasks, state, *a)
 
     monkeypatch.setattr(batch, "run_chunk", chunk)
@@ -405,10 +405,10 @@ def test_split_device_call_is_each_devices_rows_run_alone(trials64):
     split = lambda: batch.place(copy(state), 2)
     t2 = batch.place(tasks, 2)
     alone = batch.run_chunk(cfg1, sp_h, tasks_h, copy(state_h), 300)
-    assert int(np.sum(np.asarray(alone.t))) > 0
+    assert int(np.sum(np.asarray(alone.trial.t))) > 0
 
     def same(got):
-        assert len(got.t.sharding.device_set) == 2 and got.t.shape == (128,)
+        assert len(got.trial.t.sharding.device_set) == 2 and got.trial.t.shape == (128,)
         for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(got)):
             np.testing.assert_array_equal(np.concatenate([np.asarray(a)] * 2), np.asarray(b))
 
@@ -422,7 +422,8 @@ def test_split_device_call_is_each_devices_rows_run_alone(trials64):
     assert int(i_stop) < int(i_on)
     i2, c2 = batch.run_chunk_counted(cfg2, sp, t2, split(), 5000, np.array([1, 10**6], np.int32))
     assert int(i2) == int(i_on)  # the most any device ran
-    np.testing.assert_array_equal(np.asarray(c2.t), np.concatenate([np.asarray(stop.t), np.asarray(on.t)]))
+    np.testing.assert_array_equal(np.asarray(c2.trial.t),
+                                  np.concatenate([np.asarray(stop.trial.t), np.asarray(on.trial.t)]))
 
 
 def test_device_quotas_and_counts():
@@ -563,7 +564,8 @@ def test_serving_answers_each_suspended_trial():
     asks = rows % 5 != 4
     kind = np.where(rows % 3 == 0, core.types.REQ_DONE_ARM, core.types.REQ_DEADLOCK)
     arm = rows % 2
-    state = state.replace(status=jnp.where(asks, st.SUSPENDED, state.status).astype(state.status.dtype),
+    status = state.trial.status
+    state = state.replace(trial=state.trial.replace(status=jnp.where(asks, st.SUSPENDED, status).astype(status.dtype)),
                           request=state.request.replace(kind=jnp.asarray(kind, state.request.kind.dtype),
                                                         arm=jnp.asarray(arm, state.request.arm.dtype)))
     before = jax_tree_np(state)
@@ -581,13 +583,14 @@ def test_serving_answers_each_suspended_trial():
     n_leg = arrs.legs_ok.shape[1]
     for i in rows:
         if not asks[i]:
-            assert after.status[i] == before.status[i]
+            assert after.trial.status[i] == before.trial.status[i]
             assert after.request.n_replans[i] == before.request.n_replans[i]
         elif (i + 100) % 7 == 0:
-            assert after.status[i] == (st.PLANNING_FAILED if kind[i] == core.types.REQ_DONE_ARM else st.UNRESOLVED_DEADLOCK)
-            assert after.end_tick[i] == before.t[i]
+            failed = st.PLANNING_FAILED if kind[i] == core.types.REQ_DONE_ARM else st.UNRESOLVED_DEADLOCK
+            assert after.trial.status[i] == failed
+            assert after.trial.end_tick[i] == before.trial.t[i]
         else:
-            assert after.status[i] == st.RUNNING and after.path[i, arm[i]] == n_leg + arm[i]
+            assert after.trial.status[i] == st.RUNNING and after.path[i, arm[i]] == n_leg + arm[i]
             req_path = retreat_straight(type("R", (), dict(start=before.pos[i, arm[i]].astype(float),
                                                            goal=before.goal[i, arm[i]].astype(float),
                                                            center=before.pos[i, 1 - arm[i]].astype(float)))())
@@ -613,16 +616,18 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
     state = batch.run_chunk(cfg, sp, tasks, state, 30)
     rows = np.arange(b)
     kind = np.where(rows % 3 == 0, core.types.REQ_DONE_ARM, core.types.REQ_DEADLOCK)
-    state = state.replace(status=jnp.where(rows % 4 != 1, st.SUSPENDED, state.status).astype(state.status.dtype),
+    status = state.trial.status
+    suspended = jnp.where(rows % 4 != 1, st.SUSPENDED, status).astype(status.dtype)
+    state = state.replace(trial=state.trial.replace(status=suspended),
                           request=state.request.replace(kind=jnp.asarray(kind, state.request.kind.dtype),
                                                         arm=jnp.asarray(rows % 2, state.request.arm.dtype),
                                                         size=jnp.asarray(0.01 * rows, state.request.size.dtype),
                                                         n_replans=jnp.asarray(rows % 5, state.request.n_replans.dtype)))
     host = jax_tree_np(state)
-    idx = np.nonzero(host.status == st.SUSPENDED)[0]
+    idx = np.nonzero(host.trial.status == st.SUSPENDED)[0]
     reqs, ticks = runner._read_requests(state, idx, P, idx + 1000)
     assert isinstance(reqs, runner.ReplanBatch) and len(reqs) == len(idx) == len(list(reqs))
-    np.testing.assert_array_equal(ticks, host.t[idx])
+    np.testing.assert_array_equal(ticks, host.trial.t[idx])
     for j, i in enumerate(idx):
         req, arm = reqs[j], i % 2
         assert req.kind == ("done_arm" if i % 3 == 0 else "deadlock") and req.arm == arm and req.trial == i + 1000
@@ -646,7 +651,7 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
         outcomes.append(jax_tree_np(runner._apply_answers(*copy, idx, reqs, ticks, paths)))
     for a, c in zip(jax.tree.leaves(outcomes[0]), jax.tree.leaves(outcomes[1])):
         np.testing.assert_array_equal(a, c)
-    assert np.all(outcomes[0][0].status[idx] == st.RUNNING)
+    assert np.all(outcomes[0][0].trial.status[idx] == st.RUNNING)
 
 
 def jax_tree_np(tree):

@@ -110,8 +110,8 @@ def test_first_bookkeeping_matches_the_oracle(name):
     assert [int(v) for v in s.leg] == [arm.leg for arm in o.arms]
     assert [int(v) for v in s.phase] == [arm.phase for arm in o.arms]
     assert [int(v) for v in s.carrying] == [arm.carrying for arm in o.arms]
-    assert [bool(v) for v in s.claimed] == o.claimed
-    assert int(s.bowl_lock) == o.bowl_lock and int(s.turn) == o.turn
+    assert [bool(v) for v in s.trial.claimed] == o.claimed
+    assert int(s.trial.bowl_lock) == o.bowl_lock and int(s.trial.turn) == o.turn
 
 
 def test_first_prediction_matches_the_oracle():

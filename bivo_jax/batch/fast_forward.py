@@ -92,11 +92,12 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
         # a pause ends at pause_end; an overdue one (its leg start held back) only stays
         # quiet while it is held back, and this tick's bookkeeping may just have released it
         pausing = st_.phase == PAUSE
-        wait = jnp.where(st_.pause_end > st_.t, st_.pause_end - st_.t, jnp.where(start_blocked(model, st_), k_max, 1))
+        t = st_.trial.t
+        wait = jnp.where(st_.pause_end > t, st_.pause_end - t, jnp.where(start_blocked(model, st_), k_max, 1))
         k = jnp.minimum(k, jnp.min(jnp.where(pausing, wait, k_max)))
-        k = jnp.clip(jnp.minimum(k, sp.max_ticks - st_.t), 1, k_max)
+        k = jnp.clip(jnp.minimum(k, sp.max_ticks - t), 1, k_max)
         if sp.arms.sample_every:  # no sample's tick is skipped: the window ends at the next one
-            k = jnp.clip(jnp.minimum(k, sp.arms.next_sample(st_.arm) - st_.t), 1, k_max)
+            k = jnp.clip(jnp.minimum(k, sp.arms.next_sample(st_.arm) - t), 1, k_max)
 
         def arc(j):  # the arms' arc lengths at the end of tick t+j-1, as single ticks compute them
             return jnp.where(moving, arc_after(st_, st_.x + j, sp, coordinate), st_.s)

@@ -64,19 +64,19 @@ def booking_due(st_: State, sp: SimParams, model: CoordinationModel = VO) -> jax
     blocking a leg start that is already overdue changes nothing), the trial
     is neither complete nor timed out.
     """
-    t = st_.t
+    t = st_.trial.t
     arrived = (st_.phase == MOVE) & (st_.path_len - st_.s <= ARRIVAL_TOL)
     over = (st_.phase == PAUSE) & (t >= st_.pause_end)
     starting = over & ((t == st_.pause_end) | ~start_blocked(model, st_))
     event = jnp.any(arrived | starting) | jnp.all(st_.phase == DONE) | (t >= sp.max_ticks)
-    return ~st_.sched.booked & (st_.status == st.RUNNING) & event
+    return ~st_.sched.booked & (st_.trial.status == st.RUNNING) & event
 
 
 def _book_quiet(cfg: SimConfig, sp: SimParams, state: State) -> tuple[State, jax.Array]:
     """Mark booked every running trial whose bookkeeping is a no-op; return the
     state and the trials whose bookkeeping is due."""
     due = jax.vmap(booking_due, in_axes=(0, None, None))(state, sp, cfg.model)
-    quiet = (state.status == st.RUNNING) & ~state.sched.booked & ~due
+    quiet = (state.trial.status == st.RUNNING) & ~state.sched.booked & ~due
     return state.replace(sched=state.sched.replace(booked=state.sched.booked | quiet)), due
 
 
@@ -85,7 +85,7 @@ def _tick(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> State:
     coordinate = cfg.model.coordinates
     if not coordinate:  # the baselines never predict: a leg start's request is void
         state = state.replace(sched=state.sched.replace(pending=jnp.zeros_like(state.sched.pending)))
-    ready = (state.status == st.RUNNING) & state.sched.booked & ~state.sched.pending
+    ready = (state.trial.status == st.RUNNING) & state.sched.booked & ~state.sched.pending
     if sp.arms.sample_every:  # a trial due for a sample waits for it (`_sample`)
         ready = ready & ~jax.vmap(sample_due, in_axes=(None, 0))(sp, state)
     # a tick whose step leaves an arm's cached segment is not taken: it waits for the lookup
@@ -110,7 +110,7 @@ def _sample(cfg: SimConfig, sp: SimParams, state: State) -> State:
             arm, pos, t = sub
             return jax.vmap(sp.arms.sample)(arm, pos, t), pos, t
 
-        arm, _, _ = on_slots(measure, (state.arm, state.pos, state.t), due,
+        arm, _, _ = on_slots(measure, (state.arm, state.pos, state.trial.t), due,
                              cfg.sample_slots(due.shape[0], sp.arms.sample_every), cfg.skips_idle_slots())
         return state.replace(arm=arm)
 
@@ -126,7 +126,7 @@ def _book_and_predict(cfg: SimConfig, sp: SimParams, tasks: Task, sub: State, ro
     sub = jax.vmap(book)(sub, rows)
     if not cfg.model.coordinates:  # the baselines never predict
         return sub
-    due = (sub.status == st.RUNNING) & sub.sched.pending
+    due = (sub.trial.status == st.RUNNING) & sub.sched.pending
     pre = jax.vmap(predict_setup)(sub)
     found, k_first, k_last = search_slots(cfg, sp, tasks, pre, rows, due)
     new = jax.vmap(lambda p, i, f, k1, k2: predict_apply(p, sp, cfg.replan_done_arm, f, k1, k2, slot_task(tasks, i)))(
@@ -164,9 +164,9 @@ def _iteration(cfg: SimConfig, sp: SimParams, tasks: Task, state: State) -> Stat
     state = _sample(cfg, sp, state)
     state, due = _book_quiet(cfg, sp, state)
     state = quick_predictions(cfg, sp, tasks, state, due)
-    due = due | ((state.status == st.RUNNING) & state.sched.seg_due)
+    due = due | ((state.trial.status == st.RUNNING) & state.sched.seg_due)
     if cfg.model.coordinates:
-        due = due | ((state.status == st.RUNNING) & state.sched.pending)
+        due = due | ((state.trial.status == st.RUNNING) & state.sched.pending)
     state = _gathered(cfg, sp, tasks, state, due)
     state = _tick(cfg, sp, tasks, state)
 
@@ -183,8 +183,8 @@ def _loop(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk, max_s
 
     def cond(c):
         i, s = c
-        waiting = jnp.sum(s.status == st.SUSPENDED, dtype=jnp.int32)
-        return (i < chunk) & jnp.any(s.status == st.RUNNING) & (waiting < limit)
+        waiting = jnp.sum(s.trial.status == st.SUSPENDED, dtype=jnp.int32)
+        return (i < chunk) & jnp.any(s.trial.status == st.RUNNING) & (waiting < limit)
 
     def body(c):
         i, s = c
@@ -212,9 +212,9 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
     def body(s, _):
         before = jax.vmap(functools.partial(bookkeeping, cfg, sp))(tasks, s)
         new = _iteration(cfg, sp, tasks, s)
-        valid = (before.status == st.RUNNING) & (new.t > s.t)
+        valid = (before.trial.status == st.RUNNING) & (new.trial.t > s.trial.t)
         c = new.counters
-        rec = dict(t=s.t, pos=before.pos, phase=before.phase, slow=new.pair.slow, estop=new.estop, held=new.held,
+        rec = dict(t=s.trial.t, pos=before.pos, phase=before.phase, slow=new.pair.slow, estop=new.estop, held=new.held,
                    velocity_adjustments=c.velocity_adjustments, adjustment_updates=c.adjustment_updates,
                    emergency_stops=c.emergency_stops, path_recalculations=c.path_recalculations,
                    predictions=c.predictions, collisions_detected=c.collisions_detected, valid=valid)

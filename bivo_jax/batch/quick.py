@@ -83,7 +83,7 @@ def _predict_now(st_: State, sp: SimParams, marks: jax.Array, where, slow) -> St
         c = new.sched
         cp = on_segment(tuple(x[slow] for x in (c.seg_a, c.seg_b, c.seg_c0, c.seg_c1)), new.s[slow] + mu)
         m = jnp.argmin(dist(marks, cp[None, :])).astype(jnp.int32)
-        new = new.replace(marks_hit=new.marks_hit | (1 << m))
+        new = new.replace(trial=new.trial.replace(marks_hit=new.trial.marks_hit | (1 << m)))
     return merge(where, new, st_)
 
 
@@ -96,7 +96,7 @@ def quick_predictions(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, 
         if not cfg.model.coordinates or not k:
             return state
         c = state.sched
-        cand = c.pending & c.booked & ~due & ~c.seg_due & (state.status == st.RUNNING)
+        cand = c.pending & c.booked & ~due & ~c.seg_due & (state.trial.status == st.RUNNING)
 
         def quick(sub, rows):
             ok, slow = jax.vmap(_quick_run_start, in_axes=(0, None))(sub, sp)

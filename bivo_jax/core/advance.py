@@ -74,7 +74,7 @@ def _step_targets(st_: State, sp: SimParams, k: jax.Array, coordinate: bool, rea
 def _taken(st_: State, new: State, live: jax.Array, wait: jax.Array, new_s: jax.Array, k: jax.Array) -> State:
     """The end of a tick: the clock moves on by k where it was taken; a waiting
     trial asks for the segments at its targets."""
-    return new.replace(t=st_.t + live * k,
+    return new.replace(trial=new.trial.replace(t=st_.trial.t + live * k),
                        sched=new.sched.replace(booked=st_.sched.booked & ~live, seg_due=wait,
                                                seg_want=jnp.where(wait, new_s, st_.sched.seg_want)))
 
@@ -163,12 +163,12 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         blocked = (st_.estop[0] & st_.held[1]) | (st_.estop[1] & st_.held[0])
         pair = st_.pair
         dl = jnp.where(live, jnp.where(blocked, pair.deadlock_ticks + 1, 0), pair.deadlock_ticks)
-        deadlock = (dl >= sp.deadlock_ticks) & (st_.status == st.RUNNING) & live
+        deadlock = (dl >= sp.deadlock_ticks) & (st_.trial.status == st.RUNNING) & live
         stopped = jnp.where(st_.estop[0], 0, 1).astype(jnp.int32)
         st_ = st_.replace(
             pair=pair.replace(deadlock_ticks=jnp.where(deadlock, 0, dl),
                               episode_arm=jnp.where(deadlock, -1, pair.episode_arm)),
-            status=jnp.where(deadlock, st.SUSPENDED, st_.status),
+            trial=st_.trial.replace(status=jnp.where(deadlock, st.SUSPENDED, st_.trial.status)),
             request=st_.request.replace(kind=jnp.where(deadlock, REQ_DEADLOCK, st_.request.kind),
                                         arm=jnp.where(deadlock, 1 - stopped, st_.request.arm)),
             counters=st_.counters.replace(
@@ -193,7 +193,7 @@ def _metrics(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
     the tick is taken (`live`)."""
     sep = sp.arms.tip_separation(st_.pos)  # the point metrics are the tool tips' (an arm model adds its own)
     finite = jnp.isfinite(sep)  # as the oracle: a NaN or infinite coordinate makes the separation so
-    st_ = finish(st_, st.NUMERICAL_ERROR, st_.t + k, ~finite & live)
+    st_ = finish(st_, st.NUMERICAL_ERROR, st_.trial.t + k, ~finite & live)
     colliding = sep < sp.collision_distance
     env = sp.arms.env_collision(st_.pos, sp)
     pair = st_.pair

@@ -27,9 +27,9 @@ from .types import ARRIVAL_TOL, DONE, MOVE, PAUSE, SimParams, State, Task
 
 def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mode: int,
                   model: CoordinationModel) -> State:
-    t = st_.t
+    t = st_.trial.t
     # every write below is masked by an event of a running trial not yet booked this tick
-    running = (st_.status == st.RUNNING) & ~st_.sched.booked
+    running = (st_.trial.status == st.RUNNING) & ~st_.sched.booked
     p_steps = task.script_legs.shape[1]
     n_obj = task.objects.shape[0]
     # leg end
@@ -74,7 +74,7 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
         if model.start_blocked is not None:
             begin = begin & ~model.start_blocked(st_)[a]
         d_obj = dist(task.objects, st_.pos[a][None, :])
-        d_obj = jnp.where(st_.claimed, jnp.inf, d_obj)
+        d_obj = jnp.where(st_.trial.claimed, jnp.inf, d_obj)
         if model.claimable is not None:
             d_obj = jnp.where(model.claimable(task, a), d_obj, jnp.inf)
         best = jnp.argmin(d_obj).astype(jnp.int32)
@@ -89,7 +89,7 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
             jnp.where(have, jnp.where(at_home, a * n_obj + best, 3 * n_obj + best), jnp.where(at_home, -1, 4 * n_obj + a)),
         )
         st_ = st_.replace(
-            claimed=st_.claimed.at[best].set(st_.claimed[best] | claim),
+            trial=st_.trial.replace(claimed=st_.trial.claimed.at[best].set(st_.trial.claimed[best] | claim)),
             carrying=set_row(st_.carrying, a, best, claim),
         )
         if model.on_bowl_leg is not None:
@@ -125,13 +125,13 @@ def bookkeeping(structure: Structure, sp: SimParams, task: Task, st_: State) -> 
     """docs/model.md §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
     with jax.named_scope("bookkeeping"):
         mode, model = structure.mode, structure.model
-        run_it = ~st_.sched.booked & (st_.status == st.RUNNING)
+        run_it = ~st_.sched.booked & (st_.trial.status == st.RUNNING)
         # arm 1, then arm 2, as one loop body with a traced arm index: the state machine is
         # compiled once instead of twice (a third of the loop's compile), and runs faster too.
         # Every write is masked by `run_it` where it is made (`_bookkeep_arm`'s events), so a
         # trial already booked or not running comes out unchanged without a select of every field.
         new = jax.lax.fori_loop(0, 2, lambda a, s: _bookkeep_arm(s, a, task, sp, mode, model), st_)
         both_done = jnp.all(new.phase == DONE)
-        new = finish(new, st.OK, new.t, both_done & run_it)
-        new = finish(new, st.TIMEOUT, new.t, (new.t >= sp.max_ticks) & run_it)
+        new = finish(new, st.OK, new.trial.t, both_done & run_it)
+        new = finish(new, st.TIMEOUT, new.trial.t, (new.trial.t >= sp.max_ticks) & run_it)
         return new.replace(sched=new.sched.replace(booked=st_.sched.booked | run_it))

@@ -84,7 +84,7 @@ def start_blocked(model: CoordinationModel, st_: State) -> jax.Array:
 
 def _hcsm_blocked(st_: State) -> jax.Array:
     # the bowl lock: held from leaving for the bowl until the drop ends
-    return (st_.carrying >= 0) & (st_.bowl_lock == 1 - jnp.arange(2))
+    return (st_.carrying >= 0) & (st_.trial.bowl_lock == 1 - jnp.arange(2))
 
 
 def _hcsm_side(task, a) -> jax.Array:
@@ -92,11 +92,12 @@ def _hcsm_side(task, a) -> jax.Array:
 
 
 def _hcsm_release(st_: State, a, where) -> State:
-    return st_.replace(bowl_lock=jnp.where(where & (st_.bowl_lock == a), -1, st_.bowl_lock))
+    lock = st_.trial.bowl_lock
+    return st_.replace(trial=st_.trial.replace(bowl_lock=jnp.where(where & (lock == a), -1, lock)))
 
 
 def _hcsm_take(st_: State, a, where) -> State:
-    return st_.replace(bowl_lock=jnp.where(where, a, st_.bowl_lock))
+    return st_.replace(trial=st_.trial.replace(bowl_lock=jnp.where(where, a, st_.trial.bowl_lock)))
 
 
 class _HcsmOracle(OracleHooks):
@@ -117,12 +118,13 @@ class _HcsmOracle(OracleHooks):
 
 
 def _sequential_blocked(st_: State) -> jax.Array:
-    return (st_.carrying < 0) & (st_.turn != jnp.arange(2)) & (st_.phase[::-1] != DONE)
+    return (st_.carrying < 0) & (st_.trial.turn != jnp.arange(2)) & (st_.phase[::-1] != DONE)
 
 
 def _sequential_pass(st_: State, a, where) -> State:
     # arriving home ends a cycle: the other arm's turn
-    return st_.replace(turn=jnp.where(where & (st_.turn == a), 1 - a, st_.turn))
+    turn = st_.trial.turn
+    return st_.replace(trial=st_.trial.replace(turn=jnp.where(where & (turn == a), 1 - a, turn)))
 
 
 class _SequentialOracle(OracleHooks):

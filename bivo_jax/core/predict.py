@@ -285,11 +285,11 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
         sphere = sp.detection_range + DONE_ARM_MARGIN
         radius = jnp.where(g_to_done < sphere, sp.safety_radius, sphere)
         goal_blocked = done_case & (g_to_done <= sp.safety_radius)  # within r_s (≤): no replan can end there
-        st_ = finish(st_, st.PLANNING_FAILED, st_.t, goal_blocked)
+        st_ = finish(st_, st.PLANNING_FAILED, st_.trial.t, goal_blocked)
         ask = done_case & ~goal_blocked
         st_ = st_.replace(
             done_replanned=jnp.where(done_case, st_.done_replanned.at[slow].set(True), st_.done_replanned),
-            status=jnp.where(ask, st.SUSPENDED, st_.status),
+            trial=st_.trial.replace(status=jnp.where(ask, st.SUSPENDED, st_.trial.status)),
             request=st_.request.replace(kind=jnp.where(ask, REQ_DONE_ARM, st_.request.kind),
                                         arm=jnp.where(ask, slow, st_.request.arm),
                                         size=jnp.where(ask, radius, st_.request.size)),
@@ -302,7 +302,8 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
             # which crossing this response is about: the mark nearest the slow arm's collision point
             cp = arm_point(task, st_.path[slow], st_.s[slow] + mu)
             m = jnp.argmin(dist(task.marks, cp[None, :])).astype(jnp.int32)
-            st_ = st_.replace(marks_hit=jnp.where(path_case, st_.marks_hit | (1 << m), st_.marks_hit))
+            hit = st_.trial.marks_hit
+            st_ = st_.replace(trial=st_.trial.replace(marks_hit=jnp.where(path_case, hit | (1 << m), hit)))
         common = ~found & both & (dist(goal[0], goal[1]) <= sp.detection_range)
         slow_cg = jnp.where(rem[0] >= rem[1], 0, 1).astype(jnp.int32)
         st_ = _slow_down(st_, slow_cg, rem[slow_cg], jnp.asarray(jnp.inf, rem.dtype), common, sp)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from .. import status as st
 from ..tasks import KIND_SCRIPTED, PICK_AND_PLACE
 from .geometry import dist
-from .types import COUNTERS, FREE, PAUSE, Counters, PairState, Request, Sched, SimParams, State, Task
+from .types import COUNTERS, FREE, PAUSE, Counters, PairState, Request, Sched, SimParams, State, Task, TrialState
 
 
 # ---- state construction -----------------------------------------------------------
@@ -55,14 +55,9 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
         script_step=jnp.full(2, -1, jnp.int32),
         carrying=jnp.full(2, -1, jnp.int32),
         done_replanned=f2,
-        claimed=jnp.zeros(n, bool),
-        bowl_lock=jnp.asarray(-1, jnp.int32),
-        turn=i0,
-        t=i0,
-        status=jnp.asarray(st.RUNNING, jnp.int32),
-        end_tick=i0,
         in_env=f2,
-        marks_hit=i0,
+        trial=TrialState(t=i0, status=jnp.asarray(st.RUNNING, jnp.int32), end_tick=i0, claimed=jnp.zeros(n, bool),
+                         bowl_lock=jnp.asarray(-1, jnp.int32), turn=i0, marks_hit=i0),
         pair=PairState(
             slow=jnp.asarray(-1, jnp.int32),
             c_fast=inf,
@@ -128,8 +123,10 @@ def pick(arr, a):
 
 
 def finish(st_: State, status, tick, where) -> State:
-    where = where & (st_.status == st.RUNNING)
-    return st_.replace(status=jnp.where(where, status, st_.status), end_tick=jnp.where(where, tick, st_.end_tick))
+    trial = st_.trial
+    where = where & (trial.status == st.RUNNING)
+    return st_.replace(trial=trial.replace(status=jnp.where(where, status, trial.status),
+                                           end_tick=jnp.where(where, tick, trial.end_tick)))
 
 
 def lanes(mask: jax.Array, like: jax.Array) -> jax.Array:

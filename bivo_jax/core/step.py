@@ -31,7 +31,7 @@ def sample_due(sp: SimParams, state: State) -> jax.Array:
     """Whether the arm model samples this trial before its tick (False: it takes no samples)."""
     if not sp.arms.sample_every:
         return jnp.asarray(False)
-    return (state.status == st.RUNNING) & (state.t >= sp.arms.next_sample(state.arm))
+    return (state.trial.status == st.RUNNING) & (state.trial.t >= sp.arms.next_sample(state.arm))
 
 
 def sample_arms(sp: SimParams, state: State) -> State:
@@ -40,14 +40,14 @@ def sample_arms(sp: SimParams, state: State) -> State:
     if not sp.arms.sample_every:
         return state
     due = sample_due(sp, state)
-    return jax.lax.cond(due, lambda s: s.replace(arm=sp.arms.sample(s.arm, s.pos, s.t)), lambda s: s, state)
+    return jax.lax.cond(due, lambda s: s.replace(arm=sp.arms.sample(s.arm, s.pos, s.trial.t)), lambda s: s, state)
 
 
 def _tick(structure: Structure, sp: SimParams, task: Task, state: State) -> State:
     state = sample_arms(sp, state)
     state = bookkeeping(structure, sp, task, state)
     if structure.model.coordinates:
-        due = (state.status == st.RUNNING) & state.sched.pending
+        due = (state.trial.status == st.RUNNING) & state.sched.pending
         # active=due: under vmap (a `select` of both branches) a trial not due adds no search trips
         state = jax.lax.cond(due, lambda s: predict(structure, sp, task, s, active=due), lambda s: s, state)
     else:  # the baselines never predict: a leg start's request is void
@@ -59,5 +59,5 @@ def _tick(structure: Structure, sp: SimParams, task: Task, state: State) -> Stat
 
 
 def _move(structure: Structure, sp: SimParams, task: Task, state: State) -> State:
-    ready = (state.status == st.RUNNING) & state.sched.booked & ~state.sched.pending
+    ready = (state.trial.status == st.RUNNING) & state.sched.booked & ~state.sched.pending
     return advance(structure, sp, task, state, ready=ready)

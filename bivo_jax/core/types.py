@@ -114,6 +114,28 @@ class Task:
 
 
 @_dataclass_pytree
+class TrialState:
+    """The trial's clock and status, and the task's bookkeeping.
+
+    t: the clock (ticks); status: a `status` code; end_tick: the tick it ended at (0 while
+    running). claimed (N,): the objects claimed; bowl_lock: HCSM's, the arm holding the bowl
+    (-1: free); turn: Sequential's, the arm whose cycle it is; marks_hit: a bit per mark of
+    `Task.marks` a response was about (docs/model.md §8).
+    """
+
+    t: jax.Array
+    status: jax.Array
+    end_tick: jax.Array
+    claimed: jax.Array
+    bowl_lock: jax.Array
+    turn: jax.Array
+    marks_hit: jax.Array
+
+    def replace(self, **kw) -> "TrialState":
+        return dataclasses.replace(self, **kw)
+
+
+@_dataclass_pytree
 class PairState:
     """What belongs to the pair of arms, not to either (scalars of the trial; arm indices
     are -1 for none).
@@ -220,6 +242,7 @@ class State:
     kind (2,): the current leg's KIND_* (what arriving means).
     s (2,): arc length along it; anchor_s, x, mode, mu: s = anchor_s + d(x);
     vf_aux (2,): the velocity function's `aux` of mu (`velocity.velocity_aux`), written with it.
+    trial: the trial's clock, status and task bookkeeping (`TrialState`).
     pair: the pair of arms' adjustment, stops and separation (`PairState`).
     arm: the arm model's own metrics (`ArmModel.init_samples`; `{}` for point arms).
     request: a suspended trial's request to the host planner (`Request`).
@@ -246,14 +269,8 @@ class State:
     script_step: jax.Array
     carrying: jax.Array
     done_replanned: jax.Array
-    claimed: jax.Array
-    bowl_lock: jax.Array
-    turn: jax.Array
-    t: jax.Array
-    status: jax.Array
-    end_tick: jax.Array
     in_env: jax.Array
-    marks_hit: jax.Array
+    trial: TrialState
     pair: PairState
     request: Request
     counters: Counters

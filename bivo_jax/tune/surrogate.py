@@ -92,20 +92,20 @@ def init_tally(sp: SimParams, state: State, temperature) -> Tally:
 
 def tally_tick(sp: SimParams, before: State, after: State, tally: Tally, temperature) -> Tally:
     """The tally after one tick from `before` to `after` (both states of one trial)."""
-    running = before.status == st.RUNNING
+    running = before.trial.status == st.RUNNING
     # an arrival: the arm was moving and this tick's bookkeeping ended its leg
     arrived = running & (before.phase == MOVE) & ((after.phase != MOVE) | (after.path != before.path))
     # continuous arrival time: the last step covered (L − s_prev) of S0 (docs/tune.md)
     frac = (before.path_len - tally.s_prev) / sp.s0 - 1
     arrival = tally.arrival + jnp.where(arrived, frac, 0)
     done_tick = jnp.where(arrived & (after.phase == DONE) & (tally.done_tick < 0),
-                          before.t, tally.done_tick)
+                          before.trial.t, tally.done_tick)
     # the base of this tick's step, for the next tick's arrival
     s_prev = jnp.where(after.path == before.path, before.s, 0)
     # the e-stop rule reads the positions at the start of the tick (docs/model.md §6): so does
     # its near miss, so that a tick whose start is within r_s, and stops an arm, is no miss
     soft = _sigma(sp.arms.separation(before.pos), sp, temperature)
-    live = running & (after.t > before.t)
+    live = running & (after.trial.t > before.trial.t)
     near = live & ~jnp.any(after.estop)
     near_misses = tally.near_misses + jnp.where(near, jnp.maximum(soft - tally.soft_prev, 0), 0)
     soft_prev = jnp.where(live, soft, tally.soft_prev)
@@ -150,7 +150,7 @@ def trial_terms(sp: SimParams, state: State, tally: Tally, tau: float, temperatu
         raise ValueError(f"estimator = {estimator!r}: must be one of {', '.join(ESTIMATORS)}")
     exact = exact_terms(sp, state, tau)
     last = jnp.argmax(tally.done_tick + tally.arrival)  # the arm that arrived last
-    shift = jnp.where(state.status == st.OK, tally.arrival[last], 0)
+    shift = jnp.where(state.trial.status == st.OK, tally.arrival[last], 0)
     relaxed = dict(
         time_s=exact["time_s"] + shift * tau,
         emergency_stops=exact["emergency_stops"] + tally.near_misses,
@@ -169,12 +169,12 @@ def exact_terms(sp: SimParams, state: State, tau: float) -> dict[str, jax.Array]
     reads it (`tuner.terms_of_rows`), where the rollout served no replan (a deadlock stops
     the trial: `deadlock` is 1)."""
     dtype = state.s.dtype
-    finished = state.status != st.RUNNING
-    tick = jnp.where(finished & (state.status != st.SUSPENDED), state.end_tick, state.t)
+    finished = state.trial.status != st.RUNNING
+    tick = jnp.where(finished & (state.trial.status != st.SUSPENDED), state.trial.end_tick, state.trial.t)
     return dict(
         time_s=tick.astype(dtype) * tau,
         emergency_stops=state.counters.emergency_stops.astype(dtype),
-        deadlock=((state.status == st.SUSPENDED) & (state.request.kind == REQ_DEADLOCK)).astype(dtype),
+        deadlock=((state.trial.status == st.SUSPENDED) & (state.request.kind == REQ_DEADLOCK)).astype(dtype),
         separation_short=jnp.maximum(sp.safety_radius - state.pair.min_separation, 0) / sp.safety_radius,
     )
 
