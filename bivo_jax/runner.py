@@ -232,10 +232,10 @@ def _requests(state: State, rows) -> dict:
     """The request fields of batch rows `rows` (padded to a `_bucket` length: one compile per bucket).
     The volume's centre is the other arm's position (`Request`)."""
     req = state.request
-    arm, pos = req.arm[rows], state.pos[rows]
+    arm, pos = req.arm[rows], state.arm.pos[rows]
     center = jnp.take_along_axis(pos, (1 - arm)[:, None, None], axis=1)[:, 0]
     return dict(kind=req.kind[rows], arm=arm, center=center,
-                size=req.size[rows], pos=pos, goal=state.goal[rows], t=state.trial.t[rows],
+                size=req.size[rows], pos=pos, goal=state.arm.goal[rows], t=state.trial.t[rows],
                 n_replans=req.n_replans[rows])
 
 
@@ -275,15 +275,18 @@ def _apply_replans(state: State, tasks: Task, req_idx, ok_idx, ok_arm, pts, cum,
         paths_n=tasks.paths_n.at[ok_idx, n_leg + ok_arm].set(n, **drop),
         paths_len=tasks.paths_len.at[ok_idx, n_leg + ok_arm].set(length, **drop),
     )
+    arm = state.arm
     state = state.replace(
-        path=state.path.at[ok_idx, ok_arm].set(n_leg + ok_arm, **drop),
-        path_len=state.path_len.at[ok_idx, ok_arm].set(length, **drop),
-        s=state.s.at[ok_idx, ok_arm].set(0, **drop),
-        anchor_s=state.anchor_s.at[ok_idx, ok_arm].set(0, **drop),
-        x=state.x.at[ok_idx, ok_arm].set(0, **drop),
-        mode=state.mode.at[ok_idx, ok_arm].set(FREE, **drop),
-        mu=state.mu.at[ok_idx, ok_arm].set(0, **drop),
-        pos=state.pos.at[ok_idx, ok_arm].set(start, **drop),
+        arm=arm.replace(
+            path=arm.path.at[ok_idx, ok_arm].set(n_leg + ok_arm, **drop),
+            path_len=arm.path_len.at[ok_idx, ok_arm].set(length, **drop),
+            s=arm.s.at[ok_idx, ok_arm].set(0, **drop),
+            anchor_s=arm.anchor_s.at[ok_idx, ok_arm].set(0, **drop),
+            x=arm.x.at[ok_idx, ok_arm].set(0, **drop),
+            mode=arm.mode.at[ok_idx, ok_arm].set(FREE, **drop),
+            mu=arm.mu.at[ok_idx, ok_arm].set(0, **drop),
+            pos=arm.pos.at[ok_idx, ok_arm].set(start, **drop),
+        ),
         trial=state.trial.replace(status=state.trial.status.at[ok_idx].set(st.RUNNING, **drop)),
         sched=state.sched.replace(
             seg_lo=state.sched.seg_lo.at[ok_idx, ok_arm].set(jnp.inf, **drop),  # a new path: its segments are looked up
@@ -647,7 +650,7 @@ def final_metrics(state: State) -> dict[str, np.ndarray]:
         out[c] = np.asarray(getattr(host.counters, c), np.int64)
     out["min_separation_m"] = np.asarray(host.pair.min_separation, np.float64)
     out["marks_hit"] = np.asarray(host.trial.marks_hit, np.int64)
-    for k, v in host.arm.items():  # the arm model's own metrics (`core.arms`): none for point arms
+    for k, v in host.samples.items():  # the arm model's own metrics (`core.arms`): none for point arms
         if not k.startswith("_"):
             out[k] = np.asarray(v, np.float64 if np.asarray(v).dtype.kind == "f" else np.int64)
     return out

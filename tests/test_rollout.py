@@ -52,7 +52,7 @@ def test_gradient_of_the_arcs_travelled_wrt_m_and_k_scale_is_finite_and_sees_the
 
         def travelled(m, k_scale, task, s0):
             sp_ = dataclasses.replace(sp, m=m, k_scale=k_scale)
-            return jnp.sum(rollout(cfg, sp_, task, s0, 300, checkpoint_every=50).s)
+            return jnp.sum(rollout(cfg, sp_, task, s0, 300, checkpoint_every=50).arm.s)
 
         grad = jax.jit(jax.vmap(jax.grad(travelled, argnums=(0, 1)), in_axes=(None, None, 0, 0)))
         g_m, g_k = (np.asarray(g) for g in grad(sp.m, sp.k_scale, tasks, state))

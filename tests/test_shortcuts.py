@@ -77,12 +77,12 @@ def test_state_invariants_the_tick_relies_on(trials64):
     off_v0_seen = estop_seen = 0
     with jax.enable_x64(True):  # the CPU's default precision, as `runner.simulate` runs it
         sp, tasks, cfg, state = _prepared(trials64[:32], batch.SimConfig(max_skip=1), jnp.float64)
-        assert state.s.dtype == jnp.float64
+        assert state.arm.s.dtype == jnp.float64
         for state, _ in _through_a_run(sp, cfg, tasks, state):
             running = np.asarray(state.trial.status) == st.RUNNING
-            estop, episode = np.asarray(state.estop), np.asarray(state.estop_episode)
+            estop, episode = np.asarray(state.arm.estop), np.asarray(state.arm.estop_episode)
             assert not (estop & ~episode)[running].any(), "an e-stopped arm outside an e-stop episode"
-            off_v0 = np.asarray(state.mode) != core.types.FREE
+            off_v0 = np.asarray(state.arm.mode) != core.types.FREE
             is_slow = np.asarray(state.pair.slow)[:, None] == np.arange(2)
             awaiting = np.asarray(state.sched.pending)[:, None]
             assert not (off_v0 & ~is_slow & ~awaiting)[running].any(), "an arm off v0 that is neither slow nor re-anchored"

@@ -590,13 +590,13 @@ def test_serving_answers_each_suspended_trial():
             assert after.trial.status[i] == failed
             assert after.trial.end_tick[i] == before.trial.t[i]
         else:
-            assert after.trial.status[i] == st.RUNNING and after.path[i, arm[i]] == n_leg + arm[i]
-            req_path = retreat_straight(type("R", (), dict(start=before.pos[i, arm[i]].astype(float),
-                                                           goal=before.goal[i, arm[i]].astype(float),
-                                                           center=before.pos[i, 1 - arm[i]].astype(float)))())
+            assert after.trial.status[i] == st.RUNNING and after.arm.path[i, arm[i]] == n_leg + arm[i]
+            req_path = retreat_straight(type("R", (), dict(start=before.arm.pos[i, arm[i]].astype(float),
+                                                           goal=before.arm.goal[i, arm[i]].astype(float),
+                                                           center=before.arm.pos[i, 1 - arm[i]].astype(float)))())
             want = padded_polylines([req_path], paths_pts.shape[-2])[0][0]
             np.testing.assert_allclose(paths_pts[i, n_leg + arm[i]], want, rtol=1e-6, atol=1e-7)
-            assert after.request.n_replans[i] == before.request.n_replans[i] + 1 and after.s[i, arm[i]] == 0
+            assert after.request.n_replans[i] == before.request.n_replans[i] + 1 and after.arm.s[i, arm[i]] == 0
 
 
 def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
@@ -632,9 +632,9 @@ def test_replan_batch_reads_as_the_requests_and_serves_arrays_as_lists():
         req, arm = reqs[j], i % 2
         assert req.kind == ("done_arm" if i % 3 == 0 else "deadlock") and req.arm == arm and req.trial == i + 1000
         assert req.seed_index == i % 5
-        np.testing.assert_array_equal(req.start, host.pos[i, arm].astype(float))
-        np.testing.assert_array_equal(req.goal, host.goal[i, arm].astype(float))
-        np.testing.assert_array_equal(req.center, host.pos[i, 1 - arm].astype(float))  # the other arm's position
+        np.testing.assert_array_equal(req.start, host.arm.pos[i, arm].astype(float))
+        np.testing.assert_array_equal(req.goal, host.arm.goal[i, arm].astype(float))
+        np.testing.assert_array_equal(req.center, host.arm.pos[i, 1 - arm].astype(float))  # the other arm's position
         if req.kind == "deadlock":
             assert (req.shape, req.size) == (P.deadlock_shape, P.deadlock_box)
         else:

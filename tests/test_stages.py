@@ -2,7 +2,6 @@
 states of one trial (the collision-run search itself: tests/test_scenes.py, against the
 oracle's per-tick run)."""
 
-import dataclasses
 import functools
 import math
 
@@ -88,8 +87,8 @@ def test_slow_arm_choice_matches_the_oracle():
     for _ in range(40):
         pos, goal = rng.uniform(-0.2, 0.2, (2, 2, 3))
         phase = rng.choice([MOVE, PAUSE, DONE], 2)
-        got = int(pick(dataclasses.replace(state, pos=jnp.asarray(pos), goal=jnp.asarray(goal),
-                                           phase=jnp.asarray(phase, jnp.int32))))
+        drawn = state.arm.replace(pos=jnp.asarray(pos), goal=jnp.asarray(goal), phase=jnp.asarray(phase, jnp.int32))
+        got = int(pick(state.replace(arm=drawn)))
         o = oracle.Oracle(task, P)
         for a, arm in enumerate(o.arms):
             arm.pos, arm.phase, arm.path = tuple(pos[a]), int(phase[a]), oracle.Path(np.stack([pos[a], goal[a]]))
@@ -107,9 +106,9 @@ def test_first_bookkeeping_matches_the_oracle(name):
     for a, arm in enumerate(o.arms):
         arm.pause_end = 0
     o.bookkeeping(0)
-    assert [int(v) for v in s.leg] == [arm.leg for arm in o.arms]
-    assert [int(v) for v in s.phase] == [arm.phase for arm in o.arms]
-    assert [int(v) for v in s.carrying] == [arm.carrying for arm in o.arms]
+    assert [int(v) for v in s.arm.leg] == [arm.leg for arm in o.arms]
+    assert [int(v) for v in s.arm.phase] == [arm.phase for arm in o.arms]
+    assert [int(v) for v in s.arm.carrying] == [arm.carrying for arm in o.arms]
     assert [bool(v) for v in s.trial.claimed] == o.claimed
     assert int(s.trial.bowl_lock) == o.bowl_lock and int(s.trial.turn) == o.turn
 
@@ -132,7 +131,7 @@ def test_first_prediction_matches_the_oracle():
         assert int(s.counters.collisions_detected) == o.r.collisions_detected
         if o.slow >= 0:
             checked += 1
-            assert float(s.mu[o.slow]) == pytest.approx(o.arms[o.slow].mu, abs=1e-12)
+            assert float(s.arm.mu[o.slow]) == pytest.approx(o.arms[o.slow].mu, abs=1e-12)
             assert float(s.pair.c_fast) == pytest.approx(o.c_fast, abs=1e-12)  # inf: no path reset
     assert checked >= 3
 
@@ -154,9 +153,10 @@ def test_estop_and_hold_match_the_oracle(case):
         slow = {"adjusted": 1, "proximity": -1, "already_within": -1}[case]
         prev = {"adjusted": math.inf, "proximity": 0.05, "already_within": 0.025}[case]
         mode = np.array([FREE, ADJUSTED if slow == 1 else FREE])
-        pos = jnp.stack([arm_point(dtask, state.path[a], jnp.asarray(s_arc[a])) for a in range(2)])
-        state = state.replace(s=jnp.asarray(s_arc), anchor_s=jnp.asarray(s_arc), x=jnp.zeros(2, jnp.int32), pos=pos,
-                              mode=jnp.asarray(mode, jnp.int32), mu=jnp.asarray(mu),
+        pos = jnp.stack([arm_point(dtask, state.arm.path[a], jnp.asarray(s_arc[a])) for a in range(2)])
+        state = state.replace(arm=state.arm.replace(s=jnp.asarray(s_arc), anchor_s=jnp.asarray(s_arc),
+                                                    x=jnp.zeros(2, jnp.int32), pos=pos,
+                                                    mode=jnp.asarray(mode, jnp.int32), mu=jnp.asarray(mu)),
                               pair=state.pair.replace(slow=jnp.asarray(slow, jnp.int32), prev_sep=jnp.asarray(prev),
                                                       c_fast=jnp.asarray(0.2 if slow >= 0 else jnp.inf)),
                               sched=state.sched.replace(pending=jnp.asarray(False), seg_want=jnp.asarray(s_arc),
@@ -169,8 +169,8 @@ def test_estop_and_hold_match_the_oracle(case):
         arm.pos = arm.path.at(arm.s)
     o.slow, o.c_fast, o.prev_sep, o.pending = slow, (0.2 if slow >= 0 else math.inf), prev, False
     o.tick(0)
-    assert [bool(v) for v in new.estop] == [arm.estop for arm in o.arms]
-    assert [bool(v) for v in new.held] == [arm.held for arm in o.arms]
+    assert [bool(v) for v in new.arm.estop] == [arm.estop for arm in o.arms]
+    assert [bool(v) for v in new.arm.held] == [arm.held for arm in o.arms]
     assert int(new.counters.emergency_stops) == o.r.emergency_stops and int(new.pair.prox_arm) == o.prox_arm
-    np.testing.assert_allclose(np.asarray(new.s), [arm.s for arm in o.arms], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(new.arm.s), [arm.s for arm in o.arms], rtol=0, atol=1e-15)
     assert any(arm.estop for arm in o.arms) == (case != "already_within")

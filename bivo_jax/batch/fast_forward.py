@@ -49,16 +49,17 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
     """
     with jax.named_scope("fast_forward"):
         coordinate, model = structure.model.coordinates, structure.model
-        dtype = st_.s.dtype
+        arm = st_.arm
+        dtype = arm.s.dtype
         inf = jnp.asarray(jnp.inf, dtype)
         if k_max <= 1 or not sp.arms.point_tips:  # the bounds below are the tool tips' (`ArmModel.point_tips`)
             return jnp.int32(1), inf
         margin = jnp.asarray(SKIP_MARGIN, dtype)
-        moving = st_.phase == MOVE
+        moving = arm.phase == MOVE
         if coordinate:  # a slowed arm's step: at most its velocity function's `max_speed` · S0
-            free = st_.mode == FREE
+            free = arm.mode == FREE
             # a slowed arm whose velocity function has come to rest at its collision point
-            standing = (arc_after(st_, st_.x + k_max, sp, True) == st_.s) & ~free
+            standing = (arc_after(st_, arm.x + k_max, sp, True) == arm.s) & ~free
             speed = jnp.where(moving & ~standing, jnp.where(free, sp.s0, max_speed(sp) * sp.s0), 0)
             free = free | standing
         else:
@@ -69,48 +70,48 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
         def room(gap, v):  # largest j with j·v < gap, inf when v = 0 (as a float)
             return jnp.where(v > 0, jnp.floor(gap / jnp.where(v > 0, v, 1)), inf)
 
-        sep = sp.arms.separation(st_.pos)
+        sep = sp.arms.separation(arm.pos)
         floor_sep = sp.collision_distance  # no tick of the window may reach it (nor r_s, where the model coordinates)
         if coordinate:
             floor_sep = jnp.maximum(floor_sep, sp.safety_radius)
-        clear = sp.arms.env_clearance(st_.pos, sp)
-        segs = [path_segment(task, st_.path[a], st_.s[a]) for a in range(2)]
+        clear = sp.arms.env_clearance(arm.pos, sp)
+        segs = [path_segment(task, arm.path[a], arm.s[a]) for a in range(2)]
         bounds = [jnp.where(linear, room(sep - floor_sep - 2 * margin, speed[0] + speed[1]), inf)]
         for a in range(2):
             bounds.append(room(clear[a] - 2 * margin, speed[a]))
-            to_end = st_.path_len[a] - ARRIVAL_TOL - 2 * margin - st_.s[a]
-            stops_short = (st_.anchor_s[a] + st_.mu[a] < st_.path_len[a] - ARRIVAL_TOL - 2 * margin) & ~free[a]
+            to_end = arm.path_len[a] - ARRIVAL_TOL - 2 * margin - arm.s[a]
+            stops_short = (arm.anchor_s[a] + arm.mu[a] < arm.path_len[a] - ARRIVAL_TOL - 2 * margin) & ~free[a]
             bounds.append(jnp.where(stops_short, inf, room(to_end, speed[a])))
-            bounds.append(room(segs[a][5] - 2 * margin - st_.s[a], speed[a]))  # stays on its segment
+            bounds.append(room(segs[a][5] - 2 * margin - arm.s[a], speed[a]))  # stays on its segment
         slow, c_fast = st_.pair.slow, st_.pair.c_fast
         fast = jnp.clip(1 - slow, 0, 1)
         resets = (slow >= 0) & jnp.isfinite(c_fast)
         if coordinate:
-            bounds.append(jnp.where(resets, room(c_fast - ARRIVAL_TOL - 2 * margin - st_.s[fast], speed[fast]), inf))
+            bounds.append(jnp.where(resets, room(c_fast - ARRIVAL_TOL - 2 * margin - arm.s[fast], speed[fast]), inf))
         k = 1 + jnp.min(jnp.stack(bounds))  # ticks t+1 … t+k-1 within every bound
         k = jnp.clip(jnp.nan_to_num(k, nan=1.0, posinf=k_max), 1, k_max).astype(jnp.int32)
         # a pause ends at pause_end; an overdue one (its leg start held back) only stays
         # quiet while it is held back, and this tick's bookkeeping may just have released it
-        pausing = st_.phase == PAUSE
+        pausing = arm.phase == PAUSE
         t = st_.trial.t
-        wait = jnp.where(st_.pause_end > t, st_.pause_end - t, jnp.where(start_blocked(model, st_), k_max, 1))
+        wait = jnp.where(arm.pause_end > t, arm.pause_end - t, jnp.where(start_blocked(model, st_), k_max, 1))
         k = jnp.minimum(k, jnp.min(jnp.where(pausing, wait, k_max)))
         k = jnp.clip(jnp.minimum(k, sp.max_ticks - t), 1, k_max)
         if sp.arms.sample_every:  # no sample's tick is skipped: the window ends at the next one
-            k = jnp.clip(jnp.minimum(k, sp.arms.next_sample(st_.arm) - t), 1, k_max)
+            k = jnp.clip(jnp.minimum(k, sp.arms.next_sample(st_.samples) - t), 1, k_max)
 
         def arc(j):  # the arms' arc lengths at the end of tick t+j-1, as single ticks compute them
-            return jnp.where(moving, arc_after(st_, st_.x + j, sp, coordinate), st_.s)
+            return jnp.where(moving, arc_after(st_, arm.x + j, sp, coordinate), arm.s)
 
         def pos_at(j):
             s_ = arc(j)
-            return jnp.stack([jnp.where(moving[a], on_segment(segs[a], s_[a]), st_.pos[a]) for a in range(2)])
+            return jnp.stack([jnp.where(moving[a], on_segment(segs[a], s_[a]), arm.pos[a]) for a in range(2)])
 
         # Linear window: the separation is convex in the tick; its minimum is next to the vertex.
         vel = jnp.stack([jnp.where(speed[a] > 0, (segs[a][1] - segs[a][0]) * (sp.s0 / jnp.maximum(segs[a][3] - segs[a][2],
                                                                                               1e-30)), 0)
                          for a in range(2)])
-        rel, w = st_.pos[0] - st_.pos[1], vel[0] - vel[1]
+        rel, w = arm.pos[0] - arm.pos[1], vel[0] - vel[1]
         ww = jnp.dot(w, w)
         vertex = jnp.nan_to_num(jnp.where(ww > 0, -jnp.dot(rel, w) / jnp.where(ww > 0, ww, 1), 1), posinf=k_max, neginf=1)
         j_lo = jnp.clip(jnp.floor(jnp.clip(vertex, 1, k_max)).astype(jnp.int32), 1, jnp.maximum(k - 1, 1))
@@ -126,15 +127,15 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
 
         # the checks, at tick t+k-1 (the windows' arc lengths are monotone in the tick)
         s_j = arc(k - 1)
-        travel = s_j - st_.s
+        travel = s_j - arm.s
         lo, hi = jnp.stack([g[4] for g in segs]), jnp.stack([g[5] for g in segs])
-        ok = jnp.all(~moving | ((st_.path_len - s_j > ARRIVAL_TOL) & (s_j >= lo) & (s_j < hi)))
+        ok = jnp.all(~moving | ((arm.path_len - s_j > ARRIVAL_TOL) & (s_j >= lo) & (s_j < hi)))
         ok &= ~linear | (sep - travel[0] - travel[1] > floor_sep + margin)
         ok &= window_min > floor_sep + margin
         ok &= jnp.all((travel <= 0) | (clear > travel + margin))
-        ok &= jnp.all(jnp.isfinite(st_.pos)) & jnp.all(jnp.isfinite(st_.path_len)) & jnp.all(jnp.isfinite(s_j))
+        ok &= jnp.all(jnp.isfinite(arm.pos)) & jnp.all(jnp.isfinite(arm.path_len)) & jnp.all(jnp.isfinite(s_j))
         if coordinate:
             ok &= ~resets | ~moving[fast] | (s_j[fast] < c_fast - ARRIVAL_TOL)
-            ok &= ~jnp.any(st_.estop) & (st_.pair.prox_arm < 0)
+            ok &= ~jnp.any(arm.estop) & (st_.pair.prox_arm < 0)
         k = jnp.where(ok, k, 1)
         return k, jnp.where(k > 1, window_min, inf)

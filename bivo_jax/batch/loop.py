@@ -65,10 +65,10 @@ def booking_due(st_: State, sp: SimParams, model: CoordinationModel = VO) -> jax
     is neither complete nor timed out.
     """
     t = st_.trial.t
-    arrived = (st_.phase == MOVE) & (st_.path_len - st_.s <= ARRIVAL_TOL)
-    over = (st_.phase == PAUSE) & (t >= st_.pause_end)
-    starting = over & ((t == st_.pause_end) | ~start_blocked(model, st_))
-    event = jnp.any(arrived | starting) | jnp.all(st_.phase == DONE) | (t >= sp.max_ticks)
+    arrived = (st_.arm.phase == MOVE) & (st_.arm.path_len - st_.arm.s <= ARRIVAL_TOL)
+    over = (st_.arm.phase == PAUSE) & (t >= st_.arm.pause_end)
+    starting = over & ((t == st_.arm.pause_end) | ~start_blocked(model, st_))
+    event = jnp.any(arrived | starting) | jnp.all(st_.arm.phase == DONE) | (t >= sp.max_ticks)
     return ~st_.sched.booked & (st_.trial.status == st.RUNNING) & event
 
 
@@ -107,12 +107,12 @@ def _sample(cfg: SimConfig, sp: SimParams, state: State) -> State:
         due = jax.vmap(sample_due, in_axes=(None, 0))(sp, state)
 
         def measure(sub, rows):
-            arm, pos, t = sub
-            return jax.vmap(sp.arms.sample)(arm, pos, t), pos, t
+            samples, pos, t = sub
+            return jax.vmap(sp.arms.sample)(samples, pos, t), pos, t
 
-        arm, _, _ = on_slots(measure, (state.arm, state.pos, state.trial.t), due,
-                             cfg.sample_slots(due.shape[0], sp.arms.sample_every), cfg.skips_idle_slots())
-        return state.replace(arm=arm)
+        samples, _, _ = on_slots(measure, (state.samples, state.arm.pos, state.trial.t), due,
+                                 cfg.sample_slots(due.shape[0], sp.arms.sample_every), cfg.skips_idle_slots())
+        return state.replace(samples=samples)
 
 
 def _book_and_predict(cfg: SimConfig, sp: SimParams, tasks: Task, sub: State, rows: jax.Array) -> State:
@@ -214,7 +214,8 @@ def trace_chunk(cfg: SimConfig, sp: SimParams, tasks: Task, state: State, chunk:
         new = _iteration(cfg, sp, tasks, s)
         valid = (before.trial.status == st.RUNNING) & (new.trial.t > s.trial.t)
         c = new.counters
-        rec = dict(t=s.trial.t, pos=before.pos, phase=before.phase, slow=new.pair.slow, estop=new.estop, held=new.held,
+        rec = dict(t=s.trial.t, pos=before.arm.pos, phase=before.arm.phase, slow=new.pair.slow, estop=new.arm.estop,
+                   held=new.arm.held,
                    velocity_adjustments=c.velocity_adjustments, adjustment_updates=c.adjustment_updates,
                    emergency_stops=c.emergency_stops, path_recalculations=c.path_recalculations,
                    predictions=c.predictions, collisions_detected=c.collisions_detected, valid=valid)

@@ -49,13 +49,13 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     replan around it) and `reset_point` is first or an arm stands still. Taken only where
     every moving arm's cached segment holds its arc lengths at k = 0 and k = 1, so each
     position is the one `_future_distance` computes from the path table."""
-    moving = st_.phase == MOVE
+    moving = st_.arm.phase == MOVE
     c = st_.sched
     seg = (c.seg_a, c.seg_b, c.seg_c0, c.seg_c1)
-    s1 = jnp.minimum(st_.s + sp.s0, st_.path_len)
-    held = (c.seg_lo <= st_.s) & (st_.s < c.seg_hi) & (c.seg_lo <= s1) & (s1 < c.seg_hi)
-    p0 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, st_.s), st_.pos)
-    p1 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, s1), st_.pos)
+    s1 = jnp.minimum(st_.arm.s + sp.s0, st_.arm.path_len)
+    held = (c.seg_lo <= st_.arm.s) & (st_.arm.s < c.seg_hi) & (c.seg_lo <= s1) & (s1 < c.seg_hi)
+    p0 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, st_.arm.s), st_.arm.pos)
+    p1 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, s1), st_.arm.pos)
     if sp.arms.point_tips:
         r, dr = p0[0] - p0[1], (p1[0] - p0[0]) - (p1[1] - p0[1])
         d0, d1 = norm(r), norm(p1[0] - p1[1])
@@ -66,7 +66,7 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     slow = choose_slow_arm(st_)
     both = moving[0] & moving[1]
     on = held | ~moving
-    fast_phase = jnp.where(slow == 0, st_.phase[1], st_.phase[0])  # a select, not a gather
+    fast_phase = jnp.where(slow == 0, st_.arm.phase[1], st_.arm.phase[0])  # a select, not a gather
     ok = ((moving[0] | moving[1]) & on[0] & on[1] & (d0 <= sp.detection_range - QUICK_MARGIN)
           & (growth < GROWTH_TOL - QUICK_MARGIN) & (fast_phase != DONE) & ~(both & sp.reset_last))
     return ok, slow
@@ -81,7 +81,7 @@ def _predict_now(st_: State, sp: SimParams, marks: jax.Array, where, slow) -> St
     if marks.shape[0]:
         # `predict_apply`'s collision point, on the slow arm's cached segment (it holds s)
         c = new.sched
-        cp = on_segment(tuple(x[slow] for x in (c.seg_a, c.seg_b, c.seg_c0, c.seg_c1)), new.s[slow] + mu)
+        cp = on_segment(tuple(x[slow] for x in (c.seg_a, c.seg_b, c.seg_c0, c.seg_c1)), new.arm.s[slow] + mu)
         m = jnp.argmin(dist(marks, cp[None, :])).astype(jnp.int32)
         new = new.replace(trial=new.trial.replace(marks_hit=new.trial.marks_hit | (1 << m)))
     return merge(where, new, st_)

@@ -41,7 +41,7 @@ def cached_points(st_: State, new_s: jax.Array, need: jax.Array) -> tuple[jax.Ar
 
 def refresh_segments(st_: State, task: Task) -> State:
     """The gathered step's lookup for a tick that missed: each arm's segment at seg_want."""
-    segs = [path_segment(task, st_.path[a], st_.sched.seg_want[a]) for a in range(2)]
+    segs = [path_segment(task, st_.arm.path[a], st_.sched.seg_want[a]) for a in range(2)]
     new = st_.replace(sched=st_.sched.replace(
         **{f"seg_{n}": jnp.stack([g[i] for g in segs]) for i, n in enumerate(("a", "b", "c0", "c1", "lo", "hi"))},
         seg_due=jnp.asarray(False)))
@@ -51,10 +51,9 @@ def refresh_segments(st_: State, task: Task) -> State:
 def _stop(st_: State, a, where) -> State:
     """E-stop arm a (traced index) where `where`; count a new e-stop episode."""
     hit = jnp.arange(2) == a
-    new_ep = where & ~pick(st_.estop, a) & ~pick(st_.estop_episode, a)
+    new_ep = where & ~pick(st_.arm.estop, a) & ~pick(st_.arm.estop_episode, a)
     return st_.replace(
-        estop=st_.estop | (hit & where),
-        estop_episode=st_.estop_episode | (hit & where),
+        arm=st_.arm.replace(estop=st_.arm.estop | (hit & where), estop_episode=st_.arm.estop_episode | (hit & where)),
         counters=st_.counters.replace(emergency_stops=st_.counters.emergency_stops + new_ep),
     )
 
@@ -65,8 +64,8 @@ def _step_targets(st_: State, sp: SimParams, k: jax.Array, coordinate: bool, rea
     (`live`: ready, and no moving arm leaves its cached segment) or waits for the
     lookup (`wait`). Steps (3)–(4) change none of the function's inputs, so an
     arm's target is known before them; an arm they stop simply does not move."""
-    moving = st_.phase == MOVE
-    new_s = jnp.where(moving, arc_after(st_, st_.x + k, sp, coordinate), st_.s)
+    moving = st_.arm.phase == MOVE
+    new_s = jnp.where(moving, arc_after(st_, st_.arm.x + k, sp, coordinate), st_.arm.s)
     new_pos, miss = cached_points(st_, new_s, moving)
     return new_s, new_pos, ready & ~miss, ready & miss
 
@@ -97,14 +96,14 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
     with jax.named_scope("advance"):
         coordinate = structure.model.coordinates
         if k is None:
-            k, window_min = jnp.int32(1), jnp.asarray(jnp.inf, st_.s.dtype)
+            k, window_min = jnp.int32(1), jnp.asarray(jnp.inf, st_.arm.s.dtype)
         target_s, target_pos, live, wait = _step_targets(st_, sp, k, coordinate, ready)
         if not coordinate:
             return _advance_free(st_, sp, k, window_min, target_s, target_pos, live, wait)
         st0 = st_
-        moving = st_.phase == MOVE
+        moving = st_.arm.phase == MOVE
         # (3) emergency stop on the positions at the start of the tick
-        sep = sp.arms.separation(st_.pos)
+        sep = sp.arms.separation(st_.arm.pos)
         # the adjusted trials' rule (the slow arm stops within the safety radius) and the
         # others' (a proximity release, then a proximity stop) never meet in one trial, so
         # the two stops are one `_stop` of the arm each rule picks
@@ -113,8 +112,10 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         adj_stop = adj & (sep <= sp.safety_radius) & live
         release = ~adj & (pair.prox_arm >= 0) & (sep > sp.detection_range) & live
         pair = pair.replace(prox_arm=jnp.where(release, -1, pair.prox_arm))
-        st_ = st_.replace(estop=jnp.where(release, st_.estop & (jnp.arange(2) != st_.pair.prox_arm), st_.estop),
-                          pair=pair)
+        st_ = st_.replace(
+            arm=st_.arm.replace(estop=jnp.where(release, st_.arm.estop & (jnp.arange(2) != st_.pair.prox_arm),
+                                                st_.arm.estop)),
+            pair=pair)
         cand = choose_slow_arm(st_)
         prox = ~adj & (pair.prox_arm < 0) & (pair.prev_sep > sp.safety_radius) & (sep <= sp.safety_radius)
         prox &= pick(moving, cand) & live
@@ -123,31 +124,32 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
                                             prev_sep=jnp.where(live, sep, pair.prev_sep)))
         # (4) step lengths from the velocity functions, then the fast-arm hold
         # (an arm that cannot move is never held, so the hold reads its target only where it can)
-        can = moving & ~st_.estop & live
+        can = moving & ~st_.arm.estop & live
         if sp.arms.point_tips:
-            d_next, d_now = dist(target_pos, st_.pos[::-1]), dist(st_.pos[0], st_.pos[1])  # d_now: the same for both arms
+            # d_now: the same for both arms
+            d_next, d_now = dist(target_pos, st_.arm.pos[::-1]), dist(st_.arm.pos[0], st_.arm.pos[1])
         else:  # the arm model's separation with this arm at its target, the other where it is
-            d_next = jnp.stack([sp.arms.separation(jnp.stack([target_pos[0], st_.pos[1]])),
-                                sp.arms.separation(jnp.stack([st_.pos[0], target_pos[1]]))])
+            d_next = jnp.stack([sp.arms.separation(jnp.stack([target_pos[0], st_.arm.pos[1]])),
+                                sp.arms.separation(jnp.stack([st_.arm.pos[0], target_pos[1]]))])
             d_now = sep
-        held = can & st_.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
+        held = can & st_.arm.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
         # (5) move
         go = can & ~held
-        advanced = go & (target_s > st_.s)
-        st_ = st_.replace(
-            x=st_.x + go * k,
-            s=jnp.where(go, target_s, st_.s),
-            pos=jnp.where(go[:, None], target_pos, st_.pos),
-            held=jnp.where(live, held, st_.held),
-            estop_episode=st_.estop_episode & ~advanced,
-        )
+        advanced = go & (target_s > st_.arm.s)
+        st_ = st_.replace(arm=st_.arm.replace(
+            x=st_.arm.x + go * k,
+            s=jnp.where(go, target_s, st_.arm.s),
+            pos=jnp.where(go[:, None], target_pos, st_.arm.pos),
+            held=jnp.where(live, held, st_.arm.held),
+            estop_episode=st_.arm.estop_episode & ~advanced,
+        ))
         # (6) metrics
         st_ = _metrics(st_, sp, k, window_min, live)
         # (7) velocity reset: the fast arm advanced to or past its collision point
         pair = st_.pair
         slow = pair.slow
         fast = jnp.clip(1 - slow, 0, 1)
-        reached = pick(st_.s, fast) >= pair.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
+        reached = pick(st_.arm.s, fast) >= pair.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
         reset = (slow >= 0) & jnp.isfinite(pair.c_fast) & pick(advanced, fast) & reached
         safe_slow = jnp.clip(slow, 0, 1)
         # The slow arm's return to v0 is not written here: the prediction the reset asks for
@@ -155,16 +157,16 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         # again, with the same values, and nothing before it reads the anchor. Writing it here
         # too would cost five selects over the whole batch on every tick.
         st_ = st_.replace(
-            estop=jnp.where(reset, st_.estop & (jnp.arange(2) != safe_slow), st_.estop),
+            arm=st_.arm.replace(estop=jnp.where(reset, st_.arm.estop & (jnp.arange(2) != safe_slow), st_.arm.estop)),
             pair=pair.replace(slow=jnp.where(reset, -1, slow), c_fast=jnp.where(reset, jnp.inf, pair.c_fast)),
             sched=st_.sched.replace(pending=st_.sched.pending | reset),
         )
         # (8) deadlock timer: one arm stopped by the safety rule, the other held by it
-        blocked = (st_.estop[0] & st_.held[1]) | (st_.estop[1] & st_.held[0])
+        blocked = (st_.arm.estop[0] & st_.arm.held[1]) | (st_.arm.estop[1] & st_.arm.held[0])
         pair = st_.pair
         dl = jnp.where(live, jnp.where(blocked, pair.deadlock_ticks + 1, 0), pair.deadlock_ticks)
         deadlock = (dl >= sp.deadlock_ticks) & (st_.trial.status == st.RUNNING) & live
-        stopped = jnp.where(st_.estop[0], 0, 1).astype(jnp.int32)
+        stopped = jnp.where(st_.arm.estop[0], 0, 1).astype(jnp.int32)
         st_ = st_.replace(
             pair=pair.replace(deadlock_ticks=jnp.where(deadlock, 0, dl),
                               episode_arm=jnp.where(deadlock, -1, pair.episode_arm)),
@@ -179,9 +181,9 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
 
 def _advance_free(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
                   target_s: jax.Array, target_pos: jax.Array, live: jax.Array, wait: jax.Array) -> State:
-    go = (st_.phase == MOVE) & live
-    new = st_.replace(x=st_.x + go * k, s=jnp.where(go, target_s, st_.s),
-                      pos=jnp.where(go[:, None], target_pos, st_.pos))
+    go = (st_.arm.phase == MOVE) & live
+    new = st_.replace(arm=st_.arm.replace(x=st_.arm.x + go * k, s=jnp.where(go, target_s, st_.arm.s),
+                                          pos=jnp.where(go[:, None], target_pos, st_.arm.pos)))
     new = _metrics(new, sp, k, window_min, live)
     return _taken(st_, new, live, wait, target_s, k)
 
@@ -191,19 +193,19 @@ def _metrics(st_: State, sp: SimParams, k: jax.Array, window_min: jax.Array,
     """docs/model.md §6 step (6) at the end of tick t+k-1: collision onsets, separation minimum
     (window_min: that of the ticks a fast-forward skipped), NaN guard; only where
     the tick is taken (`live`)."""
-    sep = sp.arms.tip_separation(st_.pos)  # the point metrics are the tool tips' (an arm model adds its own)
+    sep = sp.arms.tip_separation(st_.arm.pos)  # the point metrics are the tool tips' (an arm model adds its own)
     finite = jnp.isfinite(sep)  # as the oracle: a NaN or infinite coordinate makes the separation so
     st_ = finish(st_, st.NUMERICAL_ERROR, st_.trial.t + k, ~finite & live)
     colliding = sep < sp.collision_distance
-    env = sp.arms.env_collision(st_.pos, sp)
+    env = sp.arms.env_collision(st_.arm.pos, sp)
     pair = st_.pair
     return st_.replace(
         pair=pair.replace(
             min_separation=jnp.where(live, jnp.minimum(jnp.minimum(pair.min_separation, sep), window_min),
                                      pair.min_separation),
             in_collision=jnp.where(live, colliding, pair.in_collision)),
-        in_env=jnp.where(live, env, st_.in_env),
+        arm=st_.arm.replace(in_env=jnp.where(live, env, st_.arm.in_env)),
         counters=st_.counters.replace(
             collisions_arm_arm=st_.counters.collisions_arm_arm + (colliding & ~pair.in_collision & live),
-            collisions_arm_env=st_.counters.collisions_arm_env + jnp.sum(env & ~st_.in_env & live)),
+            collisions_arm_env=st_.counters.collisions_arm_env + jnp.sum(env & ~st_.arm.in_env & live)),
     )

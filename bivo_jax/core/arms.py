@@ -11,7 +11,7 @@ are traced, so an `mjx.Model` fits), seen through one interface:
 | `env_clearance(pos, sp)` | fast-forwarding          | (2,) lower bound of each arm's clearance, m   |
 | `point_tips` (static)    | the search, fast-forwarding | whether the separation is the tool tips' distance |
 | `sample_every` (static)  | the stages, the batch loop | ticks between the model's own samples (0: none) |
-| `init_samples(dtype)`    | `init_state`             | the model's own metrics (`State.arm`), a dict  |
+| `init_samples(dtype)`    | `init_state`             | the model's own metrics (`State.samples`), a dict |
 | `next_sample(samples)`   | the stages, the batch loop | the clock of the next sample (due at t ≥ it) |
 | `sample(samples, pos, t)`| `core.step`, the batch loop | the samples with the tips at `pos` measured |
 
@@ -20,7 +20,7 @@ solves a pair of straight segments' stay within δc as a quadratic, fast-forward
 advances quiet stretches. Quick predictions (`batch.quick`) settle runs from two ticks for
 any model, from its separation.
 
-A model's own metrics are a dict in `State.arm`: every key without a leading underscore
+A model's own metrics are a dict in `State.samples`: every key without a leading underscore
 becomes a row column (`runner.final_metrics`); `PointArms` has none, so its rows are the point model's.
 A model that samples (`sample_every` > 0) is measured at the start of every tick whose
 clock has reached `next_sample`, before the tick's bookkeeping (the positions at the end of the

@@ -84,7 +84,7 @@ def start_blocked(model: CoordinationModel, st_: State) -> jax.Array:
 
 def _hcsm_blocked(st_: State) -> jax.Array:
     # the bowl lock: held from leaving for the bowl until the drop ends
-    return (st_.carrying >= 0) & (st_.trial.bowl_lock == 1 - jnp.arange(2))
+    return (st_.arm.carrying >= 0) & (st_.trial.bowl_lock == 1 - jnp.arange(2))
 
 
 def _hcsm_side(task, a) -> jax.Array:
@@ -118,7 +118,7 @@ class _HcsmOracle(OracleHooks):
 
 
 def _sequential_blocked(st_: State) -> jax.Array:
-    return (st_.carrying < 0) & (st_.trial.turn != jnp.arange(2)) & (st_.phase[::-1] != DONE)
+    return (st_.arm.carrying < 0) & (st_.trial.turn != jnp.arange(2)) & (st_.arm.phase[::-1] != DONE)
 
 
 def _sequential_pass(st_: State, a, where) -> State:

@@ -41,9 +41,9 @@ EXACT_MARGIN = 5e-5  # m: head-room for rounding where the search solves a segme
 
 
 def choose_slow_arm(st_: State) -> jax.Array:
-    moving = st_.phase == MOVE
-    goal = st_.goal
-    by_goal = jnp.where(dist(goal[0], st_.pos[1]) <= dist(goal[1], st_.pos[0]), 0, 1)
+    moving = st_.arm.phase == MOVE
+    goal = st_.arm.goal
+    by_goal = jnp.where(dist(goal[0], st_.arm.pos[1]) <= dist(goal[1], st_.arm.pos[0]), 0, 1)
     return jnp.where(moving[0] != moving[1], jnp.where(moving[0], 0, 1), by_goal).astype(jnp.int32)
 
 
@@ -51,7 +51,7 @@ def choose_slow_arm(st_: State) -> jax.Array:
 
 
 def _remaining_ticks(st_: State, sp: SimParams) -> jax.Array:
-    rem = st_.path_len - st_.s
+    rem = st_.arm.path_len - st_.arm.s
     return jnp.maximum(0, jnp.ceil((rem - ARRIVAL_TOL) / sp.s0)).astype(jnp.int32)
 
 
@@ -65,8 +65,8 @@ def _future_distance(st_: State, task: Task, sp: SimParams, k: jax.Array):
     which on a straight segment are exactly S0 along it:
     d' - d = Δr · (2 r + Δr) / (d' + d), with r the separation vector.
     """
-    moving = st_.phase == MOVE
-    dtype = st_.s.dtype
+    moving = st_.arm.phase == MOVE
+    dtype = st_.arm.s.dtype
 
     def along(pts, cum, n, length, s0_arc, a):
         raw = s0_arc + k.astype(dtype) * sp.s0
@@ -86,9 +86,9 @@ def _future_distance(st_: State, task: Task, sp: SimParams, k: jax.Array):
         return p, jnp.where(same[:, None], step, p[1:] - p[:-1]), vel, left
 
     def future(a):
-        pts, cum, n = path_row(task, st_.path[a])
-        p, dp, vel, left = along(pts, cum, n, st_.path_len[a], st_.s[a], a)
-        p = jnp.where(moving[a], p, st_.pos[a][None, :])
+        pts, cum, n = path_row(task, st_.arm.path[a])
+        p, dp, vel, left = along(pts, cum, n, st_.arm.path_len[a], st_.arm.s[a], a)
+        p = jnp.where(moving[a], p, st_.arm.pos[a][None, :])
         dp = jnp.where(moving[a], dp, 0)
         return p, dp, jnp.where(moving[a], vel, 0), jnp.where(moving[a], left, jnp.inf)
 
@@ -137,7 +137,7 @@ STRETCH, ENTRY, EXIT, FINISHED = range(4)
 def search_start(st_: State, sp: SimParams, active=True) -> tuple:
     """The search's carry before its first trip: (k, phase, k_first, k_last, found, h);
     active=False: already finished (no trips)."""
-    moving = st_.phase == MOVE
+    moving = st_.arm.phase == MOVE
     rem = _remaining_ticks(st_, sp)
     h = jnp.where(moving[0] & moving[1], jnp.minimum(rem[0], rem[1]), jnp.where(moving[0], rem[0], rem[1]))
     return (jnp.int32(0), jnp.where(active, STRETCH, FINISHED).astype(jnp.int32), jnp.int32(0), jnp.int32(0),
@@ -194,7 +194,7 @@ def search_trip(st_: State, task: Task, sp: SimParams, c: tuple) -> tuple:
 
 def search_result(st_: State, c: tuple) -> tuple:
     _, _, k_first, k_last, found, _ = c
-    return found & jnp.any(st_.phase == MOVE), k_first, k_last
+    return found & jnp.any(st_.arm.phase == MOVE), k_first, k_last
 
 
 def collision_run(st_: State, task: Task, sp: SimParams, active=True):
@@ -247,48 +247,50 @@ def predict(structure: Structure, sp: SimParams, task: Task, st_: State, active=
 def predict_setup(st_: State) -> State:
     """What a prediction does before its search."""
     with jax.named_scope("predict_setup"):
-        st_ = st_.replace(estop=jnp.zeros(2, bool), pair=st_.pair.replace(prox_arm=jnp.asarray(-1, jnp.int32)),
+        st_ = st_.replace(arm=st_.arm.replace(estop=jnp.zeros(2, bool)),
+                          pair=st_.pair.replace(prox_arm=jnp.asarray(-1, jnp.int32)),
                           sched=st_.sched.replace(pending=jnp.asarray(False)),
                           counters=st_.counters.replace(predictions=st_.counters.predictions + 1))
         for a in range(2):
-            st_ = anchor(st_, a, st_.mode[a] != FREE)  # an arm already at v0 keeps its anchor
+            st_ = anchor(st_, a, st_.arm.mode[a] != FREE)  # an arm already at v0 keeps its anchor
         return st_
 
 
 def path_slow_down(st_: State, sp: SimParams, slow, k_c, where) -> tuple[State, jax.Array]:
     """A run's response (docs/model.md §6): slow arm `slow` to its collision point k_c ticks ahead (mu,
     at most its remaining path), the fast arm's collision point, where `where`; and mu."""
-    moving = st_.phase == MOVE
+    moving = st_.arm.phase == MOVE
     fast = 1 - slow
-    rem = st_.path_len - st_.s
+    rem = st_.arm.path_len - st_.arm.s
     ahead = k_c.astype(rem.dtype) * sp.s0
     mu = jnp.minimum(ahead, rem[slow])
-    c_fast = jnp.where(moving[fast], jnp.minimum(st_.s[fast] + ahead, st_.path_len[fast]), jnp.inf)
+    c_fast = jnp.where(moving[fast], jnp.minimum(st_.arm.s[fast] + ahead, st_.arm.path_len[fast]), jnp.inf)
     return _slow_down(st_, slow, mu, c_fast, where, sp), mu
 
 
 def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_first, k_last, task: Task) -> State:
     """A prediction's outcome, given its search's collision run (docs/model.md §5–§6)."""
     with jax.named_scope("predict_apply"):
-        moving = st_.phase == MOVE
+        moving = st_.arm.phase == MOVE
         both = moving[0] & moving[1]
         k_c = jnp.where(both & sp.reset_last, k_last, k_first)
         slow = choose_slow_arm(st_)
         fast = 1 - slow
-        goal = st_.goal
-        rem = st_.path_len - st_.s
+        goal = st_.arm.goal
+        rem = st_.arm.path_len - st_.arm.s
         # the other arm is DONE and will never move: replan around it (once per leg); a leg
         # already detoured around it goes on at v0: the detour was the response
-        done_case = found & (st_.phase[fast] == DONE) & ~st_.done_replanned[slow] & replan_done_arm
-        detoured = found & (st_.phase[fast] == DONE) & st_.done_replanned[slow] & replan_done_arm
-        g_to_done = dist(goal[slow], st_.pos[fast])
+        done_case = found & (st_.arm.phase[fast] == DONE) & ~st_.arm.done_replanned[slow] & replan_done_arm
+        detoured = found & (st_.arm.phase[fast] == DONE) & st_.arm.done_replanned[slow] & replan_done_arm
+        g_to_done = dist(goal[slow], st_.arm.pos[fast])
         sphere = sp.detection_range + DONE_ARM_MARGIN
         radius = jnp.where(g_to_done < sphere, sp.safety_radius, sphere)
         goal_blocked = done_case & (g_to_done <= sp.safety_radius)  # within r_s (≤): no replan can end there
         st_ = finish(st_, st.PLANNING_FAILED, st_.trial.t, goal_blocked)
         ask = done_case & ~goal_blocked
         st_ = st_.replace(
-            done_replanned=jnp.where(done_case, st_.done_replanned.at[slow].set(True), st_.done_replanned),
+            arm=st_.arm.replace(done_replanned=jnp.where(done_case, st_.arm.done_replanned.at[slow].set(True),
+                                                         st_.arm.done_replanned)),
             trial=st_.trial.replace(status=jnp.where(ask, st.SUSPENDED, st_.trial.status)),
             request=st_.request.replace(kind=jnp.where(ask, REQ_DONE_ARM, st_.request.kind),
                                         arm=jnp.where(ask, slow, st_.request.arm),
@@ -300,7 +302,7 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
         st_, mu = path_slow_down(st_, sp, slow, k_c, path_case)
         if task.marks.shape[0]:
             # which crossing this response is about: the mark nearest the slow arm's collision point
-            cp = arm_point(task, st_.path[slow], st_.s[slow] + mu)
+            cp = arm_point(task, st_.arm.path[slow], st_.arm.s[slow] + mu)
             m = jnp.argmin(dist(task.marks, cp[None, :])).astype(jnp.int32)
             hit = st_.trial.marks_hit
             st_ = st_.replace(trial=st_.trial.replace(marks_hit=jnp.where(path_case, hit | (1 << m), hit)))

@@ -18,7 +18,8 @@ import jax.numpy as jnp
 from .. import status as st
 from ..tasks import KIND_SCRIPTED, PICK_AND_PLACE
 from .geometry import dist
-from .types import COUNTERS, FREE, PAUSE, Counters, PairState, Request, Sched, SimParams, State, Task, TrialState
+from .types import (COUNTERS, FREE, PAUSE, ArmState, Counters, PairState, Request, Sched, SimParams, State, Task,
+                    TrialState)
 
 
 # ---- state construction -----------------------------------------------------------
@@ -35,27 +36,29 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
     i0 = jnp.asarray(0, jnp.int32)
     inf = jnp.asarray(jnp.inf, dtype)
     return State(
-        phase=jnp.full(2, PAUSE, jnp.int32),
-        pause_end=pause_end.astype(jnp.int32),
-        leg=jnp.full(2, -1, jnp.int32),
-        path=jnp.asarray([n_leg, n_leg + 1], jnp.int32),  # the replan slots hold the starts
-        path_len=z2f,
-        goal=task.start,
-        kind=jnp.full(2, KIND_SCRIPTED, jnp.int32),
-        anchor_s=z2f,
-        x=z2i,
-        mode=z2i,
-        mu=z2f,
-        vf_aux=z2f,
-        s=z2f,
-        pos=task.start,
-        estop=f2,
-        estop_episode=f2,
-        held=f2,
-        script_step=jnp.full(2, -1, jnp.int32),
-        carrying=jnp.full(2, -1, jnp.int32),
-        done_replanned=f2,
-        in_env=f2,
+        arm=ArmState(
+            phase=jnp.full(2, PAUSE, jnp.int32),
+            pause_end=pause_end.astype(jnp.int32),
+            leg=jnp.full(2, -1, jnp.int32),
+            path=jnp.asarray([n_leg, n_leg + 1], jnp.int32),  # the replan slots hold the starts
+            path_len=z2f,
+            goal=task.start,
+            kind=jnp.full(2, KIND_SCRIPTED, jnp.int32),
+            anchor_s=z2f,
+            x=z2i,
+            mode=z2i,
+            mu=z2f,
+            vf_aux=z2f,
+            s=z2f,
+            pos=task.start,
+            estop=f2,
+            estop_episode=f2,
+            held=f2,
+            script_step=jnp.full(2, -1, jnp.int32),
+            carrying=jnp.full(2, -1, jnp.int32),
+            done_replanned=f2,
+            in_env=f2,
+        ),
         trial=TrialState(t=i0, status=jnp.asarray(st.RUNNING, jnp.int32), end_tick=i0, claimed=jnp.zeros(n, bool),
                          bowl_lock=jnp.asarray(-1, jnp.int32), turn=i0, marks_hit=i0),
         pair=PairState(
@@ -84,7 +87,7 @@ def init_state(task: Task, sp: SimParams, mode: int) -> State:
             seg_want=z2f,
             seg_due=jnp.asarray(False),
         ),
-        arm=sp.arms.init_samples(dtype),
+        samples=sp.arms.init_samples(dtype),
     )
 
 
@@ -106,14 +109,15 @@ def set_row(arr, a, value, where=True):
 
 
 def anchor(st_: State, a: int | jax.Array, where, mode=FREE, mu=None, aux=None) -> State:
-    zero = jnp.zeros((), st_.mu.dtype)
-    return st_.replace(
-        anchor_s=set_row(st_.anchor_s, a, st_.s[a], where),
-        x=set_row(st_.x, a, 0, where),
-        mode=set_row(st_.mode, a, mode, where),
-        mu=set_row(st_.mu, a, zero if mu is None else mu, where),
-        vf_aux=set_row(st_.vf_aux, a, zero if aux is None else aux, where),
-    )
+    zero = jnp.zeros((), st_.arm.mu.dtype)
+    arm = st_.arm
+    return st_.replace(arm=arm.replace(
+        anchor_s=set_row(arm.anchor_s, a, arm.s[a], where),
+        x=set_row(arm.x, a, 0, where),
+        mode=set_row(arm.mode, a, mode, where),
+        mu=set_row(arm.mu, a, zero if mu is None else mu, where),
+        vf_aux=set_row(arm.vf_aux, a, zero if aux is None else aux, where),
+    ))
 
 
 def pick(arr, a):

@@ -31,7 +31,7 @@ def sample_due(sp: SimParams, state: State) -> jax.Array:
     """Whether the arm model samples this trial before its tick (False: it takes no samples)."""
     if not sp.arms.sample_every:
         return jnp.asarray(False)
-    return (state.trial.status == st.RUNNING) & (state.trial.t >= sp.arms.next_sample(state.arm))
+    return (state.trial.status == st.RUNNING) & (state.trial.t >= sp.arms.next_sample(state.samples))
 
 
 def sample_arms(sp: SimParams, state: State) -> State:
@@ -40,7 +40,8 @@ def sample_arms(sp: SimParams, state: State) -> State:
     if not sp.arms.sample_every:
         return state
     due = sample_due(sp, state)
-    return jax.lax.cond(due, lambda s: s.replace(arm=sp.arms.sample(s.arm, s.pos, s.trial.t)), lambda s: s, state)
+    return jax.lax.cond(due, lambda s: s.replace(samples=sp.arms.sample(s.samples, s.arm.pos, s.trial.t)), lambda s: s,
+                        state)
 
 
 def _tick(structure: Structure, sp: SimParams, task: Task, state: State) -> State:

@@ -4,7 +4,7 @@
 |-------------|----------------------|-----------------------------------------------------------|
 | `SimParams` | traced parameters    | docs/model.md §2 lengths, tick counts, obstacles, the arm model; the velocity functions (static) |
 | `Task`      | traced, one trial    | the planned legs as a padded path table, objects, script  |
-| `State`     | traced, one trial    | arm FSMs, the active adjustment, counters, motion cache   |
+| `State`     | traced, one trial    | groups: `ArmState` (per arm), `TrialState`, `PairState`, `Request`, `Counters`, `Sched` |
 
 Enums (`MOVE`/`PAUSE`/`DONE`, `FREE`/`ADJUSTED`, `REQ_*`) and the tolerances of docs/model.md live here
 too, so every stage reads them from one place.
@@ -111,6 +111,48 @@ class Task:
     script_legs: jax.Array  # (2, P)
     script_pauses: jax.Array  # (2, P)
     initial_pause: jax.Array  # (2,)
+
+
+@_dataclass_pytree
+class ArmState:
+    """Each arm's state: every field has a leading arm axis.
+
+    phase: MOVE / PAUSE / DONE; pause_end: the tick its pause ends; leg: the leg it is on
+    (-1: none yet); path: the row of `Task.paths_*` it follows (a leg, or its replan slot);
+    path_len, goal (, 3): that path's length and end, cached; kind: the current leg's
+    KIND_* (what arriving means); s: the arc length along it; anchor_s, x, mode, mu:
+    s = anchor_s + d(x) (mode FREE or ADJUSTED); vf_aux: the velocity function's `aux` of mu
+    (`velocity.velocity_aux`), written with it; pos (, 3): the tool tip; estop: stopped;
+    estop_episode: inside an e-stop episode (what `emergency_stops` counts); held: held by
+    the fast-arm rule; script_step: the scripted step it is on; carrying: the object it
+    carries (-1: none); done_replanned: its leg was replanned around a DONE arm; in_env:
+    it touches a static obstacle (an onset is counted).
+    """
+
+    phase: jax.Array
+    pause_end: jax.Array
+    leg: jax.Array
+    path: jax.Array
+    path_len: jax.Array
+    goal: jax.Array
+    kind: jax.Array
+    anchor_s: jax.Array
+    x: jax.Array
+    mode: jax.Array
+    mu: jax.Array
+    vf_aux: jax.Array
+    s: jax.Array
+    pos: jax.Array
+    estop: jax.Array
+    estop_episode: jax.Array
+    held: jax.Array
+    script_step: jax.Array
+    carrying: jax.Array
+    done_replanned: jax.Array
+    in_env: jax.Array
+
+    def replace(self, **kw) -> "ArmState":
+        return dataclasses.replace(self, **kw)
 
 
 @_dataclass_pytree
@@ -235,48 +277,24 @@ class Sched:
 
 @_dataclass_pytree
 class State:
-    """One trial's dynamic state. Per-arm fields have a leading axis of 2.
+    """One trial's dynamic state, in groups by what each field belongs to.
 
-    path (2,): row of `Task.legs_*` the arm follows (a leg, or its replan slot);
-    path_len (2,), goal (2, 3): that path's length and end, cached.
-    kind (2,): the current leg's KIND_* (what arriving means).
-    s (2,): arc length along it; anchor_s, x, mode, mu: s = anchor_s + d(x);
-    vf_aux (2,): the velocity function's `aux` of mu (`velocity.velocity_aux`), written with it.
+    arm: each arm's state (`ArmState`, a leading arm axis).
     trial: the trial's clock, status and task bookkeeping (`TrialState`).
     pair: the pair of arms' adjustment, stops and separation (`PairState`).
-    arm: the arm model's own metrics (`ArmModel.init_samples`; `{}` for point arms).
     request: a suspended trial's request to the host planner (`Request`).
-    sched: when the stages run, and the motion's segment cache (`Sched`).
+    counters: the event counts (`Counters`).
+    sched: which stage is due, and the motion's segment cache (`Sched`).
+    samples: the arm model's own metrics (`ArmModel.init_samples`; `{}` for point arms).
     """
 
-    phase: jax.Array
-    pause_end: jax.Array
-    leg: jax.Array
-    path: jax.Array
-    path_len: jax.Array
-    goal: jax.Array
-    kind: jax.Array
-    anchor_s: jax.Array
-    x: jax.Array
-    mode: jax.Array
-    mu: jax.Array
-    vf_aux: jax.Array
-    s: jax.Array
-    pos: jax.Array
-    estop: jax.Array
-    estop_episode: jax.Array
-    held: jax.Array
-    script_step: jax.Array
-    carrying: jax.Array
-    done_replanned: jax.Array
-    in_env: jax.Array
+    arm: ArmState
     trial: TrialState
     pair: PairState
     request: Request
     counters: Counters
     sched: Sched
-    arm: dict
+    samples: dict
 
     def replace(self, **kw) -> "State":
         return dataclasses.replace(self, **kw)
-

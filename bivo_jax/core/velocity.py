@@ -154,9 +154,9 @@ def max_speed(sp: SimParams) -> float:
 
 def arm_distance(st_: State, x: jax.Array, sp: SimParams) -> jax.Array:
     """Both arms' distances d(x) from their anchors at ticks x (2,)."""
-    free = x.astype(st_.s.dtype) * sp.s0
-    adj = adjusted_distance(x, st_.mu, st_.vf_aux, sp)
-    return jnp.where(st_.mode == FREE, free, adj)
+    free = x.astype(st_.arm.s.dtype) * sp.s0
+    adj = adjusted_distance(x, st_.arm.mu, st_.arm.vf_aux, sp)
+    return jnp.where(st_.arm.mode == FREE, free, adj)
 
 
 def arc_after(st_: State, x: jax.Array, sp: SimParams, coordinate: bool) -> jax.Array:
@@ -169,5 +169,5 @@ def arc_after(st_: State, x: jax.Array, sp: SimParams, coordinate: bool) -> jax.
     if coordinate:
         d = arm_distance(st_, x, sp)
     else:  # the baselines always move at S0
-        d = x.astype(st_.s.dtype) * sp.s0
-    return jnp.minimum(st_.anchor_s + d, st_.path_len)
+        d = x.astype(st_.arm.s.dtype) * sp.s0
+    return jnp.minimum(st_.arm.anchor_s + d, st_.arm.path_len)

@@ -81,12 +81,12 @@ def _sigma(sep, sp: SimParams, temperature):
 
 def init_tally(sp: SimParams, state: State, temperature) -> Tally:
     return Tally(
-        s_prev=state.s,
-        arrival=jnp.zeros(2, state.s.dtype),
+        s_prev=state.arm.s,
+        arrival=jnp.zeros(2, state.arm.s.dtype),
         done_tick=jnp.full(2, -1, jnp.int32),
         # arms that start within r_s have not come within it
-        soft_prev=_sigma(sp.arms.separation(state.pos), sp, temperature),
-        near_misses=jnp.zeros((), state.s.dtype),
+        soft_prev=_sigma(sp.arms.separation(state.arm.pos), sp, temperature),
+        near_misses=jnp.zeros((), state.arm.s.dtype),
     )
 
 
@@ -94,19 +94,19 @@ def tally_tick(sp: SimParams, before: State, after: State, tally: Tally, tempera
     """The tally after one tick from `before` to `after` (both states of one trial)."""
     running = before.trial.status == st.RUNNING
     # an arrival: the arm was moving and this tick's bookkeeping ended its leg
-    arrived = running & (before.phase == MOVE) & ((after.phase != MOVE) | (after.path != before.path))
+    arrived = running & (before.arm.phase == MOVE) & ((after.arm.phase != MOVE) | (after.arm.path != before.arm.path))
     # continuous arrival time: the last step covered (L − s_prev) of S0 (docs/tune.md)
-    frac = (before.path_len - tally.s_prev) / sp.s0 - 1
+    frac = (before.arm.path_len - tally.s_prev) / sp.s0 - 1
     arrival = tally.arrival + jnp.where(arrived, frac, 0)
-    done_tick = jnp.where(arrived & (after.phase == DONE) & (tally.done_tick < 0),
+    done_tick = jnp.where(arrived & (after.arm.phase == DONE) & (tally.done_tick < 0),
                           before.trial.t, tally.done_tick)
     # the base of this tick's step, for the next tick's arrival
-    s_prev = jnp.where(after.path == before.path, before.s, 0)
+    s_prev = jnp.where(after.arm.path == before.arm.path, before.arm.s, 0)
     # the e-stop rule reads the positions at the start of the tick (docs/model.md §6): so does
     # its near miss, so that a tick whose start is within r_s, and stops an arm, is no miss
-    soft = _sigma(sp.arms.separation(before.pos), sp, temperature)
+    soft = _sigma(sp.arms.separation(before.arm.pos), sp, temperature)
     live = running & (after.trial.t > before.trial.t)
-    near = live & ~jnp.any(after.estop)
+    near = live & ~jnp.any(after.arm.estop)
     near_misses = tally.near_misses + jnp.where(near, jnp.maximum(soft - tally.soft_prev, 0), 0)
     soft_prev = jnp.where(live, soft, tally.soft_prev)
     return Tally(s_prev=s_prev, arrival=arrival, done_tick=done_tick, soft_prev=soft_prev, near_misses=near_misses)
@@ -168,7 +168,7 @@ def exact_terms(sp: SimParams, state: State, tau: float) -> dict[str, jax.Array]
     """The exact terms of a final state alone: the simulator's row, read as the objective
     reads it (`tuner.terms_of_rows`), where the rollout served no replan (a deadlock stops
     the trial: `deadlock` is 1)."""
-    dtype = state.s.dtype
+    dtype = state.arm.s.dtype
     finished = state.trial.status != st.RUNNING
     tick = jnp.where(finished & (state.trial.status != st.SUSPENDED), state.trial.end_tick, state.trial.t)
     return dict(
