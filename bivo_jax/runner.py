@@ -29,6 +29,7 @@ import numpy as np
 from . import batch, cpu_devices
 from . import status as st
 from .core.arms import ArmModel, PointArms
+from .core.state import other
 from .core.types import COUNTERS, FREE, REQ_DEADLOCK, REQ_NONE, SimParams, State, Task
 from .params import Params
 from .progress import Progress, shared
@@ -233,7 +234,7 @@ def _requests(state: State, rows) -> dict:
     The volume's centre is the other arm's position (`Request`)."""
     req = state.request
     arm, pos = req.arm[rows], state.arm.pos[rows]
-    center = jnp.take_along_axis(pos, (1 - arm)[:, None, None], axis=1)[:, 0]
+    center = jnp.take_along_axis(pos, other(arm)[:, None, None], axis=1)[:, 0]
     return dict(kind=req.kind[rows], arm=arm, center=center,
                 size=req.size[rows], pos=pos, goal=state.arm.goal[rows], t=state.trial.t[rows],
                 n_replans=req.n_replans[rows])

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from ..core.coordination import start_blocked
 from ..core.geometry import on_segment, path_segment
+from ..core.state import other, pair_rows
 from ..core.structure import Structure
 from ..core.types import ARRIVAL_TOL, FREE, MOVE, PAUSE, SimParams, State, Task
 from ..core.velocity import arc_after, max_speed
@@ -63,7 +64,7 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
             speed = jnp.where(moving & ~standing, jnp.where(free, sp.s0, max_speed(sp) * sp.s0), 0)
             free = free | standing
         else:
-            free = jnp.ones(2, bool)
+            free = jnp.ones(moving.shape, bool)
             speed = jnp.where(moving, sp.s0, 0)
         linear = jnp.all(~moving | free)  # both at S0 on straight segments, or standing
 
@@ -75,20 +76,20 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
         if coordinate:
             floor_sep = jnp.maximum(floor_sep, sp.safety_radius)
         clear = sp.arms.env_clearance(arm.pos, sp)
-        segs = [path_segment(task, arm.path[a], arm.s[a]) for a in range(2)]
-        bounds = [jnp.where(linear, room(sep - floor_sep - 2 * margin, speed[0] + speed[1]), inf)]
-        for a in range(2):
-            bounds.append(room(clear[a] - 2 * margin, speed[a]))
-            to_end = arm.path_len[a] - ARRIVAL_TOL - 2 * margin - arm.s[a]
-            stops_short = (arm.anchor_s[a] + arm.mu[a] < arm.path_len[a] - ARRIVAL_TOL - 2 * margin) & ~free[a]
-            bounds.append(jnp.where(stops_short, inf, room(to_end, speed[a])))
-            bounds.append(room(segs[a][5] - 2 * margin - arm.s[a], speed[a]))  # stays on its segment
+        segs = jax.vmap(lambda path, s: path_segment(task, path, s))(arm.path, arm.s)  # each arm's segment
+        v_a, v_b = pair_rows(speed)
+        to_end = arm.path_len - ARRIVAL_TOL - 2 * margin - arm.s
+        stops_short = (arm.anchor_s + arm.mu < arm.path_len - ARRIVAL_TOL - 2 * margin) & ~free
+        bounds = [jnp.where(linear, room(sep - floor_sep - 2 * margin, v_a + v_b), inf),  # the pair's separation
+                  room(clear - 2 * margin, speed),  # each arm's clearance
+                  jnp.where(stops_short, inf, room(to_end, speed)),  # its leg's end
+                  room(segs[5] - 2 * margin - arm.s, speed)]  # it stays on its segment
         slow, c_fast = st_.pair.slow, st_.pair.c_fast
-        fast = jnp.clip(1 - slow, 0, 1)
+        fast = other(jnp.maximum(slow, 0))
         resets = (slow >= 0) & jnp.isfinite(c_fast)
         if coordinate:
             bounds.append(jnp.where(resets, room(c_fast - ARRIVAL_TOL - 2 * margin - arm.s[fast], speed[fast]), inf))
-        k = 1 + jnp.min(jnp.stack(bounds))  # ticks t+1 … t+k-1 within every bound
+        k = 1 + jnp.min(jnp.stack([jnp.min(b) for b in bounds]))  # ticks t+1 … t+k-1 within every bound
         k = jnp.clip(jnp.nan_to_num(k, nan=1.0, posinf=k_max), 1, k_max).astype(jnp.int32)
         # a pause ends at pause_end; an overdue one (its leg start held back) only stays
         # quiet while it is held back, and this tick's bookkeeping may just have released it
@@ -104,14 +105,13 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
             return jnp.where(moving, arc_after(st_, arm.x + j, sp, coordinate), arm.s)
 
         def pos_at(j):
-            s_ = arc(j)
-            return jnp.stack([jnp.where(moving[a], on_segment(segs[a], s_[a]), arm.pos[a]) for a in range(2)])
+            return jnp.where(moving[:, None], jax.vmap(on_segment)(segs, arc(j)), arm.pos)
 
         # Linear window: the separation is convex in the tick; its minimum is next to the vertex.
-        vel = jnp.stack([jnp.where(speed[a] > 0, (segs[a][1] - segs[a][0]) * (sp.s0 / jnp.maximum(segs[a][3] - segs[a][2],
-                                                                                              1e-30)), 0)
-                         for a in range(2)])
-        rel, w = arm.pos[0] - arm.pos[1], vel[0] - vel[1]
+        along = (segs[1] - segs[0]) * (sp.s0 / jnp.maximum(segs[3] - segs[2], 1e-30))[:, None]
+        vel = jnp.where(speed[:, None] > 0, along, 0)
+        (p_a, p_b), (vel_a, vel_b) = pair_rows(arm.pos), pair_rows(vel)
+        rel, w = p_a - p_b, vel_a - vel_b
         ww = jnp.dot(w, w)
         vertex = jnp.nan_to_num(jnp.where(ww > 0, -jnp.dot(rel, w) / jnp.where(ww > 0, ww, 1), 1), posinf=k_max, neginf=1)
         j_lo = jnp.clip(jnp.floor(jnp.clip(vertex, 1, k_max)).astype(jnp.int32), 1, jnp.maximum(k - 1, 1))
@@ -128,9 +128,10 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
         # the checks, at tick t+k-1 (the windows' arc lengths are monotone in the tick)
         s_j = arc(k - 1)
         travel = s_j - arm.s
-        lo, hi = jnp.stack([g[4] for g in segs]), jnp.stack([g[5] for g in segs])
+        lo, hi = segs[4], segs[5]
         ok = jnp.all(~moving | ((arm.path_len - s_j > ARRIVAL_TOL) & (s_j >= lo) & (s_j < hi)))
-        ok &= ~linear | (sep - travel[0] - travel[1] > floor_sep + margin)
+        t_a, t_b = pair_rows(travel)
+        ok &= ~linear | (sep - t_a - t_b > floor_sep + margin)
         ok &= window_min > floor_sep + margin
         ok &= jnp.all((travel <= 0) | (clear > travel + margin))
         ok &= jnp.all(jnp.isfinite(arm.pos)) & jnp.all(jnp.isfinite(arm.path_len)) & jnp.all(jnp.isfinite(s_j))

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from .. import status as st
 from ..core.geometry import dist, dot3, norm, on_segment
 from ..core.predict import choose_slow_arm, path_slow_down, predict_setup
-from ..core.state import merge
+from ..core.state import merge, other, pair_rows, pick
 from ..core.types import DONE, GROWTH_TOL, MOVE, SimParams, State, Task
 from .schedule import SimConfig
 from .slots import on_slots
@@ -57,17 +57,18 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     p0 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, st_.arm.s), st_.arm.pos)
     p1 = jnp.where(moving[:, None], jax.vmap(on_segment)(seg, s1), st_.arm.pos)
     if sp.arms.point_tips:
-        r, dr = p0[0] - p0[1], (p1[0] - p0[0]) - (p1[1] - p0[1])
-        d0, d1 = norm(r), norm(p1[0] - p1[1])
+        (a0, b0), (a1, b1) = pair_rows(p0), pair_rows(p1)  # the pair's arms at k = 0 and k = 1
+        r, dr = a0 - b0, (a1 - a0) - (b1 - b0)
+        d0, d1 = norm(r), norm(a1 - b1)
         growth = dot3(dr, 2 * r + dr) / jnp.maximum(d0 + d1, 1e-30)
     else:
         d0, d1 = sp.arms.separation(p0), sp.arms.separation(p1)
         growth = d1 - d0
     slow = choose_slow_arm(st_)
-    both = moving[0] & moving[1]
+    both = jnp.all(moving)
     on = held | ~moving
-    fast_phase = jnp.where(slow == 0, st_.arm.phase[1], st_.arm.phase[0])  # a select, not a gather
-    ok = ((moving[0] | moving[1]) & on[0] & on[1] & (d0 <= sp.detection_range - QUICK_MARGIN)
+    fast_phase = pick(st_.arm.phase, other(slow))
+    ok = (jnp.any(moving) & jnp.all(on) & (d0 <= sp.detection_range - QUICK_MARGIN)
           & (growth < GROWTH_TOL - QUICK_MARGIN) & (fast_phase != DONE) & ~(both & sp.reset_last))
     return ok, slow
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from .. import status as st
 from .geometry import dist, on_segment, path_segment
 from .predict import choose_slow_arm
-from .state import finish, merge, pick
+from .state import finish, is_row, merge, other, partner, pick, set_row
 from .structure import Structure
 from .types import ARRIVAL_TOL, MOVE, REQ_DEADLOCK, SimParams, State, Task
 from .velocity import arc_after
@@ -41,16 +41,15 @@ def cached_points(st_: State, new_s: jax.Array, need: jax.Array) -> tuple[jax.Ar
 
 def refresh_segments(st_: State, task: Task) -> State:
     """The gathered step's lookup for a tick that missed: each arm's segment at seg_want."""
-    segs = [path_segment(task, st_.arm.path[a], st_.sched.seg_want[a]) for a in range(2)]
-    new = st_.replace(sched=st_.sched.replace(
-        **{f"seg_{n}": jnp.stack([g[i] for g in segs]) for i, n in enumerate(("a", "b", "c0", "c1", "lo", "hi"))},
-        seg_due=jnp.asarray(False)))
+    segs = jax.vmap(lambda path, s: path_segment(task, path, s))(st_.arm.path, st_.sched.seg_want)
+    names = ("seg_a", "seg_b", "seg_c0", "seg_c1", "seg_lo", "seg_hi")
+    new = st_.replace(sched=st_.sched.replace(**dict(zip(names, segs)), seg_due=jnp.asarray(False)))
     return merge(st_.sched.seg_due, new, st_)
 
 
 def _stop(st_: State, a, where) -> State:
     """E-stop arm a (traced index) where `where`; count a new e-stop episode."""
-    hit = jnp.arange(2) == a
+    hit = is_row(st_.arm.estop, a)
     new_ep = where & ~pick(st_.arm.estop, a) & ~pick(st_.arm.estop_episode, a)
     return st_.replace(
         arm=st_.arm.replace(estop=st_.arm.estop | (hit & where), estop_episode=st_.arm.estop_episode | (hit & where)),
@@ -113,7 +112,7 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         release = ~adj & (pair.prox_arm >= 0) & (sep > sp.detection_range) & live
         pair = pair.replace(prox_arm=jnp.where(release, -1, pair.prox_arm))
         st_ = st_.replace(
-            arm=st_.arm.replace(estop=jnp.where(release, st_.arm.estop & (jnp.arange(2) != st_.pair.prox_arm),
+            arm=st_.arm.replace(estop=jnp.where(release, st_.arm.estop & ~is_row(st_.arm.estop, st_.pair.prox_arm),
                                                 st_.arm.estop)),
             pair=pair)
         cand = choose_slow_arm(st_)
@@ -125,14 +124,13 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         # (4) step lengths from the velocity functions, then the fast-arm hold
         # (an arm that cannot move is never held, so the hold reads its target only where it can)
         can = moving & ~st_.arm.estop & live
+        d_now = sep  # the same for both arms (no arm has moved since step (3))
         if sp.arms.point_tips:
-            # d_now: the same for both arms
-            d_next, d_now = dist(target_pos, st_.arm.pos[::-1]), dist(st_.arm.pos[0], st_.arm.pos[1])
+            d_next = dist(target_pos, partner(st_.arm.pos))
         else:  # the arm model's separation with this arm at its target, the other where it is
-            d_next = jnp.stack([sp.arms.separation(jnp.stack([target_pos[0], st_.arm.pos[1]])),
-                                sp.arms.separation(jnp.stack([st_.arm.pos[0], target_pos[1]]))])
-            d_now = sep
-        held = can & st_.arm.estop[::-1] & (d_next <= sp.safety_radius) & (d_next < d_now)
+            d_next = jnp.stack([sp.arms.separation(set_row(st_.arm.pos, a, target_pos[a]))
+                                for a in range(st_.arm.pos.shape[0])])
+        held = can & partner(st_.arm.estop) & (d_next <= sp.safety_radius) & (d_next < d_now)
         # (5) move
         go = can & ~held
         advanced = go & (target_s > st_.arm.s)
@@ -148,31 +146,33 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
         # (7) velocity reset: the fast arm advanced to or past its collision point
         pair = st_.pair
         slow = pair.slow
-        fast = jnp.clip(1 - slow, 0, 1)
+        safe_slow = jnp.maximum(slow, 0)
+        fast = other(safe_slow)
         reached = pick(st_.arm.s, fast) >= pair.c_fast - ARRIVAL_TOL  # within 1 µm, as the oracle
         reset = (slow >= 0) & jnp.isfinite(pair.c_fast) & pick(advanced, fast) & reached
-        safe_slow = jnp.clip(slow, 0, 1)
         # The slow arm's return to v0 is not written here: the prediction the reset asks for
         # (`pending`) re-anchors every arm not at v0 (`predict_setup`) before the trial moves
         # again, with the same values, and nothing before it reads the anchor. Writing it here
         # too would cost five selects over the whole batch on every tick.
         st_ = st_.replace(
-            arm=st_.arm.replace(estop=jnp.where(reset, st_.arm.estop & (jnp.arange(2) != safe_slow), st_.arm.estop)),
+            arm=st_.arm.replace(estop=jnp.where(reset, st_.arm.estop & ~is_row(st_.arm.estop, safe_slow),
+                                                st_.arm.estop)),
             pair=pair.replace(slow=jnp.where(reset, -1, slow), c_fast=jnp.where(reset, jnp.inf, pair.c_fast)),
             sched=st_.sched.replace(pending=st_.sched.pending | reset),
         )
         # (8) deadlock timer: one arm stopped by the safety rule, the other held by it
-        blocked = (st_.arm.estop[0] & st_.arm.held[1]) | (st_.arm.estop[1] & st_.arm.held[0])
+        stopped_held = st_.arm.estop & partner(st_.arm.held)
+        blocked = jnp.any(stopped_held)
         pair = st_.pair
         dl = jnp.where(live, jnp.where(blocked, pair.deadlock_ticks + 1, 0), pair.deadlock_ticks)
         deadlock = (dl >= sp.deadlock_ticks) & (st_.trial.status == st.RUNNING) & live
-        stopped = jnp.where(st_.arm.estop[0], 0, 1).astype(jnp.int32)
+        stopped = jnp.argmax(stopped_held).astype(jnp.int32)
         st_ = st_.replace(
             pair=pair.replace(deadlock_ticks=jnp.where(deadlock, 0, dl),
                               episode_arm=jnp.where(deadlock, -1, pair.episode_arm)),
             trial=st_.trial.replace(status=jnp.where(deadlock, st.SUSPENDED, st_.trial.status)),
             request=st_.request.replace(kind=jnp.where(deadlock, REQ_DEADLOCK, st_.request.kind),
-                                        arm=jnp.where(deadlock, 1 - stopped, st_.request.arm)),
+                                        arm=jnp.where(deadlock, other(stopped), st_.request.arm)),
             counters=st_.counters.replace(
                 velocity_adjustments=st_.counters.velocity_adjustments - (deadlock & (pair.episode_arm >= 0))),
         )

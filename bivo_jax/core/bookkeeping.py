@@ -3,7 +3,7 @@ then trial completion and timeout.
 
 | function        | what it does                                                          |
 |-----------------|-----------------------------------------------------------------------|
-| `bookkeeping`   | the stage, arm 1 before arm 2 (one loop body with a traced arm index)  |
+| `bookkeeping`   | the stage, arm by arm in order (one loop body with a traced arm index) |
 
 The coordination model acts through its hooks (`coordination.CoordinationModel`).
 """
@@ -125,16 +125,17 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
 
 
 def bookkeeping(structure: Structure, sp: SimParams, task: Task, st_: State) -> State:
-    """docs/model.md §6 step (1), arm 1 before arm 2; then trial completion and timeout."""
+    """docs/model.md §6 step (1), arm by arm (arm 1 before arm 2); then trial completion and timeout."""
     with jax.named_scope("bookkeeping"):
         mode, model = structure.mode, structure.model
         run_it = ~st_.sched.booked & (st_.trial.status == st.RUNNING)
-        # arm 1, then arm 2, as one loop body with a traced arm index: the state machine is
-        # compiled once instead of twice (a third of the loop's compile), and runs faster too.
+        # arm by arm, as one loop body with a traced arm index: the state machine is compiled
+        # once instead of once per arm (a third of the loop's compile), and runs faster too.
         # Every write is masked by `run_it` where it is made (`_bookkeep_arm`'s events), so a
         # trial already booked or not running comes out unchanged without a select of every field.
-        new = jax.lax.fori_loop(0, 2, lambda a, s: _bookkeep_arm(s, a, task, sp, mode, model), st_)
-        both_done = jnp.all(new.arm.phase == DONE)
-        new = finish(new, st.OK, new.trial.t, both_done & run_it)
+        arms = st_.arm.phase.shape[0]
+        new = jax.lax.fori_loop(0, arms, lambda a, s: _bookkeep_arm(s, a, task, sp, mode, model), st_)
+        all_done = jnp.all(new.arm.phase == DONE)
+        new = finish(new, st.OK, new.trial.t, all_done & run_it)
         new = finish(new, st.TIMEOUT, new.trial.t, (new.trial.t >= sp.max_ticks) & run_it)
         return new.replace(sched=new.sched.replace(booked=st_.sched.booked | run_it))

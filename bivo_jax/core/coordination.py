@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from .registry import MODELS
+from .state import is_row, other, partner
 from .types import DONE, State
 
 
@@ -52,7 +53,7 @@ class CoordinationModel:
 
     on_arrival_home(st_, a, where) -> st_; on_drop_end(st_, a, where) -> st_;
     on_bowl_leg(st_, a, where) -> st_: masked updates of the trial state, arm a (traced).
-    start_blocked(st_) -> (2,) bool: each arm's next leg start held back (only bookkeeping
+    start_blocked(st_) -> (arms,) bool: each arm's next leg start held back (only bookkeeping
     events change it). claimable(task, a) -> (N,) bool: the objects arm a may claim.
     """
 
@@ -75,8 +76,8 @@ def register_model(model: CoordinationModel) -> CoordinationModel:
 
 
 def start_blocked(model: CoordinationModel, st_: State) -> jax.Array:
-    """(2,) whether each arm's next leg start is held back by `model`."""
-    return jnp.zeros(2, bool) if model.start_blocked is None else model.start_blocked(st_)
+    """Whether each arm's next leg start is held back by `model` (one per arm)."""
+    return jnp.zeros(st_.arm.phase.shape, bool) if model.start_blocked is None else model.start_blocked(st_)
 
 
 # ---- HCSM: one bowl, a lock on it, and each arm its own side of the objects ------------------
@@ -84,7 +85,8 @@ def start_blocked(model: CoordinationModel, st_: State) -> jax.Array:
 
 def _hcsm_blocked(st_: State) -> jax.Array:
     # the bowl lock: held from leaving for the bowl until the drop ends
-    return (st_.arm.carrying >= 0) & (st_.trial.bowl_lock == 1 - jnp.arange(2))
+    lock = st_.trial.bowl_lock
+    return (st_.arm.carrying >= 0) & (lock >= 0) & ~is_row(st_.arm.carrying, lock)  # locked by another arm
 
 
 def _hcsm_side(task, a) -> jax.Array:
@@ -108,7 +110,7 @@ class _HcsmOracle(OracleHooks):
         if dropped and o.bowl_lock == a:
             o.bowl_lock = -1  # the drop is over: the bowl is free
         if o.arms[a].carrying >= 0:
-            if o.bowl_lock == 1 - a:
+            if o.bowl_lock == other(a):
                 return False  # wait where it is until the other's drop ends
             o.bowl_lock = a
         return True
@@ -118,22 +120,22 @@ class _HcsmOracle(OracleHooks):
 
 
 def _sequential_blocked(st_: State) -> jax.Array:
-    return (st_.arm.carrying < 0) & (st_.trial.turn != jnp.arange(2)) & (st_.arm.phase[::-1] != DONE)
+    return (st_.arm.carrying < 0) & ~is_row(st_.arm.carrying, st_.trial.turn) & (partner(st_.arm.phase) != DONE)
 
 
 def _sequential_pass(st_: State, a, where) -> State:
     # arriving home ends a cycle: the other arm's turn
     turn = st_.trial.turn
-    return st_.replace(trial=st_.trial.replace(turn=jnp.where(where & (turn == a), 1 - a, turn)))
+    return st_.replace(trial=st_.trial.replace(turn=jnp.where(where & (turn == a), other(a), turn)))
 
 
 class _SequentialOracle(OracleHooks):
     def may_begin(self, o, a, t, dropped):
-        return not (o.arms[a].carrying < 0 and o.turn != a and o.arms[1 - a].phase != DONE)
+        return not (o.arms[a].carrying < 0 and o.turn != a and o.arms[other(a)].phase != DONE)
 
     def on_arrival_home(self, o, a):
         if o.turn == a:
-            o.turn = 1 - a  # a cycle ended at home: the other arm's turn
+            o.turn = other(a)  # a cycle ended at home: the other arm's turn
 
 
 VO = register_model(CoordinationModel("vo", coordinates=True))

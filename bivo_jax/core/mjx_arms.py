@@ -224,8 +224,8 @@ class MjxArms:
         pairs = np.asarray(jax.jit(lambda mx_, d_: mjx.collision(mx_, d_)._impl.contact.geom)(mx, d0))
         shaft_c = tuple(int(i) for i, (g1, g2) in enumerate(pairs) if {g1, g2} == set(shafts))
         env_c = tuple(tuple(int(i) for i, (g1, g2) in enumerate(pairs)
-                            if (s in (g1, g2)) and not ({g1, g2} & {shafts[1 - k]}))
-                      for k, s in enumerate(shafts))
+                            if (s in (g1, g2)) and not ({g1, g2} & (set(shafts) - {s})))
+                      for s in shafts)
         if not shaft_c:
             raise ValueError(f"file = {str(path)!r}: psm1_shaft and psm2_shaft never collide (contype/conaffinity)")
         t = lambda v: tuple(tuple(float(x) for x in row) for row in np.asarray(v, float))

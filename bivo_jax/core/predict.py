@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from .. import status as st
 from .geometry import arm_point, dist, dot3, on_segment, path_row, segment_index
-from .state import anchor, finish
+from .state import anchor, finish, other, pair_rows, partner
 from .types import (ADJUSTED, ARRIVAL_TOL, DONE, DONE_ARM_MARGIN, FREE, GROWTH_TOL, MOVE, REQ_DONE_ARM, SimParams,
                     State, Task)
 from .structure import Structure
@@ -42,9 +42,8 @@ EXACT_MARGIN = 5e-5  # m: head-room for rounding where the search solves a segme
 
 def choose_slow_arm(st_: State) -> jax.Array:
     moving = st_.arm.phase == MOVE
-    goal = st_.arm.goal
-    by_goal = jnp.where(dist(goal[0], st_.arm.pos[1]) <= dist(goal[1], st_.arm.pos[0]), 0, 1)
-    return jnp.where(moving[0] != moving[1], jnp.where(moving[0], 0, 1), by_goal).astype(jnp.int32)
+    by_goal = jnp.argmin(dist(st_.arm.goal, partner(st_.arm.pos)))  # ties: the first arm
+    return jnp.where(jnp.sum(moving) == 1, jnp.argmax(moving), by_goal).astype(jnp.int32)
 
 
 # ---- (2) collision prediction (docs/model.md §5) ---------------------------------------------
@@ -92,16 +91,16 @@ def _future_distance(st_: State, task: Task, sp: SimParams, k: jax.Array):
         dp = jnp.where(moving[a], dp, 0)
         return p, dp, jnp.where(moving[a], vel, 0), jnp.where(moving[a], left, jnp.inf)
 
-    p0, dp0, v0, left0 = future(0)
-    p1, dp1, v1, left1 = future(1)
-    d = jax.vmap(sp.arms.separation)(jnp.stack([p0, p1], axis=1))
+    p, dp, vel, left = (jnp.stack(x) for x in zip(*[future(a) for a in range(moving.shape[0])]))
+    d = jax.vmap(sp.arms.separation)(jnp.swapaxes(p, 0, 1))
+    (p0, p1), (dp0, dp1), (v0, v1) = pair_rows(p), pair_rows(dp), pair_rows(vel)
     if sp.arms.point_tips:
         r = p0[:-1] - p1[:-1]
         dr = dp0 - dp1
         growth = dot3(dr, 2 * r + dr) / jnp.maximum(d[1:] + d[:-1], 1e-30)
     else:
         growth = d[1:] - d[:-1]
-    return d, growth, (p0[-1] - p1[-1], v0 - v1, jnp.minimum(left0, left1))
+    return d, growth, (p0[-1] - p1[-1], v0 - v1, jnp.min(left))
 
 
 def _linear_ticks(tail, radius: jax.Array, within: bool) -> jax.Array:
@@ -139,7 +138,8 @@ def search_start(st_: State, sp: SimParams, active=True) -> tuple:
     active=False: already finished (no trips)."""
     moving = st_.arm.phase == MOVE
     rem = _remaining_ticks(st_, sp)
-    h = jnp.where(moving[0] & moving[1], jnp.minimum(rem[0], rem[1]), jnp.where(moving[0], rem[0], rem[1]))
+    # the horizon: the moving arms' least remaining ticks (no arm moving: the search finds nothing)
+    h = jnp.min(jnp.where(moving, rem, jnp.max(rem)))
     return (jnp.int32(0), jnp.where(active, STRETCH, FINISHED).astype(jnp.int32), jnp.int32(0), jnp.int32(0),
             jnp.asarray(False), h.astype(jnp.int32))
 
@@ -247,11 +247,11 @@ def predict(structure: Structure, sp: SimParams, task: Task, st_: State, active=
 def predict_setup(st_: State) -> State:
     """What a prediction does before its search."""
     with jax.named_scope("predict_setup"):
-        st_ = st_.replace(arm=st_.arm.replace(estop=jnp.zeros(2, bool)),
+        st_ = st_.replace(arm=st_.arm.replace(estop=jnp.zeros_like(st_.arm.estop)),
                           pair=st_.pair.replace(prox_arm=jnp.asarray(-1, jnp.int32)),
                           sched=st_.sched.replace(pending=jnp.asarray(False)),
                           counters=st_.counters.replace(predictions=st_.counters.predictions + 1))
-        for a in range(2):
+        for a in range(st_.arm.mode.shape[0]):
             st_ = anchor(st_, a, st_.arm.mode[a] != FREE)  # an arm already at v0 keeps its anchor
         return st_
 
@@ -260,7 +260,7 @@ def path_slow_down(st_: State, sp: SimParams, slow, k_c, where) -> tuple[State, 
     """A run's response (docs/model.md §6): slow arm `slow` to its collision point k_c ticks ahead (mu,
     at most its remaining path), the fast arm's collision point, where `where`; and mu."""
     moving = st_.arm.phase == MOVE
-    fast = 1 - slow
+    fast = other(slow)
     rem = st_.arm.path_len - st_.arm.s
     ahead = k_c.astype(rem.dtype) * sp.s0
     mu = jnp.minimum(ahead, rem[slow])
@@ -272,10 +272,10 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
     """A prediction's outcome, given its search's collision run (docs/model.md §5–§6)."""
     with jax.named_scope("predict_apply"):
         moving = st_.arm.phase == MOVE
-        both = moving[0] & moving[1]
+        both = jnp.all(moving)
         k_c = jnp.where(both & sp.reset_last, k_last, k_first)
         slow = choose_slow_arm(st_)
-        fast = 1 - slow
+        fast = other(slow)
         goal = st_.arm.goal
         rem = st_.arm.path_len - st_.arm.s
         # the other arm is DONE and will never move: replan around it (once per leg); a leg
@@ -306,8 +306,8 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
             m = jnp.argmin(dist(task.marks, cp[None, :])).astype(jnp.int32)
             hit = st_.trial.marks_hit
             st_ = st_.replace(trial=st_.trial.replace(marks_hit=jnp.where(path_case, hit | (1 << m), hit)))
-        common = ~found & both & (dist(goal[0], goal[1]) <= sp.detection_range)
-        slow_cg = jnp.where(rem[0] >= rem[1], 0, 1).astype(jnp.int32)
+        common = ~found & both & (dist(*pair_rows(goal)) <= sp.detection_range)
+        slow_cg = jnp.argmax(rem).astype(jnp.int32)  # the arm with more path left (ties: the first)
         st_ = _slow_down(st_, slow_cg, rem[slow_cg], jnp.asarray(jnp.inf, rem.dtype), common, sp)
         clear = ~found & ~common
         pair = st_.pair

@@ -98,24 +98,25 @@ class SimParams:
 class Task:
     """One trial's task on the device (see `bivo_jax.tasks.TaskArrays`)."""
 
-    paths_pts: jax.Array  # (L + 2, W, 3) the planned legs, then each arm's replan slot (row L + arm)
-    paths_cum: jax.Array  # (L + 2, W) arc lengths, +inf padded
-    paths_n: jax.Array  # (L + 2,) waypoints in use
-    paths_len: jax.Array  # (L + 2,)
+    paths_pts: jax.Array  # (L + A, W, 3) the planned legs, then each arm's replan slot (row L + arm)
+    paths_cum: jax.Array  # (L + A, W) arc lengths, +inf padded
+    paths_n: jax.Array  # (L + A,) waypoints in use
+    paths_len: jax.Array  # (L + A,)
     legs_ok: jax.Array  # (L,)
     leg_kind: jax.Array  # (L,)
-    start: jax.Array  # (2, 3)
+    start: jax.Array  # (A, 3) each arm's start (A arms: the one pair, 2, is wired)
     objects: jax.Array  # (N, 3)
     side: jax.Array  # (N,) arm that owns each object under HCSM's side split
     marks: jax.Array  # (M, 3) points of interest (double-intersection crossings); M may be 0
-    script_legs: jax.Array  # (2, P)
-    script_pauses: jax.Array  # (2, P)
-    initial_pause: jax.Array  # (2,)
+    script_legs: jax.Array  # (A, P)
+    script_pauses: jax.Array  # (A, P)
+    initial_pause: jax.Array  # (A,)
 
 
 @_dataclass_pytree
 class ArmState:
-    """Each arm's state: every field has a leading arm axis.
+    """Each arm's state: every field has a leading arm axis (A arms; the stages wire one pair,
+    arms 0 and 1, through `state.other`, `state.partner` and `state.pair_rows`).
 
     phase: MOVE / PAUSE / DONE; pause_end: the tick its pause ends; leg: the leg it is on
     (-1: none yet); path: the row of `Task.paths_*` it follows (a leg, or its replan slot);

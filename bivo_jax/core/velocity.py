@@ -153,18 +153,18 @@ def max_speed(sp: SimParams) -> float:
 
 
 def arm_distance(st_: State, x: jax.Array, sp: SimParams) -> jax.Array:
-    """Both arms' distances d(x) from their anchors at ticks x (2,)."""
+    """Each arm's distance d(x) from its anchor at ticks x (one per arm)."""
     free = x.astype(st_.arm.s.dtype) * sp.s0
     adj = adjusted_distance(x, st_.arm.mu, st_.arm.vf_aux, sp)
     return jnp.where(st_.arm.mode == FREE, free, adj)
 
 
 def arc_after(st_: State, x: jax.Array, sp: SimParams, coordinate: bool) -> jax.Array:
-    """Both arms' arc lengths once their velocity functions have reached ticks x (2,)
+    """Each arm's arc length once its velocity function has reached ticks x (one per arm)
     (not clipped by e-stops: the caller knows which arms move).
 
-    Both arms at once are one elementwise computation; a stack of per-arm calls
-    (`jnp.stack([... for a in range(2)])`) is a concatenation, which XLA's CPU
+    All arms at once are one elementwise computation; a stack of per-arm calls
+    (`jnp.stack([... for a in arms])`) is a concatenation, which XLA's CPU
     backend vectorises less well."""
     if coordinate:
         d = arm_distance(st_, x, sp)
