@@ -89,7 +89,7 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
         resets = (slow >= 0) & jnp.isfinite(c_fast)
         if coordinate:
             bounds.append(jnp.where(resets, room(c_fast - ARRIVAL_TOL - 2 * margin - arm.s[fast], speed[fast]), inf))
-        k = 1 + jnp.min(jnp.stack([jnp.min(b) for b in bounds]))  # ticks t+1 … t+k-1 within every bound
+        k = 1 + jnp.min(jnp.concatenate([jnp.atleast_1d(b) for b in bounds]))  # ticks t+1 … t+k-1 within every bound
         k = jnp.clip(jnp.nan_to_num(k, nan=1.0, posinf=k_max), 1, k_max).astype(jnp.int32)
         # a pause ends at pause_end; an overdue one (its leg start held back) only stays
         # quiet while it is held back, and this tick's bookkeeping may just have released it

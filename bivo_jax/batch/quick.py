@@ -65,11 +65,10 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
         d0, d1 = sp.arms.separation(p0), sp.arms.separation(p1)
         growth = d1 - d0
     slow = choose_slow_arm(st_)
-    both = jnp.all(moving)
-    on = held | ~moving
+    (m0, m1), (on0, on1) = pair_rows(moving), pair_rows(held | ~moving)
     fast_phase = pick(st_.arm.phase, other(slow))
-    ok = (jnp.any(moving) & jnp.all(on) & (d0 <= sp.detection_range - QUICK_MARGIN)
-          & (growth < GROWTH_TOL - QUICK_MARGIN) & (fast_phase != DONE) & ~(both & sp.reset_last))
+    ok = ((m0 | m1) & on0 & on1 & (d0 <= sp.detection_range - QUICK_MARGIN)
+          & (growth < GROWTH_TOL - QUICK_MARGIN) & (fast_phase != DONE) & ~(m0 & m1 & sp.reset_last))
     return ok, slow
 
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from .. import status as st
 from .geometry import dist, on_segment, path_segment
 from .predict import choose_slow_arm
-from .state import finish, is_row, merge, other, partner, pick, set_row
+from .state import finish, first_or_second, is_row, merge, other, pair_rows, partner, pick, set_row
 from .structure import Structure
 from .types import ARRIVAL_TOL, MOVE, REQ_DEADLOCK, SimParams, State, Task
 from .velocity import arc_after
@@ -161,12 +161,12 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
             sched=st_.sched.replace(pending=st_.sched.pending | reset),
         )
         # (8) deadlock timer: one arm stopped by the safety rule, the other held by it
-        stopped_held = st_.arm.estop & partner(st_.arm.held)
-        blocked = jnp.any(stopped_held)
+        stops_0, stops_1 = pair_rows(st_.arm.estop & partner(st_.arm.held))
+        blocked = stops_0 | stops_1
         pair = st_.pair
         dl = jnp.where(live, jnp.where(blocked, pair.deadlock_ticks + 1, 0), pair.deadlock_ticks)
         deadlock = (dl >= sp.deadlock_ticks) & (st_.trial.status == st.RUNNING) & live
-        stopped = jnp.argmax(stopped_held).astype(jnp.int32)
+        stopped = first_or_second(stops_0)
         st_ = st_.replace(
             pair=pair.replace(deadlock_ticks=jnp.where(deadlock, 0, dl),
                               episode_arm=jnp.where(deadlock, -1, pair.episode_arm)),

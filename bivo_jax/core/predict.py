@@ -29,7 +29,7 @@ import jax.numpy as jnp
 
 from .. import status as st
 from .geometry import arm_point, dist, dot3, on_segment, path_row, segment_index
-from .state import anchor, finish, other, pair_rows, partner
+from .state import anchor, finish, first_or_second, other, pair_rows, partner
 from .types import (ADJUSTED, ARRIVAL_TOL, DONE, DONE_ARM_MARGIN, FREE, GROWTH_TOL, MOVE, REQ_DONE_ARM, SimParams,
                     State, Task)
 from .structure import Structure
@@ -41,9 +41,9 @@ EXACT_MARGIN = 5e-5  # m: head-room for rounding where the search solves a segme
 
 
 def choose_slow_arm(st_: State) -> jax.Array:
-    moving = st_.arm.phase == MOVE
-    by_goal = jnp.argmin(dist(st_.arm.goal, partner(st_.arm.pos)))  # ties: the first arm
-    return jnp.where(jnp.sum(moving) == 1, jnp.argmax(moving), by_goal).astype(jnp.int32)
+    m0, m1 = pair_rows(st_.arm.phase == MOVE)
+    d0, d1 = pair_rows(dist(st_.arm.goal, partner(st_.arm.pos)))  # each arm's goal to the other arm
+    return first_or_second(jnp.where(m0 != m1, m0, d0 <= d1))  # a lone mover; else the nearer goal (ties: first)
 
 
 # ---- (2) collision prediction (docs/model.md §5) ---------------------------------------------
@@ -307,7 +307,8 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
             hit = st_.trial.marks_hit
             st_ = st_.replace(trial=st_.trial.replace(marks_hit=jnp.where(path_case, hit | (1 << m), hit)))
         common = ~found & both & (dist(*pair_rows(goal)) <= sp.detection_range)
-        slow_cg = jnp.argmax(rem).astype(jnp.int32)  # the arm with more path left (ties: the first)
+        rem0, rem1 = pair_rows(rem)
+        slow_cg = first_or_second(rem0 >= rem1)  # the arm with more path left (ties: the first)
         st_ = _slow_down(st_, slow_cg, rem[slow_cg], jnp.asarray(jnp.inf, rem.dtype), common, sp)
         clear = ~found & ~common
         pair = st_.pair

@@ -3,7 +3,7 @@
 | function  | what it does                                                        |
 |-----------|---------------------------------------------------------------------|
 | `init_state` | the state at tick 0 (docs/model.md §6: both arms paused at their starts)  |
-| `other`, `partner`, `pair_rows` | the pair of arms: the other arm, its rows, the pair's two rows |
+| `other`, `partner`, `pair_rows`, `first_or_second` | the pair of arms (see below)   |
 | `is_row`, `set_row`, `pick` | one arm's row of a per-arm field, as selects             |
 | `anchor`   | an arm's new anchor (s = anchor_s + d(x)), mode and mu            |
 | `finish`   | the trial's status and end tick, once                              |
@@ -12,7 +12,10 @@
 Per-arm fields have a leading arm axis (`ArmState`) and are written as array ops over it;
 what concerns two arms belongs to a pair of them (`PairState`). The stages wire one pair,
 arms 0 and 1: which arm is the other, and the pair's two rows, are written here only
-(`other`, `partner`, `pair_rows`), so that nothing else in the layout assumes two arms.
+(`other`, `partner`, `pair_rows`, `first_or_second`), so that nothing else in the layout
+assumes two arms. A choice between the pair's arms is a select of its two rows, not a
+reduction over the arm axis: under vmap that is a minor axis, which XLA's CPU backend
+reduces far slower than it selects.
 """
 
 from __future__ import annotations
@@ -115,6 +118,11 @@ def partner(arr):
 def pair_rows(arr) -> tuple:
     """The two rows of a per-arm array that belong to the pair, its first arm's first."""
     return arr[0], arr[1]
+
+
+def first_or_second(first) -> jax.Array:
+    """The pair's first arm where `first`, else its second (int32)."""
+    return jnp.where(first, 0, 1).astype(jnp.int32)
 
 
 # ---- small state updates ------------------------------------------------------------
