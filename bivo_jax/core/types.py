@@ -36,6 +36,13 @@ def _dataclass_pytree(cls):
     return jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(cls))
 
 
+class _Record:
+    """`replace` for the state's frozen dataclasses: `st.replace(arm=st.arm.replace(s=...))`."""
+
+    def replace(self, **kw):
+        return dataclasses.replace(self, **kw)
+
+
 # ---- the three kinds of data (STYLE §1) ---------------------------------------------
 
 
@@ -114,7 +121,7 @@ class Task:
 
 
 @_dataclass_pytree
-class ArmState:
+class ArmState(_Record):
     """Each arm's state: every field has a leading arm axis (A arms; the stages wire one pair,
     arms 0 and 1, through `state.other`, `state.partner` and `state.pair_rows`).
 
@@ -152,12 +159,9 @@ class ArmState:
     done_replanned: jax.Array
     in_env: jax.Array
 
-    def replace(self, **kw) -> "ArmState":
-        return dataclasses.replace(self, **kw)
-
 
 @_dataclass_pytree
-class TrialState:
+class TrialState(_Record):
     """The trial's clock and status, and the task's bookkeeping.
 
     t: the clock (ticks); status: a `status` code; end_tick: the tick it ended at (0 while
@@ -174,12 +178,9 @@ class TrialState:
     turn: jax.Array
     marks_hit: jax.Array
 
-    def replace(self, **kw) -> "TrialState":
-        return dataclasses.replace(self, **kw)
-
 
 @_dataclass_pytree
-class PairState:
+class PairState(_Record):
     """What belongs to the pair of arms, not to either (scalars of the trial; arm indices
     are -1 for none).
 
@@ -188,7 +189,8 @@ class PairState:
     adjustment episode under way (docs/model.md §8); prox_arm: the arm stopped by the
     proximity rule; prev_sep: the separation at the previous tick's start (the safety
     check's); deadlock_ticks: the deadlock timer; in_collision: the arms are within the
-    collision distance (an onset is counted); min_separation: the smallest separation so far.
+    collision distance (an onset is counted); min_separation: the tool tips' smallest
+    separation so far.
     """
 
     slow: jax.Array
@@ -200,12 +202,9 @@ class PairState:
     in_collision: jax.Array
     min_separation: jax.Array
 
-    def replace(self, **kw) -> "PairState":
-        return dataclasses.replace(self, **kw)
-
 
 @_dataclass_pytree
-class Request:
+class Request(_Record):
     """A suspended trial's request to the host planner (docs/model.md §6), int32 scalars but `size`.
 
     kind: REQ_* (REQ_NONE once answered); arm: the arm to replan; size: the size of the
@@ -222,12 +221,9 @@ class Request:
     size: jax.Array
     n_replans: jax.Array
 
-    def replace(self, **kw) -> "Request":
-        return dataclasses.replace(self, **kw)
-
 
 @_dataclass_pytree
-class Counters:
+class Counters(_Record):
     """The trial's event counts (docs/model.md §8), int32 scalars: each is a row column."""
 
     velocity_adjustments: jax.Array
@@ -240,15 +236,12 @@ class Counters:
     predictions: jax.Array
     collisions_detected: jax.Array
 
-    def replace(self, **kw) -> "Counters":
-        return dataclasses.replace(self, **kw)
-
 
 COUNTERS = tuple(f.name for f in dataclasses.fields(Counters))  # the counters' row columns, in order
 
 
 @_dataclass_pytree
-class Sched:
+class Sched(_Record):
     """The schedule: which stage is due, and the motion's segment cache. The batch layer
     schedules its slots by them (docs/architecture.md); the stages read and write them
     where they must, and `step` composes the stages by them.
@@ -272,12 +265,9 @@ class Sched:
     seg_want: jax.Array
     seg_due: jax.Array
 
-    def replace(self, **kw) -> "Sched":
-        return dataclasses.replace(self, **kw)
-
 
 @_dataclass_pytree
-class State:
+class State(_Record):
     """One trial's dynamic state, in groups by what each field belongs to.
 
     arm: each arm's state (`ArmState`, a leading arm axis).
@@ -296,6 +286,3 @@ class State:
     counters: Counters
     sched: Sched
     samples: dict
-
-    def replace(self, **kw) -> "State":
-        return dataclasses.replace(self, **kw)
