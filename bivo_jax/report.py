@@ -23,8 +23,14 @@ Sections appear when their data exists and say so when it does not:
 | Table 4.4.1            | pick_and_place, every parameter at its default, one group per model |
 | Stress scenarios       | double_intersection (with `category`), common_goal, deadlock        |
 | Sensitivity            | pick_and_place, defaults except n_objects and collision_distance    |
-| Velocity functions     | none (docs/model.md §6 formulas, default parameters)                         |
+| Volumetric mode        | MJX arms (`arm_model` mjx, docs/arms.md), every scenario at its     |
+|                        | defaults, the shipped arms file, ports and sample period: point     |
+|                        | prediction per model, VO's capsule against point prediction paired  |
+| Velocity functions     | none (docs/model.md §6 formulas, default parameters)                |
 | 3D trace               | `trace.npz` (or `*trace*.npz`) in RESULTS_DIR, see `TRACE_KEYS`     |
+
+"Defaults" are the scenario's (`bivo_jax.scenarios.SCENARIO_PARAMS` over `Params`). Every
+section but the volumetric one uses the rows of point arms only.
 
 Statistics (`bivo_jax.stats`): mean ± sd, percentile bootstrap 95 % CI of the
 mean (seeded), and for paired comparisons the differences a − b on the same
@@ -37,6 +43,7 @@ from __future__ import annotations
 import argparse
 import base64
 import dataclasses
+import functools
 import html
 import math
 import re
@@ -48,8 +55,10 @@ import numpy as np
 import pandas as pd
 
 from bivo_jax import stats
+from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.io import atomic_write_text, check_output_dir
 from bivo_jax.params import Params
+from bivo_jax.scenarios import SCENARIO_PARAMS, SCENARIOS
 
 # ---- the thesis' numbers (docs/model.md §9, §10; thesis tables 4.2.4, 4.3.2, 4.3.4, 4.3.6, 4.4.1) ----------
 #
@@ -136,6 +145,11 @@ METRIC_LABELS = {
     "task_error": "task error",
     "min_separation_m": "min separation (m)",
     "planning_time_s": "planning time (s)",
+    "shaft_collisions": "shaft-shaft collisions",
+    "shaft_env_collisions": "shaft-environment collisions",
+    "min_shaft_separation_m": "min shaft separation (m)",
+    "unreachable_samples": "unreachable samples",
+    "missed_by_point": "share of trials missed by the point model",
 }
 # Columns the simulator may use for the "collisions detected" of table 4.3.2.
 DETECTED_COLUMNS = ("collisions_detected", "detected_collisions", "predicted_collisions")
@@ -329,11 +343,14 @@ def _ordered(values: Iterable[Any], order: Sequence[Any]) -> list[Any]:
 
 
 def prepare(df: pd.DataFrame) -> pd.DataFrame:
-    """Derived columns the report uses: `collisions` (arm-arm + arm-environment), `status` as str."""
+    """Derived columns the report uses: `collisions` (arm-arm + arm-environment), `status` as str,
+    `arm_model` "point" on the rows of point arms (which carry no such column: docs/arms.md)."""
     df = df.copy()
     df.attrs = {}  # pandas deep-copies attrs on every operation
     if "collisions_arm_arm" in df.columns or "collisions_arm_env" in df.columns:
         df["collisions"] = df.get("collisions_arm_arm", 0) + df.get("collisions_arm_env", 0)
+    if "arm_model" in df.columns:
+        df["arm_model"] = df["arm_model"].fillna("point").astype(str)
     if "status" in df.columns:
         df["status"] = df["status"].astype(str)
     if "scenario" not in df.columns and "scene" in df.columns:
@@ -341,9 +358,10 @@ def prepare(df: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
-def at_defaults(df: pd.DataFrame, vary: Sequence[str] = ()) -> pd.Series:
-    """Mask of rows whose every Params column not in `vary` holds its default."""
-    defaults = Params().to_dict()
+def at_defaults(df: pd.DataFrame, vary: Sequence[str] = (), scenario: str = "pick_and_place") -> pd.Series:
+    """Mask of rows whose every Params column not in `vary` holds its default for `scenario`
+    (`SCENARIO_PARAMS` over the `Params` defaults)."""
+    defaults = {**Params().to_dict(), **SCENARIO_PARAMS.get(scenario, {})}
     mask = pd.Series(True, index=df.index)
     for name in PARAM_FIELDS:
         if name in vary or name not in df.columns:
@@ -359,14 +377,18 @@ def at_defaults(df: pd.DataFrame, vary: Sequence[str] = ()) -> pd.Series:
 
 
 def select(df: pd.DataFrame, scenario: str, *, models: Sequence[str] | None = None,
-           vary: Sequence[str] = (), defaults_only: bool = True) -> pd.DataFrame:
+           vary: Sequence[str] = (), defaults_only: bool = True, arms: str = "point") -> pd.DataFrame:
+    """Rows of `scenario` (and `models`), of the arm model `arms` ("point" or "mjx"), with every
+    Params field not in `vary` at the scenario's default unless not `defaults_only`."""
     if df.empty or "scenario" not in df.columns:
         return df.iloc[0:0]
     mask = df["scenario"].astype(str) == scenario
     if models is not None and "model" in df.columns:
         mask &= df["model"].astype(str).isin(models)
+    arm_model = df["arm_model"] if "arm_model" in df.columns else pd.Series("point", index=df.index)
+    mask &= arm_model == arms
     if defaults_only:
-        mask &= at_defaults(df, vary)
+        mask &= at_defaults(df, vary, scenario)
     return df.loc[mask]
 
 
@@ -542,7 +564,12 @@ def section_overview(ctx: Context) -> None:
         ctx.doc.para(f"_No finished sweep cells under `{ctx.results_dir}`._ Run `bivo sweep sweeps/*.toml` first.")
         return
     finished = [c.get("finished_at") for c in ctx.cells if c.get("finished_at")]
-    scen = df.groupby(["scenario", "model"], observed=True).size().reset_index(name="trials")
+    by = ["scenario", "model"]
+    if "arm_model" in df.columns and (df["arm_model"] != "point").any():
+        arms = df["arm_model"].where(df["arm_model"] == "point", df["arm_model"] + ", " + df["prediction"].astype(str)
+                                     + " prediction")
+        df, by = df.assign(arms=arms), [*by, "arms"]
+    scen = df.groupby(by, observed=True).size().reset_index(name="trials")
     ctx.doc.para(
         f"{len(df):,} trials from {len(ctx.cells)} finished cells under `{ctx.results_dir}` "
         f"(last cell finished {max(finished) if finished else 'unknown'}). Every completion time counts all "
@@ -959,6 +986,165 @@ def section_sensitivity(ctx: Context) -> None:
     ctx.save_figure(fig, "fig_sensitivity.png",
                     "Sensitivity to collision distance and objects per trial, mean with 95 % bootstrap CI")
 
+VOLUMETRIC_SWEEPS = "sweeps/volumetric.toml sweeps/volumetric_stress.toml sweeps/volumetric_capsule.toml"
+# What the paired capsule-vs-point comparison shows, per scenario.
+CAPSULE_METRICS = ("completion_time_s", "shaft_collisions", "unresolved_deadlocks", "collisions_arm_arm",
+                   "emergency_stops")
+
+
+def _scenario_name(scenario: str) -> str:
+    return str(scenario).replace("_", " ")
+
+
+def volumetric_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """Rows of MJX arms, each scenario at its defaults, with the shipped arms file, its ports and the
+    default sample period (so that the cells of `VOLUMETRIC_SWEEPS` pair trial by trial), and
+    `missed_by_point` (1 where the shafts collided and the tips did not) and `missed_episodes`
+    (those trials' shaft-shaft episodes, 0 elsewhere)."""
+    if df.empty or "scenario" not in df.columns:
+        return df.iloc[0:0]
+    parts = [select(df, s, arms="mjx") for s in _ordered(df["scenario"].astype(str).unique(), SCENARIOS)]
+    rows = pd.concat(parts)
+    if rows.empty:
+        return rows
+    shipped = ArmsConfig(model="mjx").columns()
+    rows = rows.loc[(pd.to_numeric(rows["sample_every"]) == shipped["sample_every"])
+                    & (rows["arms_file"].astype(str) == shipped["arms_file"])
+                    & (rows["arms_ports"].astype(str) == shipped["arms_ports"])]
+    missed = (rows["shaft_collisions"] > 0) & (rows["collisions_arm_arm"] == 0)
+    return rows.assign(prediction=rows["prediction"].astype(str), missed_by_point=missed.astype(np.int64),
+                       missed_episodes=rows["shaft_collisions"].where(missed, 0))
+
+
+def _mean_ci(s: Mapping | None, metric: str) -> str:
+    return f"{fmt(s['mean'], metric)} {fmt_ci(s['ci_low'], s['ci_high'], metric)}" if s else "–"
+
+
+def _share(count: int, n: int) -> str:
+    return f"{count} ({100 * count / n:.1f} %)" if n else "–"
+
+
+def section_volumetric(ctx: Context) -> None:
+    doc = ctx.doc
+    doc.heading("Volumetric mode — instrument shafts (docs/arms.md)")
+    rows = volumetric_rows(ctx.df)
+    if rows.empty:
+        ctx.missing("the volumetric mode (MJX arms)", f"bivo sweep {VOLUMETRIC_SWEEPS}")
+        return
+    scenarios = _ordered(rows["scenario"].astype(str).unique(), SCENARIOS)
+    doc.para(
+        "Each arm is an 8 mm instrument shaft through its port (remote centre of motion), measured in MuJoCo MJX "
+        f"every {ArmsConfig(model='mjx').sample_every} ticks beside the tips. Under point prediction the rules see "
+        "the tips, so the arms move exactly as point arms do and MJX only measures: a shaft-shaft collision is an "
+        "episode of the two capsules touching, a tip collision one of the tips closer than `collision_distance` "
+        "(docs/model.md §8). A trial is **missed by the point model** when its shafts collided and its tips did "
+        "not. Under capsule prediction the VO framework's prediction, e-stop, hold and deadlock timer see the "
+        "distance between the shafts' axes inside the ports instead of the tips'."
+    )
+    point = rows.loc[rows["prediction"] == "point"]
+    models = _ordered(point["model"].astype(str).unique(), MODEL_ORDER)
+    per_model = _missed_by_point(ctx, point, scenarios, models)
+    capsule = _capsule_cost(ctx, rows.loc[rows["model"].astype(str) == "vo"], scenarios)
+    panels = ([("shaft_collisions", per_model), ("missed_by_point", per_model)] if per_model is not None else []) \
+        + ([("completion_time_s", capsule)] if capsule is not None else [])
+    if not panels:
+        return
+    fig, axes = _figure(4.2 * len(panels), 3.4, 1, len(panels))
+    for i, (ax, (metric, summary)) in enumerate(zip(axes.flat, panels)):
+        present = [s for s in scenarios if s in set(summary["scenario"])]
+        if metric == "completion_time_s":
+            _grouped_bars(ax, summary, metric, "scenario", present, "prediction", ["point", "capsule"],
+                          label=_scenario_name)
+            ax.legend(fontsize=7, title="VO, prediction", title_fontsize=7)
+        else:
+            _grouped_bars(ax, summary.assign(model=summary["model"].map(model_name)), metric, "scenario", present,
+                          "model", [model_name(m) for m in models], label=_scenario_name)
+            if i == 0:
+                ax.legend(fontsize=7)
+    ctx.save_figure(fig, "fig_volumetric.png",
+                    "Volumetric mode, mean with 95 % bootstrap CI: shaft-shaft collision episodes and the share of "
+                    "trials the point model misses (point prediction, per model), and the VO framework's "
+                    "completion time under point and capsule prediction")
+
+
+def _missed_by_point(ctx: Context, point: pd.DataFrame, scenarios: Sequence[str],
+                     models: Sequence[str]) -> pd.DataFrame | None:
+    """The tables of what the point model misses, per scenario and model (point prediction); their summary."""
+    if point.empty:
+        ctx.missing("the volumetric mode under point prediction",
+                    "bivo sweep sweeps/volumetric.toml sweeps/volumetric_stress.toml")
+        return None
+    metrics = ["shaft_collisions", "collisions_arm_arm", "missed_by_point", "min_shaft_separation_m",
+               "shaft_env_collisions", "collisions_arm_env"]
+    summary = ctx.summary(point, metrics, ["scenario", "model"])
+    between, environment = [], []
+    for scenario in scenarios:
+        for model in models:
+            r = point.loc[(point["scenario"] == scenario) & (point["model"].astype(str) == model)]
+            if r.empty:
+                continue
+            n, cell = len(r), functools.partial(_cell, summary, scenario=scenario, model=model)
+            keys = {"scenario": _scenario_name(scenario), "model": model_name(model), "trials": n}
+            sep = cell("min_shaft_separation_m")
+            between.append({
+                **keys,
+                "shaft-shaft episodes per trial": _mean_ci(cell("shaft_collisions"), "shaft_collisions"),
+                "trials with one": _share(int((r["shaft_collisions"] > 0).sum()), n),
+                "tip (arm-arm) collisions per trial": _mean_ci(cell("collisions_arm_arm"), "collisions_arm_arm"),
+                "missed: trials": _share(int(r["missed_by_point"].sum()), n),
+                "missed: episodes": int(r["missed_episodes"].sum()),
+                "min shaft separation (m), mean [CI]": _mean_ci(sep, "min_shaft_separation_m"),
+                "smallest (m)": fmt(sep["min"], "min_shaft_separation_m"),
+            })
+            environment.append({
+                **keys,
+                "shaft-environment episodes per trial": _mean_ci(cell("shaft_env_collisions"), "shaft_env_collisions"),
+                "trials with one": _share(int((r["shaft_env_collisions"] > 0).sum()), n),
+                "tip-environment collisions per trial": _mean_ci(cell("collisions_arm_env"), "collisions_arm_env"),
+                "trials with unreachable samples": _share(int((r["unreachable_samples"] > 0).sum()), n),
+            })
+    ctx.doc.table(pd.DataFrame(between),
+                  "Between the arms, point prediction: mean [95 % bootstrap CI] per trial; missed: the trials with a "
+                  "shaft-shaft collision and no tip collision, and the shaft-shaft episodes in them (a negative "
+                  "separation is an overlap):")
+    ctx.doc.table(pd.DataFrame(environment),
+                  "With the environment (table, bowl), point prediction. A sample with a tip outside its arm's joint "
+                  "ranges is still taken (docs/arms.md): where many trials have one, the shafts measured there are "
+                  "not the shipped arms':")
+    return summary
+
+
+def _capsule_cost(ctx: Context, vo: pd.DataFrame, scenarios: Sequence[str]) -> pd.DataFrame | None:
+    """The VO framework's capsule against point prediction, paired per scenario; the completion-time summary
+    per scenario and prediction (None where there is nothing to pair)."""
+    doc = ctx.doc
+    if not (vo["prediction"] == "capsule").any():
+        ctx.missing("VO with capsule prediction", "bivo sweep sweeps/volumetric_capsule.toml")
+        return None
+    if not (vo["prediction"] == "point").any():
+        ctx.missing("VO with point prediction, the capsule comparison's other side",
+                    "bivo sweep sweeps/volumetric.toml sweeps/volumetric_stress.toml")
+        return None
+    paired = pd.concat([ctx.paired(vo.loc[vo["scenario"] == s], "prediction", [("capsule", "point")],
+                                   CAPSULE_METRICS).assign(scenario=s) for s in scenarios], ignore_index=True)
+    paired = paired.loc[paired["n_pairs"] > 0].reset_index(drop=True)
+    if paired.empty:
+        doc.para("_VO's capsule and point prediction rows share no trial (seed, trial index) of one scenario: "
+                 "nothing to pair._")
+        return None
+    display = _paired_display(paired)
+    display.insert(0, "scenario", paired["scenario"].map(_scenario_name))
+    ratios = [f"{_scenario_name(r['scenario'])} {r['mean_a'] / r['mean_b']:.3f}×"
+              for r in paired.loc[paired["metric"] == "completion_time_s"].to_dict("records")]
+    doc.para("What capsule prediction costs the VO framework: its mean completion time over point prediction's on "
+             "the same trials, " + ", ".join(ratios) + ". A trial that does not end `ok` counts the time it "
+             "ended at (a timeout: `max_time`).")
+    doc.table(display, "VO framework, capsule − point prediction, paired on the same trials (seed, trial index: "
+                       "the same objects and planned legs):")
+    doc.table(_status_table(vo, ["scenario", "prediction"], {"scenario": _scenario_name}),
+              "VO framework, final status counts by prediction:")
+    return ctx.summary(vo, ["completion_time_s"], ["scenario", "prediction"])
+
 
 def section_velocity_profiles(ctx: Context, mu: float = 0.05) -> None:
     from bivo_jax.oracle import adjusted_distance
@@ -1232,6 +1418,7 @@ SECTIONS = (
     section_table_4_4_1,
     section_stress,
     section_sensitivity,
+    section_volumetric,
     section_velocity_profiles,
     section_trace,
     section_differences,

@@ -2,7 +2,8 @@
 
 For tests and for trying the sweep and report machinery without a simulator.
 Rows have the columns of `bivo_jax.results.to_dataframe` plus `scenario` (and
-`category` for the double intersection). They are deterministic per (spec,
+`category` for the double intersection, and the volumetric and arms columns of MJX arms
+where the spec has an `[arms]` table: docs/arms.md). They are deterministic per (spec,
 trial index), whatever the range is split into, and trials of one
 (seed, scenario) share a base time across models, so that paired comparisons
 have something to pair. The effects are invented (roughly the thesis' shape);
@@ -19,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from bivo_jax import status as st
+from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.params import Params
 from bivo_jax.results import to_dataframe
 
@@ -88,8 +90,21 @@ def synthetic_run_cell(spec: dict, *, trial_range: tuple[int, int], progress: bo
         min_sep[i] = 0.005 + 0.03 * base.random()
         category.append(CATEGORIES[int(noise.integers(0, 4))])
         detected[i] = noise.poisson(1.15)
-    final = {"status": status, "min_separation_m": min_sep, "planning_time_s": np.full(n, 0.01), **cols}
     extra = {"scenario": scenario}
+    if "arms" in spec:  # MJX arms: shafts collide where tips do and more; capsule prediction fewer, slower
+        arms = ArmsConfig.from_mapping(spec["arms"])
+        capsule = arms.prediction == "capsule"
+        shafts = [np.random.default_rng([seed, int(trial), _code(scenario), _code(model), _code(arms.prediction)])
+                  for trial in trials]
+        extra.update(arms.columns())
+        extra["shaft_collisions"] = np.array([r.poisson(0.2 if capsule else 0.8) for r in shafts]) + (
+            0 if capsule else cols["collisions_arm_arm"])
+        extra["shaft_env_collisions"] = np.array([r.poisson(0.1) for r in shafts])
+        extra["min_shaft_separation_m"] = min_sep - 0.012 + (0.01 if capsule else 0.0)
+        extra["unreachable_samples"] = np.zeros(n, dtype=np.int64)
+        if capsule:
+            cols["end_tick"] = np.round(cols["end_tick"] * 1.15).astype(np.int64)
+    final = {"status": status, "min_separation_m": min_sep, "planning_time_s": np.full(n, 0.01), **cols}
     if scenario == "double_intersection":
         extra["category"] = np.array(category, dtype=object)
         extra["collisions_detected"] = detected

@@ -15,7 +15,8 @@ from sweeps import runner
 from sweeps.synthetic import synthetic_run_cell
 
 PNG = b"\x89PNG\r\n\x1a\n"
-EXPERIMENTS = ("table_4_2_4", "table_4_4_1", "double_intersection", "common_goal", "deadlock")
+EXPERIMENTS = ("table_4_2_4", "table_4_4_1", "double_intersection", "common_goal", "deadlock", "volumetric",
+               "volumetric_stress", "volumetric_capsule")
 
 
 def run_experiments(out: Path, names=EXPERIMENTS, trials: int = 40, **overrides):
@@ -57,7 +58,8 @@ def test_report_has_every_section_and_thesis_numbers(full_report):
                      "Table 4.4.1 — the VO framework against the comparison models",
                      "Table 4.3.2 — double intersection", "Table 4.3.4 — common goal location",
                      "Table 4.3.6 — deadlock resolution", "Sensitivity — objects per trial and collision distance",
-                     "Where ours differs from the thesis", "Closing note"):
+                     "Volumetric mode — instrument shafts (docs/arms.md)", "Where ours differs from the thesis",
+                     "Closing note"):
         assert expected in headings
     assert "_No results" not in md
     # Thesis numbers beside ours (docs/model.md §10), from the one reference dict.
@@ -67,6 +69,8 @@ def test_report_has_every_section_and_thesis_numbers(full_report):
     # Paired comparisons between models and between velocity functions, with p-values.
     assert "| VO framework − Independent FSM | completion time (s) | 40 |" in md
     assert "| natlog/first − step/first | completion time (s) | 40 |" in md
+    assert "| pick and place | capsule − point | completion time (s) | 40 |" in md  # the volumetric sweeps'
+    assert "| deadlock | Independent FSM | 40 |" in md and "| pick and place | Sequential | 40 |" in md
     assert "Wilcoxon p" in md and "t-test p" in md
     # Double-intersection categories, sensitivity rows, wall times.
     assert "| Successive |" in md and "| Independent FSM | 2 | 0.010 |" in md
@@ -89,7 +93,8 @@ def test_figures_are_pngs_and_inline_in_html(full_report):
     figures = sorted(p.name for p in out.glob("fig_*.png"))
     assert figures == sorted(["fig_table_4_2_4_metrics.png", "fig_table_4_4_1_metrics.png",
                               "fig_completion_time_by_model.png", "fig_double_intersection_categories.png",
-                              "fig_sensitivity.png", "fig_velocity_functions.png", "fig_trace_3d.png"])
+                              "fig_sensitivity.png", "fig_volumetric.png", "fig_velocity_functions.png",
+                              "fig_trace_3d.png"])
     for name in figures:
         assert (out / name).read_bytes().startswith(PNG)
         assert f"]({name})" in md
@@ -113,7 +118,7 @@ def test_findings_agree_with_a_thesis_shaped_result(full_report):
 def test_findings_say_where_we_differ(results, tmp_path):
     rows = runner.load_results(results)
     rows = rows[rows["cell_id"].isin(set(rows.loc[rows["n_objects"] == 6, "cell_id"]))
-                & (rows["scenario"] == "pick_and_place")]  # tables 4.2.4 and 4.4.1 only: fewer figures
+                & (rows["scenario"] == "pick_and_place") & rows["arm_model"].isna()]  # tables 4.2.4, 4.4.1 only
     # Make step the fastest and give the VO framework a collision: both claims must now read "differs".
     step = (rows["model"] == "vo") & (rows["velocity_function"] == "step")
     rows.loc[step, "completion_time_s"] = 1.0
@@ -272,3 +277,78 @@ def test_ok_only_time_ratio_pairs_the_trials_vo_completed():
     views = report._ok_only_views(rows, ["vo", "independent"]).set_index("model")
     assert views.loc["VO framework", "ok trials"] == 3
     assert views.loc["VO framework", "median completion time (s)"] == report.fmt(9.0, "completion_time_s")
+
+
+def _volumetric_frame() -> pd.DataFrame:
+    """Rows of MJX arms whose counts are known: VO and the Independent FSM under point prediction,
+    VO under capsule prediction on the same trials, and two rows the section must leave out."""
+    from bivo_jax.arms_config import ArmsConfig
+
+    def cell(model, prediction, shaft, tip, times, **more):
+        n = len(shaft)
+        return pd.DataFrame({
+            "scenario": "pick_and_place", "model": model, "seed": 0, "trial": range(n), "status": "ok",
+            "completion_time_s": times, "shaft_collisions": shaft, "collisions_arm_arm": tip,
+            "collisions_arm_env": 0, "emergency_stops": 0, "unresolved_deadlocks": 0, "shaft_env_collisions": 0,
+            "min_shaft_separation_m": [-0.002, 0.05, -0.002, 0.04], "unreachable_samples": [0, 5, 0, 0],
+            **ArmsConfig(model="mjx", prediction=prediction).columns(), **more})
+
+    point_arms = cell("vo", "point", [9] * 4, [0] * 4, [1.0] * 4).drop(
+        columns=list(ArmsConfig(model="mjx").columns()))
+    return pd.concat([
+        cell("vo", "point", [2, 0, 1, 0], [0, 0, 1, 0], [10.0, 11.0, 12.0, 13.0], shaft_env_collisions=[1, 0, 0, 0]),
+        cell("independent", "point", [3, 1, 0, 0], [1, 0, 0, 0], [9.0] * 4),
+        cell("vo", "capsule", [0, 0, 1, 0], [0] * 4, [12.0, 12.0, 13.0, 15.0], unresolved_deadlocks=[0, 1, 0, 0]),
+        cell("vo", "point", [100] * 4, [0] * 4, [1.0] * 4, sample_every=1),  # another sample period: left out
+        point_arms,  # point arms: the other sections' rows, not this one's
+    ], ignore_index=True)
+
+
+def _table_row(md: str, caption: str, start: str) -> list[str]:
+    table = md.split(caption)[1].split("\n\n")[1]
+    line = next(l for l in table.splitlines() if l.startswith(start))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def test_volumetric_section_counts_what_the_point_model_misses(tmp_path):
+    df = report.prepare(_volumetric_frame())
+    ctx = report.Context(df=df, out=tmp_path, doc=report.Document("t"), results_dir=tmp_path, cells=[], sweeps=[],
+                         n_resamples=100)
+    report.section_volumetric(ctx)
+    md = ctx.doc.markdown()
+    assert "## Volumetric mode — instrument shafts (docs/arms.md)" in md and "_No results" not in md
+    between = "Between the arms, point prediction"
+    vo = _table_row(md, between, "| pick and place | VO framework |")
+    # trials; shaft-shaft episodes 3/4; 2 trials with one; tip collisions 1/4; missed: trial 0 (2 episodes);
+    # min shaft separation mean 0.0215, smallest -0.002
+    assert vo[2] == "4" and vo[3].startswith("0.750 [") and vo[4] == "2 (50.0 %)" and vo[5].startswith("0.250 [")
+    assert vo[6:8] == ["1 (25.0 %)", "2"] and vo[8].startswith("0.0215 [") and vo[9] == "-0.0020"
+    ind = _table_row(md, between, "| pick and place | Independent FSM |")
+    assert ind[3].startswith("1.000 [") and ind[4] == "2 (50.0 %)" and ind[6:8] == ["1 (25.0 %)", "1"]
+    env = _table_row(md, "With the environment", "| pick and place | VO framework |")
+    assert env[3].startswith("0.250 [") and env[4] == "1 (25.0 %)" and env[6] == "1 (25.0 %)"
+    # Capsule − point on the same four trials: times 13, 12, 13, 15 against 10, 11, 12, 13.
+    paired = "VO framework, capsule − point prediction"
+    t = _table_row(md, paired, "| pick and place | capsule − point | completion time (s) |")
+    assert t[3:6] == ["4", "13.00", "11.50"] and t[6].startswith("1.50 [")
+    s = _table_row(md, paired, "| pick and place | capsule − point | shaft-shaft collisions |")
+    assert s[4:6] == ["0.250", "0.750"] and s[6].startswith("-0.500 [")
+    d = _table_row(md, paired, "| pick and place | capsule − point | unresolved deadlocks |")
+    assert d[4:6] == ["0.250", "0.000"]
+    assert "pick and place 1.130×" in md
+    assert "fig_volumetric.png" in md and (tmp_path / "fig_volumetric.png").read_bytes().startswith(PNG)
+    # The point-arm sections see the point arms' rows only.
+    assert len(report.select(df, "pick_and_place")) == 4
+    assert set(report.select(df, "pick_and_place")["completion_time_s"]) == {1.0}
+
+
+def test_volumetric_section_says_what_is_missing(tmp_path):
+    rows = _volumetric_frame()
+    for keep, says in (((rows["prediction"] == "point") & (rows["sample_every"] == 10),
+                        "_No results for VO with capsule prediction"),
+                       (rows["arm_model"].isna(), "_No results for the volumetric mode (MJX arms)")):
+        ctx = report.Context(df=report.prepare(rows.loc[keep]), out=tmp_path, doc=report.Document("t"),
+                             results_dir=tmp_path, cells=[], sweeps=[], n_resamples=50)
+        report.section_volumetric(ctx)
+        assert says in ctx.doc.markdown()
+        assert "bivo sweep sweeps/volumetric" in ctx.doc.markdown()
