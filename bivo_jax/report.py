@@ -1134,14 +1134,25 @@ def _capsule_cost(ctx: Context, vo: pd.DataFrame, scenarios: Sequence[str]) -> p
         return None
     display = _paired_display(paired)
     display.insert(0, "scenario", paired["scenario"].map(_scenario_name))
-    ratios = [f"{_scenario_name(r['scenario'])} {r['mean_a'] / r['mean_b']:.3f}×"
-              for r in paired.loc[paired["metric"] == "completion_time_s"].to_dict("records")]
+    ratios, ok_ratios = [], []
+    for r in paired.loc[paired["metric"] == "completion_time_s"].to_dict("records"):
+        ratios.append(f"{_scenario_name(r['scenario'])} {r['mean_a'] / r['mean_b']:.3f}×")
+        by_prediction = vo.loc[vo["scenario"] == r["scenario"]].assign(model=lambda d: d["prediction"])
+        ok = _ok_keys(by_prediction, "capsule") & _ok_keys(by_prediction, "point")
+        if ok:
+            ok_ratios.append(f"{_scenario_name(r['scenario'])} "
+                             f"{_mean_on(by_prediction, 'capsule', ok) / _mean_on(by_prediction, 'point', ok):.3f}× "
+                             f"({len(ok)} trials)")
     doc.para("What capsule prediction costs the VO framework: its mean completion time over point prediction's on "
              "the same trials, " + ", ".join(ratios) + ". A trial that does not end `ok` counts the time it "
-             "ended at (a timeout: `max_time`).")
+             "ended at (a timeout: `max_time`; an unresolved deadlock: early)"
+             + ("; on the trials both predictions ended `ok`: " + ", ".join(ok_ratios) if ok_ratios else "")
+             + ".")
     doc.table(display, "VO framework, capsule − point prediction, paired on the same trials (seed, trial index: "
                        "the same objects and planned legs):")
-    doc.table(_status_table(vo, ["scenario", "prediction"], {"scenario": _scenario_name}),
+    status = _status_table(vo, ["scenario", "prediction"])
+    status = status.sort_values("scenario", key=lambda col: col.map(scenarios.index), kind="stable")
+    doc.table(status.assign(scenario=status["scenario"].map(_scenario_name)),
               "VO framework, final status counts by prediction:")
     return ctx.summary(vo, ["completion_time_s"], ["scenario", "prediction"])
 

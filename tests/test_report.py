@@ -335,7 +335,7 @@ def test_volumetric_section_counts_what_the_point_model_misses(tmp_path):
     assert s[4:6] == ["0.250", "0.750"] and s[6].startswith("-0.500 [")
     d = _table_row(md, paired, "| pick and place | capsule − point | unresolved deadlocks |")
     assert d[4:6] == ["0.250", "0.000"]
-    assert "pick and place 1.130×" in md
+    assert "the same trials, pick and place 1.130×" in md and "ended `ok`: pick and place 1.130× (4 trials)" in md
     assert "fig_volumetric.png" in md and (tmp_path / "fig_volumetric.png").read_bytes().startswith(PNG)
     # The point-arm sections see the point arms' rows only.
     assert len(report.select(df, "pick_and_place")) == 4
