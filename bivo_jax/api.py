@@ -25,8 +25,9 @@ from .tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, stack_ta
 # float64 oracle, whose arm positions differ in the 8th digit, ask the planner
 # the same question and get the same path (and so that the cache can hit).
 REQUEST_GRID = 1e-4  # m
-# the volumetric arm model's metric columns (`core.mjx_arms`), in row order
-VOLUMETRIC_COLUMNS = ("shaft_collisions", "shaft_env_collisions", "min_shaft_separation_m", "unreachable_samples")
+# the volumetric arm model's metric columns (`core.mjx_arms`), in row order (the tip lags: actuated arms only)
+VOLUMETRIC_COLUMNS = ("shaft_collisions", "shaft_env_collisions", "min_shaft_separation_m", "unreachable_samples",
+                      "tip_lag_max_m", "tip_lag_mean_m")
 
 
 def _quantise(p) -> np.ndarray:
@@ -354,7 +355,7 @@ def run_cell(spec: dict, *, trial_range: tuple[int, int], progress=False, worker
         from .arms_config import ArmsConfig
 
         arms = ArmsConfig.from_mapping(spec["arms"])
-    arm_model = arms.build() if arms is not None else None
+    arm_model = arms.build(p.tau) if arms is not None else None
     replanner = HostReplanner(world, p, seed, planner, cache, workers=workers or os.cpu_count() or 1)
     try:
         final = simulate(arrs, p, obstacles=world.obstacles, replanner=replanner,

@@ -8,7 +8,8 @@ A config file has up to five tables, each optional:
 | `[scene]`   | `bivo_jax.scene.Scene`         | see `Scene.from_mapping`               |
 | `[planner]` | `planners.PlannerSettings`     | passed through as a dict               |
 | `[arms]`    | `arms_config.ArmsConfig`       | model, file, ports, prediction,        |
-|             |                                | sample_every (docs/arms.md)            |
+|             |                                | sample_every, actuated, substeps       |
+|             |                                | (docs/arms.md)                         |
 | `[run]`     | the remaining `RunConfig` keys | n_trials, seed, out, workers,          |
 |             |                                | batch_size, chunk_ticks, devices       |
 | `[tune]`    | `bivo_jax.tune.run.TuneConfig` | read by `bivo tune` only               |

@@ -200,14 +200,13 @@ def make_cell(model: str, scenario: str, seed: int, params: Mapping[str, Any], p
     key = {"model": model, "scenario": scenario, "seed": int(seed), "params": changed, "planner": planner_changed}
     arms_config = ArmsConfig.from_mapping(dict(arms or {}))
     if arms_config.model != "point":
-        arms_full = {k: v for k, v in dataclasses.asdict(arms_config).items() if v is not None}
-        spec["arms"] = key["arms"] = json.loads(json.dumps(arms_full))  # ports as lists, as TOML gives them
+        spec["arms"] = key["arms"] = json.loads(json.dumps(arms_config.spec()))  # ports as lists, as TOML gives them
     digest = hashlib.sha256(_canonical_json(spec).encode()).hexdigest()[:HASH_CHARS]
     parts = [scenario, model, f"s{seed}"] + [f"{k}={_slug_value(v)}" for k, v in changed.items()]
     if planner_changed:
         parts.append("planner")
     if "arms" in spec:
-        parts.append(f"arms={arms_config.prediction}")
+        parts.append(f"arms={arms_config.prediction}" + ("+actuated" if arms_config.actuated else ""))
     slug = re.sub(r"[^A-Za-z0-9._=+-]+", "_", "-".join(parts))[:SLUG_MAX].rstrip("-_")
     return Cell(spec=spec, key=key, cell_id=f"{slug}-{digest}")
 

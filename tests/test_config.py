@@ -272,6 +272,10 @@ def test_from_mapping_rejects_unknown_names():
     ('model = "mjx"\nports = [[0, 0.2]]', "ports"),
     ('model = "mjx"\nsample_every = 0', "sample_every"),
     ('model = "mjx"\nfile = "no/such.xml"', "file"),
+    ('actuated = true', "actuated"),  # servos need the MJX model
+    ('model = "mjx"\nactuated = 1', "actuated"),
+    ('model = "mjx"\nsubsteps = 2', "substeps"),  # only servos are stepped
+    ('model = "mjx"\nactuated = true\nsubsteps = 0', "substeps"),
     ('modl = "mjx"', "modl"),
 ])
 def test_an_arms_table_is_validated_naming_the_field(tmp_path, table, field):
@@ -287,3 +291,6 @@ def test_an_arms_table_reads_its_keys(tmp_path):
     assert (cfg.arms.model, cfg.arms.prediction, cfg.arms.sample_every) == ("mjx", "capsule", 20)
     assert cfg.arms.ports == ((0.0, 0.21, 0.45), (0.0, -0.21, 0.45))
     assert load_config().arms.model == "point" and load_config().arms.columns() == {}
+    assert "actuated" not in cfg.arms.columns()
+    servo = load_config(write(tmp_path, '[arms]\nmodel = "mjx"\nactuated = true\n', "b.toml")).arms
+    assert servo.columns()["actuated"] is True and servo.columns()["substeps"] == servo.sample_every

@@ -1,10 +1,14 @@
 """The volumetric arm model (`core.mjx_arms`, docs/arms.md): the RCM inverse kinematics against
-MuJoCo's forward kinematics, MJX's distances against the C engine's, and a hand-built scene
-where the shafts cross while the tool tips stay apart.
+MuJoCo's forward kinematics, MJX's distances against the C engine's, a hand-built scene
+where the shafts cross while the tool tips stay apart, and the position-actuated joints
+(`actuated`) lagging the plan.
 
 Small on purpose (the CI budget): each jitted function compiles once in this file, on a few
 configurations and one trial.
 """
+
+import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +20,7 @@ from bivo_jax import runner
 from bivo_jax import status as st
 from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.core import step
+from bivo_jax.core.geometry import norm
 from bivo_jax.core.mjx_arms import DEFAULT_MJCF, MjxArms
 from bivo_jax.core.rcm import rcm_fk, segment_distance
 from bivo_jax.params import Params
@@ -124,7 +129,7 @@ def test_segment_distance_is_the_closest_pair_and_gradient_safe():
 
 
 def test_an_arms_table_builds_the_model_it_names():
-    built = ArmsConfig(model="mjx", prediction="capsule", ports=[[0, 0.21, 0.45], [0, -0.21, 0.45]]).build()
+    built = ArmsConfig(model="mjx", prediction="capsule", ports=[[0, 0.21, 0.45], [0, -0.21, 0.45]]).build(P.tau)
     assert built.prediction == "capsule" and not built.point_tips
     assert built.ports == ((0.0, 0.21, 0.45), (0.0, -0.21, 0.45))
 
@@ -138,10 +143,11 @@ def _line(a, b):
 CROSSING = [[_line([0, 0.10, 0.25], [0, -0.05, 0.10])], [_line([-0.15, 0.05, 0.06], [0.15, 0.05, 0.06])]]
 
 
-def _run_crossing(prediction: str, ticks: int = 2500) -> dict:
+@functools.cache
+def _run_crossing(prediction: str, actuated: bool = False, ticks: int = 2500) -> dict:
     """The crossing scene with the VO framework on MJX arms, `ticks` ticks of `core.step`."""
     with jax.enable_x64(True):
-        model = MjxArms.load(prediction=prediction)
+        model = MjxArms.load(prediction=prediction, actuated=actuated)
         arrs = stack_tasks([scripted_task(CROSSING, P.tau)], 8)
         sp, tasks, cfg, state = runner._prepare(arrs, P, (), jnp.float64, None, 8, model)
         one = lambda tree: jax.tree.map(lambda x: x[0], tree)
@@ -161,3 +167,87 @@ def test_shafts_that_cross_with_tips_apart_collide_under_point_prediction_and_ca
     assert capsule["velocity_adjustments"][0] >= 1  # the shafts' prediction slows an arm
     assert capsule["shaft_collisions"][0] == 0 and capsule["min_shaft_separation_m"][0] > 0
     assert capsule["unreachable_samples"][0] == 0 and point["unreachable_samples"][0] == 0
+
+
+# ---- position-actuated joints (`actuated`) ----------------------------------------------------
+
+SPEED = 0.32  # m/s: v0, the plan's top speed
+LAG_S = 14.6 / 460  # kv / kp of the shipped hinges (the slide's, 12.6 / 395, is within 0.5 %)
+
+
+def _stiff_mjcf(tmp_path, factor: float):
+    """The shipped model with every servo's natural frequency `factor` times higher (kp × factor²,
+    kv × factor: still critically damped, the lag kv / kp divided by factor)."""
+    def scale(match):
+        kp, kv = float(match[1]), float(match[2])
+        return f'kp="{kp * factor ** 2:g}" kv="{kv * factor:g}"'
+
+    path = tmp_path / "stiff.xml"
+    path.write_text(re.sub(r'kp="([\d.]+)" kv="([\d.]+)"', scale, DEFAULT_MJCF.read_text()))
+    return path
+
+
+@jax.jit
+def _track(arms, tips):
+    """The samples of `arms` along tips (n, 2, 3), one a sample period apart: the last samples
+    and each sample's distance (n, 2) between the simulated tips and the planned ones, m."""
+    def one(samples, x):
+        pos, t = x
+        samples = arms.sample(samples, pos, t)
+        q = samples["_qpos"][np.asarray(arms.qpos_adr)]
+        return samples, norm(jax.vmap(rcm_fk)(jnp.asarray(arms.ports), q) - pos)
+
+    ticks = jnp.arange(tips.shape[0], dtype=jnp.int32) * arms.sample_every
+    return jax.lax.scan(one, arms.init_samples(tips.dtype), (tips, ticks))
+
+
+def _ramp_then_hold(arms):
+    """Arm 1's tip along y at v0 for 0.25 s, then held 0.25 s; arm 2's held (float64)."""
+    dt = arms.sample_every * P.tau
+    t = np.arange(int(0.5 / dt)) * dt
+    tips = np.zeros((len(t), 2, 3))
+    tips[:, 0] = np.stack([np.zeros_like(t), 0.10 - SPEED * np.minimum(t, 0.25), np.full_like(t, 0.10)], axis=1)
+    tips[:, 1] = [0.05, -0.10, 0.10]
+    return jnp.asarray(tips), int(0.25 / dt)
+
+
+def test_actuated_tips_lag_the_plan_by_speed_times_kv_over_kp_converge_when_held_and_lag_less_when_stiff(tmp_path):
+    with jax.enable_x64(True):
+        soft = MjxArms.load(actuated=True)
+        stiff = MjxArms.load(_stiff_mjcf(tmp_path, 10.0), actuated=True)
+        tips, stop = _ramp_then_hold(soft)
+        rows = {}
+        for name, arms in (("soft", soft), ("stiff", stiff)):
+            samples, err = _track(arms, tips)  # one compilation: the two models differ only in data
+            rows[name] = {k: float(samples[k]) for k in ("tip_lag_max_m", "tip_lag_mean_m")}, np.asarray(err)
+    (lag, err), (stiff_lag, stiff_err) = rows["soft"], rows["stiff"]
+    steady = SPEED * LAG_S  # 10.2 mm: a critically damped servo behind a target at constant speed
+    assert err[0].max() < 1e-12  # the first sample puts the joints at rest on their targets
+    assert 0.95 * steady < err[stop - 1, 0] < 1.05 * steady  # settled behind the moving tip
+    assert lag["tip_lag_max_m"] == pytest.approx(err.max()) and lag["tip_lag_max_m"] < 1.05 * steady
+    assert lag["tip_lag_mean_m"] == pytest.approx(err.mean())
+    assert err[-1].max() < 1e-6 and err[:, 1].max() < 1e-9  # converged on the held targets
+    assert 0.08 * steady < stiff_lag["tip_lag_max_m"] < 0.11 * steady  # ten times the frequency: a tenth
+    assert stiff_err[-1].max() < 1e-9
+
+
+def test_actuated_arms_in_the_loop_measure_the_simulated_shafts_and_leave_the_plan_alone():
+    kinematic, actuated = _run_crossing("point"), _run_crossing("point", actuated=True)
+    for k in ("status", "end_tick", "min_separation_m", "velocity_adjustments", "unreachable_samples"):
+        assert actuated[k][0] == kinematic[k][0], k  # the rules see the plan
+    assert "tip_lag_max_m" not in kinematic
+    lag_max, lag_mean = actuated["tip_lag_max_m"][0], actuated["tip_lag_mean_m"][0]
+    assert 0.5 * SPEED * LAG_S < lag_max < 1.1 * SPEED * LAG_S and 0 < lag_mean < lag_max
+    # the shafts measured are the lagging ones
+    assert actuated["min_shaft_separation_m"][0] != kinematic["min_shaft_separation_m"][0]
+
+
+def test_actuated_needs_a_position_servo_on_every_joint_and_a_stable_step(tmp_path):
+    bare = tmp_path / "bare.xml"
+    bare.write_text(re.sub(r"<actuator>.*</actuator>", "", DEFAULT_MJCF.read_text(), flags=re.S))
+    with pytest.raises(ValueError, match=r"actuated = true: .* 0 position actuators on joint 'psm1_yaw'"):
+        MjxArms.load(bare, actuated=True)
+    with pytest.raises(ValueError, match=r"substeps = 1: .* diverge at mjx.step's timestep 5 ms"):
+        MjxArms.load(_stiff_mjcf(tmp_path, 10.0), actuated=True, substeps=1)
+    with pytest.raises(ValueError, match="substeps = 2: needs actuated = true"):
+        MjxArms.load(substeps=2)

@@ -359,6 +359,11 @@ def test_an_arms_table_enters_the_specs_and_ids_of_its_cells_only():
     assert all("arms" not in c.spec for c in point.cells)
     assert all(c.spec["arms"] == {"model": "mjx", "prediction": "capsule", "sample_every": 10} for c in mjx.cells)
     assert not {c.cell_id for c in mjx.cells} & {c.cell_id for c in point.cells}
+    actuated = runner.sweep_from_mapping({**doc, "arms": {"model": "mjx", "prediction": "capsule", "actuated": True}},
+                                         out="unused", check_names=False)
+    assert all(c.spec["arms"] == {"model": "mjx", "prediction": "capsule", "sample_every": 10, "actuated": True}
+               for c in actuated.cells)
+    assert not {c.cell_id for c in actuated.cells} & {c.cell_id for c in mjx.cells}
     with pytest.raises(ValueError, match=r"\[arms\] prediction = 'capsul'"):
         runner.sweep_from_mapping({**doc, "arms": {"model": "mjx", "prediction": "capsul"}}, out="unused",
                                   check_names=False)
