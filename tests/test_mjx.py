@@ -212,9 +212,10 @@ def _ramp_then_hold(arms):
 
 
 def test_actuated_tips_lag_the_plan_by_speed_times_kv_over_kp_converge_when_held_and_lag_less_when_stiff(tmp_path):
+    # float32 models in a float64 simulation, as `bivo run` builds them
+    soft = MjxArms.load(actuated=True)
+    stiff = MjxArms.load(_stiff_mjcf(tmp_path, 10.0), actuated=True)
     with jax.enable_x64(True):
-        soft = MjxArms.load(actuated=True)
-        stiff = MjxArms.load(_stiff_mjcf(tmp_path, 10.0), actuated=True)
         tips, stop = _ramp_then_hold(soft)
         rows = {}
         for name, arms in (("soft", soft), ("stiff", stiff)):
@@ -222,13 +223,13 @@ def test_actuated_tips_lag_the_plan_by_speed_times_kv_over_kp_converge_when_held
             rows[name] = {k: float(samples[k]) for k in ("tip_lag_max_m", "tip_lag_mean_m")}, np.asarray(err)
     (lag, err), (stiff_lag, stiff_err) = rows["soft"], rows["stiff"]
     steady = SPEED * LAG_S  # 10.2 mm: a critically damped servo behind a target at constant speed
-    assert err[0].max() < 1e-12  # the first sample puts the joints at rest on their targets
+    assert err[0].max() < 1e-6  # the first sample puts the joints at rest on their targets
     assert 0.95 * steady < err[stop - 1, 0] < 1.05 * steady  # settled behind the moving tip
     assert lag["tip_lag_max_m"] == pytest.approx(err.max()) and lag["tip_lag_max_m"] < 1.05 * steady
     assert lag["tip_lag_mean_m"] == pytest.approx(err.mean())
-    assert err[-1].max() < 1e-6 and err[:, 1].max() < 1e-9  # converged on the held targets
+    assert err[-1].max() < 1e-6 and err[:, 1].max() < 1e-6  # converged on the held targets (float32 joints)
     assert 0.08 * steady < stiff_lag["tip_lag_max_m"] < 0.11 * steady  # ten times the frequency: a tenth
-    assert stiff_err[-1].max() < 1e-9
+    assert stiff_err[-1].max() < 1e-6
 
 
 def test_actuated_arms_in_the_loop_measure_the_simulated_shafts_and_leave_the_plan_alone():

@@ -200,7 +200,8 @@ class MjxArms:
 
         def substep(i, d_):
             w = jnp.asarray(i, d.qpos.dtype) / self.substeps
-            return mjx.step(self.mx_step, d_.replace(ctrl=last + w * (ctrl - last)))
+            new = mjx.step(self.mx_step, d_.replace(ctrl=last + w * (ctrl - last)))
+            return jax.tree.map(lambda n, o: n.astype(o.dtype), new, d_)  # a float32 model stays so under x64
 
         d = jax.lax.fori_loop(0, self.substeps, substep, d.replace(qpos=qpos, qvel=qvel))
         return d.qpos, d.qvel, ctrl
