@@ -194,8 +194,7 @@ class MjxArms:
         target = target.reshape(-1).astype(d.qpos.dtype)
         ctrl = samples["_ctrl"].at[ctrl_adr].set(target)
         first = samples["_samples"] == 0
-        qpos = jnp.where(first, samples["_qpos"].at[adr].set(target), samples["_qpos"])
-        qvel = jnp.where(first, jnp.zeros_like(samples["_qvel"]), samples["_qvel"])
+        qpos = jnp.where(first, samples["_qpos"].at[adr].set(target), samples["_qpos"])  # qvel starts at 0
         last = jnp.where(first, ctrl, samples["_ctrl"])
 
         def substep(i, d_):
@@ -203,7 +202,7 @@ class MjxArms:
             new = mjx.step(self.mx_step, d_.replace(ctrl=last + w * (ctrl - last)))
             return jax.tree.map(lambda n, o: n.astype(o.dtype), new, d_)  # a float32 model stays so under x64
 
-        d = jax.lax.fori_loop(0, self.substeps, substep, d.replace(qpos=qpos, qvel=qvel))
+        d = jax.lax.fori_loop(0, self.substeps, substep, d.replace(qpos=qpos, qvel=samples["_qvel"]))
         return d.qpos, d.qvel, ctrl
 
     def sample(self, samples, pos, t):
