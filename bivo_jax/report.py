@@ -568,6 +568,8 @@ def section_overview(ctx: Context) -> None:
     if "arm_model" in df.columns and (df["arm_model"] != "point").any():
         arms = df["arm_model"].where(df["arm_model"] == "point", df["arm_model"] + ", " + df["prediction"].astype(str)
                                      + " prediction")
+        if "actuated" in df.columns:
+            arms = arms.where(df["actuated"].ne(True), arms + ", actuated")
         df, by = df.assign(arms=arms), [*by, "arms"]
     scen = df.groupby(by, observed=True).size().reset_index(name="trials")
     ctx.doc.para(
@@ -997,8 +999,9 @@ def _scenario_name(scenario: str) -> str:
 
 
 def volumetric_rows(df: pd.DataFrame) -> pd.DataFrame:
-    """Rows of MJX arms, each scenario at its defaults, with the shipped arms file, its ports and the
-    default sample period (so that the cells of `VOLUMETRIC_SWEEPS` pair trial by trial), and
+    """Rows of kinematic MJX arms (not `actuated`), each scenario at its defaults, with the shipped arms
+    file, its ports and the default sample period (so that the cells of `VOLUMETRIC_SWEEPS` pair trial
+    by trial), and
     `missed_by_point` (1 where the shafts collided and the tips did not) and `missed_episodes`
     (those trials' shaft-shaft episodes, 0 elsewhere)."""
     if df.empty or "scenario" not in df.columns:
@@ -1008,9 +1011,10 @@ def volumetric_rows(df: pd.DataFrame) -> pd.DataFrame:
     if rows.empty:
         return rows
     shipped = ArmsConfig(model="mjx").columns()
+    kinematic = rows["actuated"].ne(True) if "actuated" in rows.columns else True
     rows = rows.loc[(pd.to_numeric(rows["sample_every"]) == shipped["sample_every"])
                     & (rows["arms_file"].astype(str) == shipped["arms_file"])
-                    & (rows["arms_ports"].astype(str) == shipped["arms_ports"])]
+                    & (rows["arms_ports"].astype(str) == shipped["arms_ports"]) & kinematic]
     missed = (rows["shaft_collisions"] > 0) & (rows["collisions_arm_arm"] == 0)
     return rows.assign(prediction=rows["prediction"].astype(str), missed_by_point=missed.astype(np.int64),
                        missed_episodes=rows["shaft_collisions"].where(missed, 0))

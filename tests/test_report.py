@@ -281,7 +281,7 @@ def test_ok_only_time_ratio_pairs_the_trials_vo_completed():
 
 def _volumetric_frame() -> pd.DataFrame:
     """Rows of MJX arms whose counts are known: VO and the Independent FSM under point prediction,
-    VO under capsule prediction on the same trials, and two rows the section must leave out."""
+    VO under capsule prediction on the same trials, and three cells the section must leave out."""
     from bivo_jax.arms_config import ArmsConfig
 
     def cell(model, prediction, shaft, tip, times, **more):
@@ -300,6 +300,7 @@ def _volumetric_frame() -> pd.DataFrame:
         cell("independent", "point", [3, 1, 0, 0], [1, 0, 0, 0], [9.0] * 4),
         cell("vo", "capsule", [0, 0, 1, 0], [0] * 4, [12.0, 12.0, 13.0, 15.0], unresolved_deadlocks=[0, 1, 0, 0]),
         cell("vo", "point", [100] * 4, [0] * 4, [1.0] * 4, sample_every=1),  # another sample period: left out
+        cell("vo", "point", [100] * 4, [0] * 4, [1.0] * 4, actuated=True, substeps=10),  # servos: left out
         point_arms,  # point arms: the other sections' rows, not this one's
     ], ignore_index=True)
 
@@ -340,6 +341,8 @@ def test_volumetric_section_counts_what_the_point_model_misses(tmp_path):
     # The point-arm sections see the point arms' rows only.
     assert len(report.select(df, "pick_and_place")) == 4
     assert set(report.select(df, "pick_and_place")["completion_time_s"]) == {1.0}
+    report.section_overview(ctx)  # the overview counts each arm model apart, servos too
+    assert "| VO framework | mjx, point prediction, actuated | 4 |" in ctx.doc.markdown()
 
 
 def test_volumetric_section_says_what_is_missing(tmp_path):
