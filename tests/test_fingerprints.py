@@ -7,7 +7,9 @@ difference in a float a host computes with other vector instructions is not a ch
 while any event, counter or tick is); the stored per-row hashes say which trials differ.
 
 A change meant to change rows regenerates them (`python tests/test_fingerprints.py`)
-and says in its commit which rows changed and why.
+and says in its commit which rows changed and why. A parameter added at a default that
+keeps today's rules adds a column and changes nothing else: the rows are compared over
+the stored columns, and a column the store lacks must be a `Params` field at its default.
 """
 
 import hashlib
@@ -18,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+
+from bivo_jax.params import Params
 
 STORE = Path(__file__).with_name("fingerprints.json")
 N_TRIALS = 100
@@ -70,11 +74,15 @@ def stored():
 @pytest.mark.parametrize("name", list(CELLS))
 def test_rows_match_their_fingerprints(name, stored):
     want = stored[name]
-    got = fingerprint(name)
-    assert got["columns"] == want["columns"]
-    differ = [i for i, (a, b) in enumerate(zip(got["rows"], want["rows"])) if a != b]
+    rows = cell_rows(name)
+    added = [c for c in rows.columns if c not in want["columns"]]
+    assert [c for c in rows.columns if c in want["columns"]] == want["columns"]
+    defaults = Params()
+    assert all(hasattr(defaults, c) and (rows[c] == getattr(defaults, c)).all() for c in added), added
+    got = row_hashes(rows[want["columns"]])
+    differ = [i for i, (a, b) in enumerate(zip(got, want["rows"])) if a != b]
     assert not differ, f"{name}: {len(differ)} of {N_TRIALS} rows changed, trials {differ[:20]}"
-    assert got["cell"] == want["cell"]
+    assert hashlib.sha256("".join(got).encode()).hexdigest() == want["cell"]
 
 
 if __name__ == "__main__":
