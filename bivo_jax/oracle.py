@@ -354,6 +354,15 @@ class Oracle:
             return 0 if a1.moving else 1
         return 0 if math.dist(a1.goal(), a2.pos) <= math.dist(a2.goal(), a1.pos) else 1
 
+    def run_slow_arm(self) -> int:
+        """The arm a prediction that finds a run slows (docs/model.md §6.1): with hysteresis, in
+        the re-check of a velocity reset (no arm slowed, the episode goes on) the arm the reset
+        released, the episode's; else the goal-nearness choice."""
+        recheck = self.slow < 0 and self.episode_arm >= 0
+        if self.p.slow_hysteresis == "encounter" and recheck:
+            return self.episode_arm
+        return self.choose_slow_arm()
+
     def predict(self, t: int):
         self.pending = False
         for arm in self.arms:
@@ -368,7 +377,7 @@ class Oracle:
             self.r.collisions_detected += 1
             both = a1.moving and a2.moving
             k_c = run[1] if (both and self.p.reset_point == "last") else run[0]
-            slow = self.choose_slow_arm()
+            slow = self.run_slow_arm()
             fast = 1 - slow
             other = self.arms[fast]
             if other.phase == DONE and not self.arms[slow].done_replanned:

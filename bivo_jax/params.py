@@ -9,7 +9,7 @@ pytree of dynamic arrays (see `bivo_jax.core.types.SimParams`).
 |------------|---------------------------------------------------------------|
 | motion     | v0, tau, step_speed, pause_time, max_time                     |
 | prediction | detection_range, reset_point                                  |
-| response   | velocity_function, m, k_scale, safety_radius                  |
+| response   | velocity_function, slow_hysteresis, m, k_scale, safety_radius |
 | deadlock   | deadlock_time, deadlock_box, deadlock_shape, max_replans,     |
 |            | deadlock_escape                                               |
 | metrics    | collision_distance                                            |
@@ -23,6 +23,7 @@ import math
 from typing import Any, Mapping
 
 RESET_POINTS = ("first", "last")
+SLOW_HYSTERESES = ("off", "encounter")  # docs/model.md §6.1
 DEADLOCK_SHAPES = ("box", "sphere")
 DEADLOCK_ESCAPES = ("retreat", "none")
 
@@ -40,6 +41,7 @@ class Params:
     pause_time: float = 0.5
     velocity_function: str = "natlog"
     reset_point: str = "first"
+    slow_hysteresis: str = "off"
     m: float = 0.02
     k_scale: float = 1.0
     step_speed: float = 0.26
@@ -130,6 +132,7 @@ class Params:
 
         choice("velocity_function", tuple(VELOCITY_FUNCTIONS))
         choice("reset_point", RESET_POINTS)
+        choice("slow_hysteresis", SLOW_HYSTERESES)
         number("m", 0.0, 10.0)
         number("k_scale", 0.0, 100.0)
         if self.k_scale * (1.0 + self.m) <= 1.0:

@@ -205,6 +205,7 @@ BAD_VALUES = {
     "pause_time": [-0.1, 61.0],
     "velocity_function": ["cubic"],
     "reset_point": ["middle"],
+    "slow_hysteresis": ["on", True],
     "m": [0.0, -1.0],
     "k_scale": [0.0, -1.0],
     "step_speed": [0.0, 0.5],  # above v0

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from .. import status as st
 from ..core.geometry import dist, dot3, norm, on_segment
-from ..core.predict import choose_slow_arm, path_slow_down, predict_setup
+from ..core.predict import path_slow_down, predict_setup, run_slow_arm
 from ..core.state import merge
 from ..core.types import DONE, GROWTH_TOL, MOVE, SimParams, State, Task
 from .schedule import SimConfig
@@ -62,7 +62,7 @@ def _quick_run_start(st_: State, sp: SimParams) -> tuple[jax.Array, jax.Array]:
     else:
         d0, d1 = sp.arms.separation(p0), sp.arms.separation(p1)
         growth = d1 - d0
-    slow = choose_slow_arm(st_)
+    slow = run_slow_arm(st_, sp)
     both = moving[0] & moving[1]
     on = held | ~moving
     fast_phase = jnp.where(slow == 0, st_.phase[1], st_.phase[0])  # a select, not a gather

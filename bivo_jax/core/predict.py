@@ -5,6 +5,7 @@
 | `collision_run`   | first run [k_first, k_last] of future ticks 0..H within δc         |
 | `search_start` … `search_result` | that search, trip by trip (the batch layer runs the trips in slots) |
 | `choose_slow_arm` | the arm whose goal is nearest the other arm (a lone mover)         |
+| `run_slow_arm`    | the arm a run slows: that arm, or with hysteresis the encounter's  |
 | `predict_setup`   | what a prediction does before its search (e-stops off, re-anchor)  |
 | `predict_apply`   | its outcome: slow-down, DONE-arm replan request, common goal, clear|
 | `predict`         | the stage: `predict_setup`, `collision_run`, `predict_apply`       |
@@ -45,6 +46,14 @@ def choose_slow_arm(st_: State) -> jax.Array:
     goal = st_.goal
     by_goal = jnp.where(dist(goal[0], st_.pos[1]) <= dist(goal[1], st_.pos[0]), 0, 1)
     return jnp.where(moving[0] != moving[1], jnp.where(moving[0], 0, 1), by_goal).astype(jnp.int32)
+
+
+def run_slow_arm(st_: State, sp: SimParams) -> jax.Array:
+    """The arm a prediction that finds a run slows (docs/model.md §6.1): with `slow_hysteresis`
+    "encounter", in a re-check (a velocity reset released the episode's arm: no arm slowed,
+    the episode goes on) that arm, else `choose_slow_arm`."""
+    recheck = (st_.slow < 0) & (st_.episode_arm >= 0)
+    return jnp.where(sp.hysteresis & recheck, st_.episode_arm, choose_slow_arm(st_))
 
 
 # ---- (2) collision prediction (docs/model.md §5) ---------------------------------------------
@@ -272,7 +281,7 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
         moving = st_.phase == MOVE
         both = moving[0] & moving[1]
         k_c = jnp.where(both & sp.reset_last, k_last, k_first)
-        slow = choose_slow_arm(st_)
+        slow = run_slow_arm(st_, sp)
         fast = 1 - slow
         goal = st_.goal
         rem = st_.path_len - st_.s

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import RESET_POINTS, Params
+from ..params import RESET_POINTS, SLOW_HYSTERESES, Params
 from .arms import ArmModel, PointArms
 from .registry import VELOCITY_FUNCTIONS
 
@@ -60,6 +60,7 @@ class SimParams:
     max_ticks: jax.Array
     velocity_function: jax.Array
     reset_last: jax.Array
+    hysteresis: jax.Array
     boxes: jax.Array
     spheres: jax.Array
     arms: ArmModel = PointArms()
@@ -87,6 +88,7 @@ class SimParams:
             max_ticks=i(p.max_ticks),
             velocity_function=i(list(VELOCITY_FUNCTIONS).index(p.velocity_function)),
             reset_last=jnp.asarray(p.reset_point == RESET_POINTS[1]),
+            hysteresis=jnp.asarray(p.slow_hysteresis == SLOW_HYSTERESES[1]),
             boxes=f(box_arr),
             spheres=f(sph_arr),
             arms=arms,
