@@ -5,6 +5,7 @@
 | `collision_run`   | first run [k_first, k_last] of future ticks 0..H within δc         |
 | `search_start` … `search_result` | that search, trip by trip (the batch layer runs the trips in slots) |
 | `choose_slow_arm` | the arm whose goal is nearest the other arm (a lone mover)         |
+| `run_slow_arm`    | the arm a run slows: that arm, or with hysteresis the encounter's  |
 | `predict_setup`   | what a prediction does before its search (e-stops off, re-anchor)  |
 | `predict_apply`   | its outcome: slow-down, DONE-arm replan request, common goal, clear|
 | `predict`         | the stage: `predict_setup`, `collision_run`, `predict_apply`       |
@@ -44,6 +45,15 @@ def choose_slow_arm(st_: State) -> jax.Array:
     m0, m1 = pair_rows(st_.arm.phase == MOVE)
     d0, d1 = pair_rows(dist(st_.arm.goal, partner(st_.arm.pos)))  # each arm's goal to the other arm
     return first_or_second(jnp.where(m0 != m1, m0, d0 <= d1))  # a lone mover; else the nearer goal (ties: first)
+
+
+def run_slow_arm(st_: State, sp: SimParams) -> jax.Array:
+    """The arm a prediction that finds a run slows (docs/model.md §6.1): with `slow_hysteresis`
+    "encounter", in a re-check (a velocity reset released the episode's arm: no arm slowed,
+    the episode goes on) that arm, else `choose_slow_arm`."""
+    pair = st_.pair
+    recheck = (pair.slow < 0) & (pair.episode_arm >= 0)
+    return jnp.where(sp.hysteresis & recheck, pair.episode_arm, choose_slow_arm(st_))
 
 
 # ---- (2) collision prediction (docs/model.md §5) ---------------------------------------------
@@ -274,7 +284,7 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
         moving = st_.arm.phase == MOVE
         both = jnp.all(moving)
         k_c = jnp.where(both & sp.reset_last, k_last, k_first)
-        slow = choose_slow_arm(st_)
+        slow = run_slow_arm(st_, sp)
         fast = other(slow)
         goal = st_.arm.goal
         rem = st_.arm.path_len - st_.arm.s
