@@ -1,9 +1,9 @@
 """The `bivo` command.
 
     bivo run [--trials N] [--seed S] [--velocity-function {step,quadratic,natlog}]
-             [--reset-point {first,last}] [--slow-hysteresis {off,encounter}] [--objects N]
-             [--out DIR] [--config FILE.toml] [--workers N] [--batch-size N] [--devices N]
-             [--no-progress]
+             [--reset-point {first,last}] [--slow-hysteresis {off,encounter}]
+             [--deadlock-resolution {thesis,swap}] [--objects N] [--out DIR]
+             [--config FILE.toml] [--workers N] [--batch-size N] [--devices N] [--no-progress]
 
 `bivo run` builds a `RunConfig` (config file, then command-line options on
 top), runs `bivo_jax.api.run_pick_and_place`, prints the summary and the final
@@ -46,7 +46,7 @@ from typing import Sequence
 from bivo_jax.config import RunConfig, load_config
 from bivo_jax.core.registry import VELOCITY_FUNCTIONS
 from bivo_jax.io import check_output_dir
-from bivo_jax.params import MAX_OBJECTS, RESET_POINTS, SLOW_HYSTERESES
+from bivo_jax.params import DEADLOCK_RESOLUTIONS, MAX_OBJECTS, RESET_POINTS, SLOW_HYSTERESES
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -67,6 +67,9 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--reset-point", choices=RESET_POINTS, help="default first")
     run.add_argument("--slow-hysteresis", choices=SLOW_HYSTERESES,
                      help="keep the slowed arm while its encounter continues (default off)")
+    run.add_argument("--deadlock-resolution", choices=DEADLOCK_RESOLUTIONS,
+                     help="who is replanned when a deadlock's goal lies in the volume (docs/model.md §6.11; "
+                          "default thesis)")
     run.add_argument("--objects", type=int, metavar="N", help=f"objects per trial, 1 to {MAX_OBJECTS} (default 6)")
     run.add_argument("--out", metavar="DIR", help="output directory (default runs/latest)")
     run.add_argument("--config", metavar="FILE.toml", help="TOML config file")
@@ -117,6 +120,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
             "velocity_function": args.velocity_function,
             "reset_point": args.reset_point,
             "slow_hysteresis": args.slow_hysteresis,
+            "deadlock_resolution": args.deadlock_resolution,
             "n_objects": args.objects,
         },
         run={

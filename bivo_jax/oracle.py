@@ -49,6 +49,7 @@ GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (doc
 NEAR = 2e-5
 
 MOVE, PAUSE, DONE = 0, 1, 2
+WAIT = 3  # mid-leg, standing until the other arm's swapped leg ends (docs/model.md §6.11)
 FREE, ADJUSTED = 0, 1
 
 
@@ -273,6 +274,8 @@ class Oracle:
     def end_leg(self, a: int, t: int):
         arm = self.arms[a]
         kind = self.task.leg_kind(arm.leg)
+        if self.arms[1 - a].phase == WAIT:
+            self.arms[1 - a].phase = MOVE  # the swapped leg ended: the arm that waited goes on (§6.11)
         if self.episode_arm == a:
             self.episode_arm = -1  # the slowed arm's leg ended: its episode ends
         if self.slow == a:
@@ -569,14 +572,14 @@ class Oracle:
         self.deadlock_ticks = 0
         p, arms = self.p, self.arms
         stopped = 0 if arms[0].estop else 1
-        mover = 1 - stopped
         if self.episode_arm >= 0:
             self.r.velocity_adjustments -= 1  # episodes ending in a deadlock are not counted (thesis 4.1.1)
             self.episode_arm = -1
         self.r.events.append((t, "deadlock", stopped))
-        center = np.array(arms[stopped].pos)
+        mover, goal = self.resolve(stopped, t)
+        center = np.array(arms[1 - mover].pos)  # the volume is always at the other arm
         self.temp_obstacle = (center, p.deadlock_shape, p.deadlock_box)
-        req = ReplanRequest("deadlock", mover, np.array(arms[mover].pos), np.array(arms[mover].goal()), center,
+        req = ReplanRequest("deadlock", mover, np.array(arms[mover].pos), np.array(goal), center,
                             p.deadlock_shape, p.deadlock_box, p.deadlock_escape, self.n_replans, self.trial)
         path = self.ask_host(req)
         if path is None:
@@ -586,6 +589,27 @@ class Oracle:
         self.set_path(mover, path)
         self.r.path_recalculations += 1
         self.pending = True  # trigger (d)
+
+    def in_volume(self, point, center, t: int) -> bool:
+        """Strictly inside the temporary volume at `center` (the planner's test)."""
+        p = self.p
+        if p.deadlock_shape == "sphere":
+            size = math.dist(point, center)
+        else:
+            size = max(abs(a - b) for a, b in zip(point, center))
+        self.near("volume", t, size, p.deadlock_box, p.deadlock_box)
+        return size < p.deadlock_box
+
+    def resolve(self, stopped: int, t: int):
+        """docs/model.md §6.11 `deadlock_resolution`: the arm a deadlock replans, and its goal."""
+        p, arms, held = self.p, self.arms, 1 - stopped
+        goal = arms[held].goal()
+        if p.deadlock_resolution == "thesis" or not self.in_volume(goal, arms[stopped].pos, t):
+            return held, goal  # the held arm goes around the stopped one
+        # swap: the stopped arm goes around the held one, which waits
+        self.r.events.append((t, "swap", stopped))
+        arms[held].phase = WAIT
+        return stopped, arms[stopped].goal()
 
     def run(self) -> OracleResult:
         trace = []

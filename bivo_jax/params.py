@@ -11,7 +11,7 @@ pytree of dynamic arrays (see `bivo_jax.core.types.SimParams`).
 | prediction | detection_range, reset_point                                  |
 | response   | velocity_function, slow_hysteresis, m, k_scale, safety_radius |
 | deadlock   | deadlock_time, deadlock_box, deadlock_shape, max_replans,     |
-|            | deadlock_escape                                               |
+|            | deadlock_escape, deadlock_resolution                          |
 | metrics    | collision_distance                                            |
 | task       | n_objects                                                     |
 """
@@ -26,6 +26,8 @@ RESET_POINTS = ("first", "last")
 SLOW_HYSTERESES = ("off", "encounter")  # docs/model.md §6.1
 DEADLOCK_SHAPES = ("box", "sphere")
 DEADLOCK_ESCAPES = ("retreat", "none")
+# docs/model.md §6.11: the thesis' rule, then one that resolves a goal inside the volume
+DEADLOCK_RESOLUTIONS = ("thesis", "swap")
 
 
 MAX_OBJECTS = 20  # n_objects at most (`Params.validate`)
@@ -50,6 +52,7 @@ class Params:
     deadlock_shape: str = "box"
     max_replans: int = 3
     deadlock_escape: str = "retreat"
+    deadlock_resolution: str = "thesis"
     collision_distance: float = 0.02
     max_time: float = 120.0
     n_objects: int = 6
@@ -147,6 +150,7 @@ class Params:
         choice("deadlock_shape", DEADLOCK_SHAPES)
         integer("max_replans", 1, 100)
         choice("deadlock_escape", DEADLOCK_ESCAPES)
+        choice("deadlock_resolution", DEADLOCK_RESOLUTIONS)
         number("collision_distance", 0.0, 1.0, lo_open=False)
         number("max_time", 0.0, 3600.0)
         # 20: what the default table's object box holds 4 cm apart in every trial (0 of 3000 draws

@@ -1,10 +1,12 @@
-"""Shared pieces of the simulator's tests (tests/test_sim.py, tests/test_shortcuts.py):
-trials whose legs are straight, a deterministic stand-in replanner, and a run of them."""
+"""Shared pieces of the simulator's tests (tests/test_sim.py, tests/test_shortcuts.py, the
+oracle agreements): trials whose legs are straight, a deterministic stand-in replanner, a run
+of them, and where a trial's two simulations part."""
 
 import numpy as np
 
+from bivo_jax.oracle import simulate_trial
 from bivo_jax.params import Params
-from bivo_jax.runner import simulate
+from bivo_jax.runner import simulate, trace
 from bivo_jax.scene import DEFAULT_SCENE, sample_objects, trial_rng
 from bivo_jax.tasks import PICK_AND_PLACE, TrialTask, pick_and_place_endpoints, stack_tasks
 
@@ -31,3 +33,15 @@ def run(tasks, ids, **kw):
     """`runner.simulate` of `tasks` (legs padded to 8 waypoints), escapes by `retreat_straight`."""
     return simulate(stack_tasks(tasks, 8), P, obstacles=DEFAULT_SCENE.obstacles, replanner=retreat_straight,
                     trial_ids=ids, **kw)
+
+
+def first_divergence(task, p, rep, i, precision):
+    """(the first tick at which the oracle's and the simulator's positions of trial `task`
+    differ by more than 10 µm, or the shorter run's length; the oracle's result)."""
+    o = simulate_trial(task, p, rep, trace=True, trial=i)
+    _, trajs = trace(stack_tasks([task], 32), p, obstacles=DEFAULT_SCENE.obstacles, replanner=rep, trial_ids=[i],
+                     precision=precision)
+    a, b = o.trace, trajs[0]["pos"]
+    n = min(len(a), len(b))
+    far = np.max(np.abs(a[:n] - b[:n]), axis=(1, 2)) > 1e-5
+    return int(np.argmax(far)) if far.any() else n, o

@@ -18,14 +18,14 @@ from bivo_jax.results import COLUMNS
 def test_run_writes_files_and_prints_summary(tmp_path, fake_api, capsys):
     out = tmp_path / "out"
     code = cli.main(["run", "--trials", "10", "--seed", "4", "--velocity-function", "quadratic",
-                     "--reset-point", "last", "--objects", "2", "--out", str(out), "--no-progress"])
+                     "--reset-point", "last", "--deadlock-resolution", "swap", "--objects", "2", "--out", str(out),
+                     "--no-progress"])
     assert code == 0
     (config, progress), = fake_api
     assert progress is False
     assert (config.n_trials, config.seed, config.out) == (10, 4, out)
-    assert (config.params.velocity_function, config.params.reset_point, config.params.n_objects) == (
-        "quadratic", "last", 2,
-    )
+    assert (config.params.velocity_function, config.params.reset_point, config.params.deadlock_resolution,
+            config.params.n_objects) == ("quadratic", "last", "swap", 2)
     names = sorted(p.name for p in out.iterdir())
     assert names == ["status_counts.csv", "summary.csv", "trials.csv", "trials.parquet"]
     df = pd.read_parquet(out / "trials.parquet")
@@ -59,6 +59,7 @@ def test_config_file_and_option_precedence(tmp_path, fake_api, monkeypatch):
     [
         ("[params]\nsafety_radius = 0.07\n", [], "safety_radius"),
         ("[params]\ndeadlock_box = 0.3\n", [], "deadlock_box"),
+        ("[params]\ndeadlock_resolution = \"nudge\"\n", [], "deadlock_resolution"),
         ("[run]\nbogus = 1\n", [], "bogus"),
         ("", ["--objects", "0"], "n_objects"),
         ("", ["--trials", "0"], "n_trials"),

@@ -214,6 +214,7 @@ BAD_VALUES = {
     "deadlock_shape": ["cube"],
     "max_replans": [0, 2.5, True],
     "deadlock_escape": ["teleport"],
+    "deadlock_resolution": ["nudge", None],
     "collision_distance": [-0.01],
     "max_time": [0.0, float("inf")],
     "n_objects": [0, 3.0],

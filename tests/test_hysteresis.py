@@ -15,7 +15,8 @@ import os
 import numpy as np
 import pandas as pd
 import pytest
-from test_oracle_agreement import FIELDS, WINDOW, first_divergence, planner
+from simkit import first_divergence
+from test_oracle_agreement import FIELDS, WINDOW, planner
 
 from bivo_jax import cli
 from bivo_jax import status as st

@@ -21,11 +21,12 @@ import os
 
 import numpy as np
 import pytest
+from simkit import first_divergence
 
 from bivo_jax.api import HostReplanner, build_pick_and_place
 from bivo_jax.oracle import simulate_trial
 from bivo_jax.params import Params
-from bivo_jax.runner import simulate, trace
+from bivo_jax.runner import simulate
 from bivo_jax.scene import DEFAULT_SCENE
 from bivo_jax.batch import FAST_FORWARD, SimConfig
 from bivo_jax.tasks import stack_tasks
@@ -106,16 +107,6 @@ def results(cache_dir):
             out[key]["oracle"][i] = row
             out[key]["near"][i] = near
     return out, tasks
-
-
-def first_divergence(task, p, rep, i, precision):
-    o = simulate_trial(task, p, rep, trace=True, trial=i)
-    _, trajs = trace(stack_tasks([task], 32), p, obstacles=DEFAULT_SCENE.obstacles, replanner=rep, trial_ids=[i],
-                     precision=precision)
-    a, b = o.trace, trajs[0]["pos"]
-    n = min(len(a), len(b))
-    far = np.max(np.abs(a[:n] - b[:n]), axis=(1, 2)) > 1e-5
-    return int(np.argmax(far)) if far.any() else n, o
 
 
 @pytest.mark.parametrize("precision,share", [("float64", 0.99), ("float32", 0.90)])

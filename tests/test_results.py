@@ -74,7 +74,8 @@ def test_dtypes():
     float_cols += [f.name for f in dataclasses.fields(Params) if f.type == "float"]
     for col in float_cols:
         assert df[col].dtype == np.float64, col
-    for col in ["scene", "model", "velocity_function", "reset_point", "deadlock_shape", "deadlock_escape"]:
+    for col in ["scene", "model", "velocity_function", "reset_point", "deadlock_shape", "deadlock_escape",
+                "deadlock_resolution"]:
         assert pd.api.types.is_string_dtype(df[col]), col
     assert isinstance(df["status"].dtype, pd.CategoricalDtype)
     assert set(st.FINAL_STATUSES) <= set(df["status"].cat.categories)

@@ -18,6 +18,7 @@ trial (the MJX shape: static structure, traced parameters, data):
 | `bookkeeping` | step (1): leg ends, pauses, leg starts, claims, completion, timeout  |
 | `predict`     | step (2): the collision run (docs/model.md §5) and the response to it         |
 | `advance`     | steps (3)–(8): e-stop, velocity, hold, move, metrics, reset, deadlock |
+| `deadlock`    | which arm a deadlock replans, and to where (docs/model.md §6.11)     |
 | `step`        | `step`: one tick of one trial, the stages composed                   |
 | `rollout`     | `rollout`: a fixed horizon of `step`s that `jax.grad` passes through  |
 

@@ -7,7 +7,7 @@
 | (5)  | move                                                                       |
 | (6)  | metrics: collision onsets, separation minimum, NaN guard (`_metrics`)      |
 | (7)  | velocity reset: the fast arm reached its collision point                   |
-| (8)  | deadlock timer; a deadlock suspends the trial with a request to the host   |
+| (8)  | deadlock timer; a deadlock suspends the trial with a request (`deadlock`)  |
 
 The motion never gathers from the path table: each arm keeps the segment it is on
 (`State.seg_*`); a step that would leave it is not taken, and the trial waits for
@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import status as st
+from .deadlock import resolve
 from .geometry import dist, on_segment, path_segment
 from .predict import choose_slow_arm
 from .state import finish, first_or_second, is_row, merge, other, pair_rows, partner, pick, set_row
@@ -176,6 +177,7 @@ def advance(structure: Structure, sp: SimParams, task: Task, st_: State, k=None,
             counters=st_.counters.replace(
                 velocity_adjustments=st_.counters.velocity_adjustments - (deadlock & (pair.episode_arm >= 0))),
         )
+        st_ = resolve(structure, sp, task, st_, deadlock, stopped)  # whom to replan, to where (§6.11)
         return _taken(st0, st_, live, wait, target_s, k)
 
 

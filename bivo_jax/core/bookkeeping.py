@@ -16,10 +16,10 @@ import jax.numpy as jnp
 from .. import status as st
 from ..tasks import KIND_TO_BOWL, KIND_TO_HOME, PICK_AND_PLACE
 from .geometry import dist
-from .state import anchor, finish, set_row
+from .state import anchor, finish, other, pick, set_row
 from .coordination import CoordinationModel
 from .structure import Structure
-from .types import ARRIVAL_TOL, DONE, MOVE, PAUSE, SimParams, State, Task
+from .types import ARRIVAL_TOL, DONE, MOVE, PAUSE, WAIT, SimParams, State, Task
 
 
 # ---- (1) bookkeeping ----------------------------------------------------------------
@@ -47,6 +47,9 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
         sched=st_.sched.replace(pending=st_.sched.pending | arrived),
     )
     st_ = anchor(st_, a, arrived)
+    if sp.deadlock_resolution == "swap":  # a swapped leg ends: the arm that waited for it goes on (§6.11)
+        waited = arrived & (pick(st_.arm.phase, other(a)) == WAIT)
+        st_ = st_.replace(arm=st_.arm.replace(phase=set_row(st_.arm.phase, other(a), MOVE, waited)))
     kind = st_.arm.kind[a]
     if mode == PICK_AND_PLACE:
         # a model's cycles may end at home, where the arm waits for its next turn

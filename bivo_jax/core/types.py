@@ -6,7 +6,7 @@
 | `Task`      | traced, one trial    | the planned legs as a padded path table, objects, script  |
 | `State`     | traced, one trial    | groups: `ArmState` (per arm), `TrialState`, `PairState`, `Request`, `Counters`, `Sched` |
 
-Enums (`MOVE`/`PAUSE`/`DONE`, `FREE`/`ADJUSTED`, `REQ_*`) and the tolerances of docs/model.md live here
+Enums (`MOVE`/`PAUSE`/`DONE`/`WAIT`, `FREE`/`ADJUSTED`, `REQ_*`) and the tolerances of docs/model.md live here
 too, so every stage reads them from one place.
 """
 
@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import RESET_POINTS, SLOW_HYSTERESES, Params
+from ..params import DEADLOCK_SHAPES, RESET_POINTS, SLOW_HYSTERESES, Params
 from .arms import ArmModel, PointArms
 from .registry import VELOCITY_FUNCTIONS
 
@@ -28,6 +28,8 @@ GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (doc
 DONE_ARM_MARGIN = 0.005  # m
 
 MOVE, PAUSE, DONE = 0, 1, 2
+# mid-leg, standing until the other arm's swapped leg ends (docs/model.md §6.11, `swap`)
+WAIT = 3
 FREE, ADJUSTED = 0, 1
 REQ_NONE, REQ_DEADLOCK, REQ_DONE_ARM = 0, 1, 2
 
@@ -53,6 +55,10 @@ class SimParams:
     boxes: (nb, 2, 3) static obstacle centres and half extents, m.
     spheres: (ns, 4) static sphere centres and radii, m.
     arms: the arm model (`arms.ArmModel`), a pytree: its arrays are traced too.
+    deadlock_box, deadlock_sphere: the temporary volume's half-extent b and shape, which
+    the deadlock resolution tests goals against (docs/model.md §6.11).
+    deadlock_resolution (static): `params.DEADLOCK_RESOLUTIONS`; "thesis" compiles no
+    code of the other two, so the default's program is the thesis' alone.
     """
 
     s0: jax.Array
@@ -68,12 +74,15 @@ class SimParams:
     velocity_function: jax.Array
     reset_last: jax.Array
     hysteresis: jax.Array
+    deadlock_box: jax.Array
+    deadlock_sphere: jax.Array
     boxes: jax.Array
     spheres: jax.Array
     arms: ArmModel = PointArms()
     # the velocity functions (`registry.VELOCITY_FUNCTIONS` when built), in the order
     # `velocity_function` indexes: static, so a function registered later is a new program
     velocity_functions: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    deadlock_resolution: str = dataclasses.field(default="thesis", metadata=dict(static=True))
 
     @staticmethod
     def build(p: Params, boxes=(), spheres=(), dtype=jnp.float32, arms: ArmModel = PointArms()) -> "SimParams":
@@ -96,10 +105,13 @@ class SimParams:
             velocity_function=i(list(VELOCITY_FUNCTIONS).index(p.velocity_function)),
             reset_last=jnp.asarray(p.reset_point == RESET_POINTS[1]),
             hysteresis=jnp.asarray(p.slow_hysteresis == SLOW_HYSTERESES[1]),
+            deadlock_box=f(p.deadlock_box),
+            deadlock_sphere=jnp.asarray(p.deadlock_shape == DEADLOCK_SHAPES[1]),
             boxes=f(box_arr),
             spheres=f(sph_arr),
             arms=arms,
             velocity_functions=tuple(VELOCITY_FUNCTIONS.values()),
+            deadlock_resolution=p.deadlock_resolution,
         )
 
 
@@ -127,7 +139,8 @@ class ArmState(_Record):
     """Each arm's state: every field has a leading arm axis (A arms; the stages wire one pair,
     arms 0 and 1, through `state.other`, `state.partner` and `state.pair_rows`).
 
-    phase: MOVE / PAUSE / DONE; pause_end: the tick its pause ends; leg: the leg it is on
+    phase: MOVE / PAUSE / DONE, or WAIT (standing mid-leg while the other arm's swapped leg runs,
+    docs/model.md §6.11); pause_end: the tick its pause ends; leg: the leg it is on
     (-1: none yet); path: the row of `Task.paths_*` it follows (a leg, or its replan slot);
     path_len, goal (, 3): that path's length and end, cached; kind: the current leg's
     KIND_* (what arriving means); s: the arc length along it; anchor_s, x, mode, mu:
@@ -212,8 +225,9 @@ class Request(_Record):
     kind: REQ_* (REQ_NONE once answered); arm: the arm to replan; size: the size of the
     volume to plan around; n_replans: the requests answered so far (a replan's seed).
     The volume's centre is the other arm's position for both kinds (a deadlock's stopped
-    arm, a DONE arm), and a suspended trial does not move, so the host reads it there
-    (`runner._requests`) and it has no field. A deadlock's temporary obstacle lives only
+    arm, or its held arm after a swap, docs/model.md §6.11; a DONE arm), and a suspended
+    trial does not move, so the host reads it there (`runner._requests`) and it has no
+    field; the goal is the arm's `goal`. A deadlock's temporary obstacle lives only
     in that request: no later replan and nothing in the loop treat it as an obstacle, so
     "removed by a prediction that finds no run" changes nothing that can be observed.
     """

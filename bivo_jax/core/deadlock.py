@@ -1,0 +1,51 @@
+"""docs/model.md §6.11: which arm a declared deadlock replans, and to where (`deadlock_resolution`).
+
+| function    | what it does                                                                  |
+|-------------|-------------------------------------------------------------------------------|
+| `in_volume` | whether points lie strictly inside the temporary volume at a centre           |
+| `resolve`   | the request of a deadlock whose held arm's goal lies in the volume: swap      |
+
+Step (8) (`advance`) declares the deadlock and suspends the trial with the thesis' request:
+replan the held arm around the volume at the stopped arm. `resolve` then changes that
+request where the held arm's goal lies inside the volume (the case the planner can only
+refuse): `swap` asks for the stopped arm instead, around a volume at the held arm, which
+waits meanwhile. Under "thesis" nothing of it is traced.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .geometry import dist
+from .state import other, pick, set_row
+from .structure import Structure
+from .types import WAIT, SimParams, State, Task
+
+
+def in_volume(points: jax.Array, center: jax.Array, sp: SimParams) -> jax.Array:
+    """Whether each point (..., 3) lies strictly inside the temporary volume centred at
+    `center` (3,): the box of half-extent b or the sphere of radius b (`deadlock_shape`),
+    the planner's test (`scene.Box.contains`, `scene.Sphere.contains`)."""
+    d = points - center
+    in_box = jnp.maximum(jnp.maximum(jnp.abs(d[..., 0]), jnp.abs(d[..., 1])), jnp.abs(d[..., 2])) < sp.deadlock_box
+    return jnp.where(sp.deadlock_sphere, dist(points, center) < sp.deadlock_box, in_box)
+
+
+def resolve(structure: Structure, sp: SimParams, task: Task, st_: State, deadlock: jax.Array,
+            stopped: jax.Array) -> State:
+    """docs/model.md §6.11: the request of a trial that declared a deadlock (`deadlock`) with
+    arm `stopped` stopped, where the other (held) arm's goal lies inside the volume at it.
+
+    swap: the stopped arm is replanned, around the volume at the held arm (the request's
+    centre is always the other arm's position), and the held arm WAITs: it stands where it
+    is until the stopped arm's new leg ends (`bookkeeping` releases it). Elsewhere the
+    request stays the thesis' (and the planner refuses a goal inside the volume)."""
+    if sp.deadlock_resolution == "thesis":
+        return st_
+    held = other(stopped)
+    center = pick(st_.arm.pos, stopped)
+    blocked = deadlock & in_volume(pick(st_.arm.goal, held), center, sp)
+    # swap: the held arm waits where it is until the swapped leg ends
+    return st_.replace(request=st_.request.replace(arm=jnp.where(blocked, stopped, st_.request.arm)),
+                       arm=st_.arm.replace(phase=set_row(st_.arm.phase, held, WAIT, blocked)))
