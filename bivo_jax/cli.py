@@ -2,7 +2,7 @@
 
     bivo run [--trials N] [--seed S] [--velocity-function {step,quadratic,natlog}]
              [--reset-point {first,last}] [--slow-hysteresis {off,encounter}]
-             [--deadlock-resolution {thesis,swap}] [--objects N] [--out DIR]
+             [--deadlock-resolution {thesis,swap,defer}] [--objects N] [--out DIR]
              [--config FILE.toml] [--workers N] [--batch-size N] [--devices N] [--no-progress]
 
 `bivo run` builds a `RunConfig` (config file, then command-line options on

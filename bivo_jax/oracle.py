@@ -32,6 +32,7 @@ from .tasks import (
     KIND_SCRIPTED,
     KIND_TO_BOWL,
     KIND_TO_HOME,
+    KIND_TO_OBJECT,
     PICK_AND_PLACE,
     TrialTask,
     clean_polyline,
@@ -213,19 +214,7 @@ class Oracle:
             return int(task.script_legs[a, arm.script_step])
         if arm.carrying >= 0:  # grabbed: take it to the bowl
             return leg_object_to_bowl(arm.carrying, n)
-        # claim the nearest unclaimed object by Euclidean distance (the reference code multiplies vectors: a bug)
-        best, best_d, second = -1, math.inf, math.inf
-        for j in range(n):
-            if not self.model.oracle.claimable(self, a, j):
-                continue
-            if not self.claimed[j]:
-                d = math.dist(arm.pos, tuple(task.objects[j]))
-                if d < best_d:
-                    best, best_d, second = j, d, best_d
-                elif d < second:
-                    second = d
-        if math.isfinite(second):
-            self.near("claim", t, best_d, second, 1.0)
+        best = self.nearest_object(a, t)
         at_home = arm.leg < 0 or task.leg_kind(arm.leg) == KIND_TO_HOME
         if self.model.claims_only_at_home and not at_home:
             best = -1  # after a drop it goes home first
@@ -234,6 +223,24 @@ class Oracle:
         self.claimed[best] = True
         arm.carrying = best
         return leg_home_to_object(a, best, n) if at_home else leg_bowl_to_object(best, n)
+
+    def nearest_object(self, a: int, t: int, excluded=lambda j: False) -> int:
+        """The object arm a claims from where it stands (docs/model.md §3): the nearest unclaimed
+        one by Euclidean distance (the reference code multiplies vectors: a bug) that the model
+        lets it claim and that is not `excluded`; -1 if none."""
+        arm, task = self.arms[a], self.task
+        best, best_d, second = -1, math.inf, math.inf
+        for j in range(len(task.objects)):
+            if self.claimed[j] or not self.model.oracle.claimable(self, a, j) or excluded(j):
+                continue
+            d = math.dist(arm.pos, tuple(task.objects[j]))
+            if d < best_d:
+                best, best_d, second = j, d, best_d
+            elif d < second:
+                second = d
+        if math.isfinite(second):
+            self.near("claim", t, best_d, second, 1.0)
+        return best
 
     def begin_next(self, a: int, t: int):
         arm = self.arms[a]
@@ -606,10 +613,24 @@ class Oracle:
         goal = arms[held].goal()
         if p.deadlock_resolution == "thesis" or not self.in_volume(goal, arms[stopped].pos, t):
             return held, goal  # the held arm goes around the stopped one
-        # swap: the stopped arm goes around the held one, which waits
-        self.r.events.append((t, "swap", stopped))
-        arms[held].phase = WAIT
-        return stopped, arms[stopped].goal()
+        if p.deadlock_resolution == "swap":  # the stopped arm goes around the held one, which waits
+            self.r.events.append((t, "swap", stopped))
+            arms[held].phase = WAIT
+            return stopped, arms[stopped].goal()
+        # defer: the held arm, on its way to an object, takes the nearest other one outside the volume
+        arm, task = arms[held], self.task
+        if task.mode != PICK_AND_PLACE or task.leg_kind(arm.leg) != KIND_TO_OBJECT:
+            return held, goal
+        n, center = len(task.objects), arms[stopped].pos
+        best = self.nearest_object(held, t, excluded=lambda j: self.in_volume(tuple(task.objects[j]), center, t))
+        if best < 0:
+            return held, goal
+        self.r.events.append((t, "defer", held, arm.carrying, best))
+        self.claimed[arm.carrying], self.claimed[best] = False, True
+        from_home = arm.leg < 2 * n
+        arm.carrying = best
+        arm.leg = leg_home_to_object(held, best, n) if from_home else leg_bowl_to_object(best, n)
+        return held, tuple(float(c) for c in task.objects[best])
 
     def run(self) -> OracleResult:
         trace = []

@@ -26,8 +26,8 @@ RESET_POINTS = ("first", "last")
 SLOW_HYSTERESES = ("off", "encounter")  # docs/model.md §6.1
 DEADLOCK_SHAPES = ("box", "sphere")
 DEADLOCK_ESCAPES = ("retreat", "none")
-# docs/model.md §6.11: the thesis' rule, then one that resolves a goal inside the volume
-DEADLOCK_RESOLUTIONS = ("thesis", "swap")
+# docs/model.md §6.11: the thesis' rule, then the two that resolve a goal inside the volume
+DEADLOCK_RESOLUTIONS = ("thesis", "swap", "defer")
 
 
 MAX_OBJECTS = 20  # n_objects at most (`Params.validate`)

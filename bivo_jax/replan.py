@@ -31,8 +31,9 @@ class ReplanRequest:
     kind: "deadlock" (retreat around the temporary volume at the stopped arm)
     or "done_arm" (around a sphere at an arm that is DONE).
     arm, goal: the arm to replan and where to: at a deadlock the held arm to its goal,
-    or by `deadlock_resolution` (docs/model.md §6.11) the stopped arm to its own (swap);
-    the volume's centre is always the other arm's position.
+    or by `deadlock_resolution` (docs/model.md §6.11) the stopped arm to its own (swap)
+    or the held arm to the object it claimed instead (defer); the volume's centre is
+    always the other arm's position.
     """
 
     kind: str

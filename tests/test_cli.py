@@ -18,14 +18,14 @@ from bivo_jax.results import COLUMNS
 def test_run_writes_files_and_prints_summary(tmp_path, fake_api, capsys):
     out = tmp_path / "out"
     code = cli.main(["run", "--trials", "10", "--seed", "4", "--velocity-function", "quadratic",
-                     "--reset-point", "last", "--deadlock-resolution", "swap", "--objects", "2", "--out", str(out),
+                     "--reset-point", "last", "--deadlock-resolution", "defer", "--objects", "2", "--out", str(out),
                      "--no-progress"])
     assert code == 0
     (config, progress), = fake_api
     assert progress is False
     assert (config.n_trials, config.seed, config.out) == (10, 4, out)
     assert (config.params.velocity_function, config.params.reset_point, config.params.deadlock_resolution,
-            config.params.n_objects) == ("quadratic", "last", "swap", 2)
+            config.params.n_objects) == ("quadratic", "last", "defer", 2)
     names = sorted(p.name for p in out.iterdir())
     assert names == ["status_counts.csv", "summary.csv", "trials.csv", "trials.parquet"]
     df = pd.read_parquet(out / "trials.parquet")

@@ -19,7 +19,7 @@ from simkit import first_divergence, straight_pick_and_place
 
 from bivo_jax import status as st
 from bivo_jax.api import HostReplanner, build_pick_and_place
-from bivo_jax.core.types import DONE, MOVE, WAIT
+from bivo_jax.core.types import DONE, MOVE, PAUSE, WAIT
 from bivo_jax.oracle import simulate_trial
 from bivo_jax.params import Params
 from bivo_jax.runner import simulate, trace
@@ -80,7 +80,7 @@ def run_both(task, p, scene=DEFAULT_SCENE):
 
 
 def deadlock_events(o):
-    return [e for e in o.events if e[1] in ("deadlock", "swap")]
+    return [e for e in o.events if e[1] in ("deadlock", "swap", "defer")]
 
 
 # ---- swap -------------------------------------------------------------------------------
@@ -149,6 +149,41 @@ def bowl_deadlock():
     return task, t_dl, stopped, pos, req.goal
 
 
+def grabs(tr, objects):
+    """Each object's first grab: (tick, arm), where an arm pauses at it."""
+    out = {}
+    for j, obj in enumerate(objects):
+        tick, arm = np.nonzero(np.all(np.abs(tr["pos"] - obj) < 1e-12, axis=2) & (tr["phase"] == PAUSE))
+        if len(tick):
+            out[j] = (int(tick[0]), int(arm[0]))
+    return out
+
+
+def test_defer_gives_the_object_up_for_the_nearest_outside_the_volume(bowl_deadlock):
+    task, t_dl, stopped, pos, goal = bowl_deadlock
+    held, objects = 1 - stopped, task.objects
+    p = P.replace(deadlock_resolution="defer")
+    row, tr, asked, o = run_both(task, p)
+    np.testing.assert_allclose(tr["pos"][t_dl + 1], pos, atol=1e-12)  # the thesis' deadlock, as it was
+    (deferred,) = np.nonzero(np.all(objects == goal, axis=1))[0]
+    # the nearest unclaimed object outside the volume at the stopped arm, from where the held
+    # arm stands: claimed are the objects grabbed before, and the deferred one
+    before = {j for j, (tick, _) in grabs(tr, objects).items() if tick <= t_dl}
+    free = [j for j in range(len(objects)) if j not in before | {deferred} and not in_box(objects[j], pos[stopped])]
+    new = min(free, key=lambda j: (np.linalg.norm(objects[j] - pos[held]), j))
+    assert deadlock_events(o)[:2] == [(t_dl, "deadlock", stopped), (t_dl, "defer", held, deferred, new)]
+    (req, path), *_ = asked
+    assert req.arm == held and path is not None
+    np.testing.assert_allclose(req.goal, objects[new], atol=0)
+    np.testing.assert_allclose(req.center, pos[stopped], atol=1e-12)
+    np.testing.assert_allclose(req.start, pos[held], atol=1e-12)
+    # it grabs the new object at the end of its replanned leg; the deferred one comes later
+    got = grabs(tr, objects)
+    assert got[new][1] == held and t_dl < got[new][0] < got[deferred][0]
+    assert row["status"] == st.OK and len(got) == len(objects)  # every object placed
+    assert row["unresolved_deadlocks"] == 0 and row["path_recalculations"] == len(asked)
+
+
 def test_swap_does_not_help_at_the_bowl(bowl_deadlock, agreement):
     """The stopped arm's goal is the bowl, which the held arm has just left: it lies in the
     volume at the held arm, so the swap is refused, and the trial ends unresolved where the
@@ -211,7 +246,7 @@ def agreement(tmp_path_factory):
     """For each strategy: the simulator's and the oracle's rows of the randomized trials, the
     oracle's deadlock events, and each one's requests (arm, goal, centre, answered) by trial."""
     cache_dir = str(tmp_path_factory.mktemp("plans"))
-    settings = ("swap",)
+    settings = ("swap", "defer")
     jobs = [(s, list(range(k, TRIALS, 2)), cache_dir) for s in settings for k in (0, 1)]
     with mp.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
         parts = pool.map(_oracle_part, jobs)
@@ -235,7 +270,7 @@ def agreement(tmp_path_factory):
     return out, tasks
 
 
-@pytest.mark.parametrize("setting", ["swap"])
+@pytest.mark.parametrize("setting", ["swap", "defer"])
 def test_simulator_matches_the_oracle_trial_by_trial(agreement, setting, tmp_path):
     """At least 99 % of the trials agree exactly (every counter, status and end tick) and ask the
     planner the same questions; a trial that differs first diverges after a comparison the
@@ -254,6 +289,9 @@ def test_simulator_matches_the_oracle_trial_by_trial(agreement, setting, tmp_pat
     for i in differing:
         t_div, o = first_divergence(tasks[i], p, _replanner(p, str(tmp_path)), i, "float64")
         assert [e for e in o.near_boundary if t_div - WINDOW <= e[0] <= t_div], f"trial {i} diverges at {t_div}"
-    # not vacuous: the strategy acted
+    # not vacuous: the strategy acted, and resolved deadlocks the thesis leaves unresolved
     acted = sum(1 for ev in runs["events"].values() for e in ev if e[1] == setting)
     assert acted >= 0.1 * TRIALS
+    if setting == "defer":
+        unresolved = runs["sim"][:, FIELDS.index("unresolved_deadlocks")]
+        assert unresolved.mean() < 0.1

@@ -4,6 +4,7 @@ then trial completion and timeout.
 | function        | what it does                                                          |
 |-----------------|-----------------------------------------------------------------------|
 | `bookkeeping`   | the stage, arm by arm in order (one loop body with a traced arm index) |
+| `nearest_object`| the object an arm claims (also a deferring arm's next, `deadlock`)    |
 
 The coordination model acts through its hooks (`coordination.CoordinationModel`).
 """
@@ -23,6 +24,21 @@ from .types import ARRIVAL_TOL, DONE, MOVE, PAUSE, WAIT, SimParams, State, Task
 
 
 # ---- (1) bookkeeping ----------------------------------------------------------------
+
+
+def nearest_object(task: Task, st_: State, a: int | jax.Array, model: CoordinationModel,
+                   excluded=None) -> tuple[jax.Array, jax.Array]:
+    """The object arm a claims from where it stands (docs/model.md §3): the nearest
+    unclaimed one by Euclidean distance (ties: the lowest index) that the model lets it
+    claim and that is not `excluded` ((N,) bool); and whether there is one."""
+    d_obj = dist(task.objects, st_.arm.pos[a][None, :])
+    d_obj = jnp.where(st_.trial.claimed, jnp.inf, d_obj)
+    if model.claimable is not None:
+        d_obj = jnp.where(model.claimable(task, a), d_obj, jnp.inf)
+    if excluded is not None:
+        d_obj = jnp.where(excluded, jnp.inf, d_obj)
+    best = jnp.argmin(d_obj).astype(jnp.int32)
+    return best, jnp.isfinite(d_obj[best])
 
 
 def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mode: int,
@@ -77,12 +93,7 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
             st_ = model.on_drop_end(st_, a, dropped)
         if model.start_blocked is not None:
             begin = begin & ~model.start_blocked(st_)[a]
-        d_obj = dist(task.objects, st_.arm.pos[a][None, :])
-        d_obj = jnp.where(st_.trial.claimed, jnp.inf, d_obj)
-        if model.claimable is not None:
-            d_obj = jnp.where(model.claimable(task, a), d_obj, jnp.inf)
-        best = jnp.argmin(d_obj).astype(jnp.int32)
-        have = jnp.isfinite(d_obj[best])
+        best, have = nearest_object(task, st_, a, model)
         at_home = (st_.arm.leg[a] < 0) | (st_.arm.kind[a] == KIND_TO_HOME)
         if model.claims_only_at_home:
             have = have & at_home  # after a drop it goes home first

@@ -1,15 +1,16 @@
 """docs/model.md §6.11: which arm a declared deadlock replans, and to where (`deadlock_resolution`).
 
-| function    | what it does                                                                  |
-|-------------|-------------------------------------------------------------------------------|
-| `in_volume` | whether points lie strictly inside the temporary volume at a centre           |
-| `resolve`   | the request of a deadlock whose held arm's goal lies in the volume: swap      |
+| function    | what it does                                                              |
+|-------------|---------------------------------------------------------------------------|
+| `in_volume` | whether points lie strictly inside the temporary volume at a centre       |
+| `resolve`   | a deadlock's request where the held arm's goal is in the volume: swap, defer |
 
 Step (8) (`advance`) declares the deadlock and suspends the trial with the thesis' request:
 replan the held arm around the volume at the stopped arm. `resolve` then changes that
 request where the held arm's goal lies inside the volume (the case the planner can only
 refuse): `swap` asks for the stopped arm instead, around a volume at the held arm, which
-waits meanwhile. Under "thesis" nothing of it is traced.
+waits meanwhile; `defer` moves the held arm's claim to another object and asks for a path
+to that one. Under "thesis" nothing of it is traced.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ..tasks import KIND_TO_OBJECT, PICK_AND_PLACE, leg_bowl_to_object, leg_home_to_object
+from .bookkeeping import nearest_object
 from .geometry import dist
 from .state import other, pick, set_row
 from .structure import Structure
@@ -39,13 +42,33 @@ def resolve(structure: Structure, sp: SimParams, task: Task, st_: State, deadloc
 
     swap: the stopped arm is replanned, around the volume at the held arm (the request's
     centre is always the other arm's position), and the held arm WAITs: it stands where it
-    is until the stopped arm's new leg ends (`bookkeeping` releases it). Elsewhere the
-    request stays the thesis' (and the planner refuses a goal inside the volume)."""
+    is until the stopped arm's new leg ends (`bookkeeping` releases it). defer
+    (pick-and-place, the held arm on its way to an object): its claim moves to the nearest
+    unclaimed object outside the volume, which becomes its goal; the deferred object is
+    unclaimed again. Elsewhere the request stays the thesis' (and the planner refuses a goal
+    inside the volume)."""
     if sp.deadlock_resolution == "thesis":
         return st_
     held = other(stopped)
     center = pick(st_.arm.pos, stopped)
     blocked = deadlock & in_volume(pick(st_.arm.goal, held), center, sp)
-    # swap: the held arm waits where it is until the swapped leg ends
-    return st_.replace(request=st_.request.replace(arm=jnp.where(blocked, stopped, st_.request.arm)),
-                       arm=st_.arm.replace(phase=set_row(st_.arm.phase, held, WAIT, blocked)))
+    if sp.deadlock_resolution == "swap":  # the held arm waits where it is until the swapped leg ends
+        return st_.replace(request=st_.request.replace(arm=jnp.where(blocked, stopped, st_.request.arm)),
+                           arm=st_.arm.replace(phase=set_row(st_.arm.phase, held, WAIT, blocked)))
+    if structure.mode != PICK_AND_PLACE:  # scripted legs have no other object to go to
+        return st_
+    arm, n = st_.arm, task.objects.shape[0]
+    nxt, have = nearest_object(task, st_, held, structure.model, excluded=in_volume(task.objects, center, sp))
+    defer = blocked & (pick(arm.kind, held) == KIND_TO_OBJECT) & have
+    old, leg = pick(arm.carrying, held), pick(arm.leg, held)
+    objects = jnp.arange(n)
+    claimed = st_.trial.claimed
+    # the same kind of leg to the new object: from home (legs 0 … 2N-1), or from the bowl
+    new_leg = jnp.where(leg < 2 * n, leg_home_to_object(held, nxt, n), leg_bowl_to_object(nxt, n))
+    return st_.replace(
+        trial=st_.trial.replace(claimed=jnp.where(defer & (objects == old), False,
+                                                  jnp.where(defer & (objects == nxt), True, claimed))),
+        arm=arm.replace(carrying=set_row(arm.carrying, held, nxt, defer),
+                        leg=set_row(arm.leg, held, new_leg, defer),
+                        goal=set_row(arm.goal, held, task.objects[nxt], defer)),
+    )
