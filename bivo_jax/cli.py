@@ -68,8 +68,9 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--slow-hysteresis", choices=SLOW_HYSTERESES,
                      help="keep the slowed arm while its encounter continues (default off)")
     run.add_argument("--deadlock-resolution", choices=DEADLOCK_RESOLUTIONS,
-                     help="who is replanned when a deadlock's goal lies in the volume (docs/model.md §6.11; "
-                          "default thesis)")
+                     help="a deadlock whose held arm's goal lies inside the volume: unresolved (thesis), the "
+                          "stopped arm replanned (swap), the object deferred (defer); docs/model.md §6.11; "
+                          "default thesis")
     run.add_argument("--objects", type=int, metavar="N", help=f"objects per trial, 1 to {MAX_OBJECTS} (default 6)")
     run.add_argument("--out", metavar="DIR", help="output directory (default runs/latest)")
     run.add_argument("--config", metavar="FILE.toml", help="TOML config file")

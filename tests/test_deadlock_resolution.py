@@ -1,10 +1,10 @@
 """The deadlock resolution strategies (docs/model.md §6.11, `deadlock_resolution`): hand-solved
 deadlocks whose held arm's goal lies inside the volume, event by event, on the JAX simulator
 (through its trace) and on the NumPy oracle; then both simulators trial by trial on randomized
-pick-and-place trials of each strategy, with real OMPL escapes.
+pick-and-place trials of each strategy, with real OMPL escapes, the simulator fast-forwarding.
 
-`BIVO_RESOLUTION_TRIALS` (default 100) sets the randomized trials per strategy; the check of
-docs/model.md §6.11 on 1000 runs as
+`BIVO_RESOLUTION_TRIALS` (default 60) sets the randomized trials per strategy; issue 36's check
+on 1000 trials each is
 
     BIVO_RESOLUTION_TRIALS=1000 python -m pytest tests/test_deadlock_resolution.py -k trial_by_trial
 """
@@ -19,6 +19,7 @@ from simkit import first_divergence, straight_pick_and_place
 
 from bivo_jax import status as st
 from bivo_jax.api import HostReplanner, build_pick_and_place
+from bivo_jax.batch import FAST_FORWARD, SimConfig
 from bivo_jax.core.types import DONE, MOVE, PAUSE, WAIT
 from bivo_jax.oracle import simulate_trial
 from bivo_jax.params import Params
@@ -29,11 +30,14 @@ from bivo_jax.tasks import scripted_task, stack_tasks
 P = Params()
 S0 = P.step_length
 B = P.deadlock_box
-TRIALS = int(os.environ.get("BIVO_RESOLUTION_TRIALS", "100"))
+TRIALS = int(os.environ.get("BIVO_RESOLUTION_TRIALS", "60"))
 FIELDS = ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops",
           "path_recalculations", "unresolved_deadlocks", "collisions_arm_arm", "collisions_arm_env", "predictions",
           "collisions_detected")
 WINDOW = 4000  # ticks: the longest horizon over which one prediction's outcome acts
+# the randomized trials' schedule: quiet ticks fast-forwarded, four motion steps an iteration (as
+# on accelerators), so that the oracle checks the batch layer's shortcuts around the new rules too
+SCHEDULE = SimConfig(max_skip=FAST_FORWARD, ticks_per_iteration=4)
 
 
 class Recorder:
@@ -256,7 +260,7 @@ def agreement(tmp_path_factory):
         p = P.replace(deadlock_resolution=s)
         rec = _replanner(p, cache_dir)
         fin = simulate(stack_tasks(tasks, 32), p, obstacles=DEFAULT_SCENE.obstacles, replanner=rec,
-                       precision="float64")
+                       precision="float64", cfg=SCHEDULE)
         sim_asked = _asked(rec)
         runs = {"sim": np.stack([fin[f] for f in FIELDS], axis=1), "oracle": {}, "events": {}, "near": {},
                 "oracle_asked": {}, "sim_asked": {i: sim_asked.get(i, []) for i in range(TRIALS)}}
@@ -279,6 +283,7 @@ def test_simulator_matches_the_oracle_trial_by_trial(agreement, setting, tmp_pat
     runs = out[setting]
     p = P.replace(deadlock_resolution=setting)
     differing = [i for i in range(TRIALS) if list(runs["sim"][i]) != list(runs["oracle"][i])]
+    print(f"{setting}: {len(differing)} of {TRIALS} trials differ {differing}")  # shown with -s
     assert len(differing) <= 0.01 * TRIALS, f"{len(differing)} of {TRIALS} trials differ: {differing}"
     for i in set(range(TRIALS)) - set(differing):
         mine, theirs = runs["sim_asked"][i], runs["oracle_asked"][i]
