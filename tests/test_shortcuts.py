@@ -148,3 +148,35 @@ def _quick_predictions_match(trials64, cfg, dtype):
         for (where, a), b in zip(jax.tree_util.tree_leaves_with_path(full), jax.tree_util.tree_leaves(quick)):
             np.testing.assert_array_equal(np.asarray(a)[ok], np.asarray(b)[ok], err_msg=jax.tree_util.keystr(where))
     assert seen >= 10  # the case is common, so the check above is not vacuous
+
+
+@pytest.mark.parametrize("apart,skips", [(0.0299, False), (0.035, True)])
+def test_fast_forward_reads_the_ticks_own_separation(apart, skips):
+    """A trial whose arms are within r_s at tick t, an arm slowed, stops that arm at tick t (step
+    (3) reads tick t's positions, docs/model.md §6.8), so it is not fast-forwarded, even where
+    the arms are beyond r_s from tick t+1 on as the window sees them moving (a slowed arm
+    decelerating: the dense window, which begins at tick t+1). Beyond r_s the same trial skips."""
+    import jax
+    import jax.numpy as jnp
+
+    from bivo_jax.batch.fast_forward import quiet_ticks
+    from bivo_jax.core.velocity import velocity_aux
+    from bivo_jax.tasks import scripted_task
+
+    # arm 1 `apart` behind arm 0 on x, the two heading away from each other (2 S0 a tick)
+    task = scripted_task([[np.array([[0.0, 0.0, 0.1], [0.25, 0.0, 0.1]])],
+                          [np.array([[-apart, 0.0, 0.1], [-apart - 0.1, 0.0, 0.1]])]], P.tau)
+    with jax.enable_x64(True):
+        cfg = batch.SimConfig(max_skip=batch.FAST_FORWARD)
+        sp, tasks, cfg, state = _prepared([task], cfg, jnp.float64)
+        tasks, state = jax.tree.map(lambda x: x[0], (tasks, state))
+        state = core.bookkeeping.bookkeeping(cfg, sp, tasks, state)  # tick 0: both legs start
+        arm, mu = state.arm, jnp.asarray(0.05)
+        # as a prediction of tick 0 leaves it: arm 0 slowed towards a collision point 5 cm on
+        state = state.replace(
+            arm=arm.replace(mode=arm.mode.at[0].set(core.types.ADJUSTED), mu=arm.mu.at[0].set(mu),
+                            vf_aux=arm.vf_aux.at[0].set(velocity_aux(mu, sp))),
+            pair=state.pair.replace(slow=jnp.int32(0)), sched=state.sched.replace(pending=jnp.asarray(False)))
+        assert np.all(np.asarray(state.arm.phase) == core.types.MOVE) and not np.any(state.arm.estop)
+        k, _ = quiet_ticks(cfg, sp, tasks, state, cfg.max_skip)
+    assert (int(k) > 1) == skips, int(k)

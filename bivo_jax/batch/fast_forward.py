@@ -133,6 +133,9 @@ def quiet_ticks(structure: Structure, sp: SimParams, task: Task, st_: State, k_m
         t_a, t_b = pair_rows(travel)
         ok &= ~linear | (sep - t_a - t_b > floor_sep + margin)
         ok &= window_min > floor_sep + margin
+        # tick t's own separation, which its e-stop rule reads (step (3)): the linear bound holds
+        # it above the floor, the dense window's ticks begin at t+1
+        ok &= sep > floor_sep + margin
         ok &= jnp.all((travel <= 0) | (clear > travel + margin))
         ok &= jnp.all(jnp.isfinite(arm.pos)) & jnp.all(jnp.isfinite(arm.path_len)) & jnp.all(jnp.isfinite(s_j))
         if coordinate:
