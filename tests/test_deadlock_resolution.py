@@ -2,6 +2,9 @@
 deadlocks whose held arm's goal lies inside the volume, event by event, on the JAX simulator
 (through its trace) and on the NumPy oracle; then both simulators trial by trial on randomized
 pick-and-place trials of each strategy, with real OMPL escapes, the simulator fast-forwarding.
+Each strategy composes with `slow_hysteresis` (docs/model.md §6.11): a hand-solved crossing
+that only hysteresis lets a swap resolve, the bowl deadlock deferred under both, and the
+randomized trials under both.
 
 `BIVO_RESOLUTION_TRIALS` (default 60) sets the randomized trials per strategy; issue 36's check
 on 1000 trials each is
@@ -22,7 +25,7 @@ from bivo_jax.api import HostReplanner, build_pick_and_place
 from bivo_jax.batch import FAST_FORWARD, SimConfig
 from bivo_jax.core.types import DONE, MOVE, PAUSE, WAIT
 from bivo_jax.oracle import simulate_trial
-from bivo_jax.params import Params
+from bivo_jax.params import SLOW_HYSTERESES, Params
 from bivo_jax.runner import simulate, trace
 from bivo_jax.scene import DEFAULT_SCENE
 from bivo_jax.tasks import scripted_task, stack_tasks
@@ -38,6 +41,8 @@ WINDOW = 4000  # ticks: the longest horizon over which one prediction's outcome 
 # the randomized trials' schedule: quiet ticks fast-forwarded, four motion steps an iteration (as
 # on accelerators), so that the oracle checks the batch layer's shortcuts around the new rules too
 SCHEDULE = SimConfig(max_skip=FAST_FORWARD, ticks_per_iteration=4)
+# the randomized trials' settings: (deadlock_resolution, slow_hysteresis), each strategy under both
+SETTINGS = [(resolution, hysteresis) for hysteresis in SLOW_HYSTERESES for resolution in ("swap", "defer")]
 
 
 class Recorder:
@@ -134,23 +139,70 @@ def test_swap_replans_the_stopped_arm_while_the_held_arm_waits():
     assert row["collisions_arm_arm"] == 0
 
 
+# A crossing that hysteresis decides (docs/model.md §6.1). Without it, the first re-check (tick
+# 527, after the velocity reset of tick 526) hands the slowing to arm 2, and the deadlock stops
+# arm 2, whose own goal lies in the box at arm 1: the swap is refused. With `encounter` every
+# re-check slows arm 1 again, the deadlock stops arm 1, and the swap resolves it.
+HANDOVER = [[np.array([[-0.125, -0.008, 0.1], [0.041, 0.039, 0.1]])],
+            [np.array([[0.041, 0.116, 0.1], [-0.051, -0.03, 0.1]])]]
+
+
+def slowed(o, until):
+    """The arms the oracle's predictions slowed up to tick `until`, in order."""
+    return [e[2] for e in o.events if e[1] == "slow" and e[0] <= until]
+
+
+def test_swap_composes_with_hysteresis():
+    task = scripted_task(HANDOVER, P.tau)
+    swap = P.replace(deadlock_resolution="swap")
+    rule = simulate_trial(task, swap, HostReplanner(DEFAULT_SCENE, swap, seed=0))
+    (t_rule, _, stopped_rule), (_, _, swapped_rule) = deadlock_events(rule)
+    assert slowed(rule, 527) == [0, 1] and stopped_rule == swapped_rule == 1
+    assert (rule.status, rule.end_tick, rule.unresolved_deadlocks) == (st.UNRESOLVED_DEADLOCK, t_rule + 1, 1)
+    enc = P.replace(slow_hysteresis="encounter")
+    thesis = simulate_trial(task, enc, HostReplanner(DEFAULT_SCENE, enc, seed=0))
+    (t_dl, _, stopped), = deadlock_events(thesis)
+    assert stopped == 0 and set(slowed(thesis, t_dl)) == {0} and len(slowed(thesis, t_dl)) > 2
+    assert (thesis.status, thesis.end_tick) == (st.UNRESOLVED_DEADLOCK, t_dl + 1)
+    p = enc.replace(deadlock_resolution="swap")
+    row, tr, asked, o = run_both(task, p)  # the simulator and the oracle agree throughout
+    held = 1 - stopped
+    assert deadlock_events(o) == [(t_dl, "deadlock", stopped), (t_dl, "swap", stopped)]
+    assert slowed(o, t_dl) == slowed(thesis, t_dl)
+    (req, path), = asked
+    assert req.arm == stopped and path is not None
+    np.testing.assert_allclose(req.goal, HANDOVER[stopped][0][-1], atol=1e-12)
+    # the held arm waits until the swapped leg ends, then goes on
+    k = t_dl + 1
+    phase = tr["phase"]
+    t_end = k + int(np.argmax(phase[k:, stopped] != MOVE))
+    assert t_end > k and np.all(phase[k:t_end, held] == WAIT)
+    assert tuple(phase[t_end]) == tuple(np.roll([DONE, MOVE], stopped))
+    assert row["status"] == st.OK and (row["path_recalculations"], row["unresolved_deadlocks"]) == (1, 0)
+
+
 # ---- the default scene's goal-in-volume deadlock (seed 0, trial 0) -------------------------
 
 
-@pytest.fixture(scope="module")
-def bowl_deadlock():
-    """Trial 0 of seed 0 under the thesis' rule: it ends at its first deadlock, at the bowl,
-    the held arm's object inside the volume at the stopped arm (docs/model.md §6.11):
-    (the task, the deadlock's tick, the stopped arm, both arms' positions, the held arm's goal)."""
+def thesis_bowl_deadlock(base):
+    """Trial 0 of seed 0 under the thesis' rule (and `base`'s other parameters): it ends at its
+    first deadlock, at the bowl, the held arm's object inside the volume at the stopped arm
+    (docs/model.md §6.11): (the task, the deadlock's tick, the stopped arm, both arms'
+    positions, the held arm's goal)."""
     task = straight_pick_and_place(0)
-    rec = Recorder(HostReplanner(DEFAULT_SCENE, P, seed=0))
-    o = simulate_trial(task, P, rec, trace=True)
+    rec = Recorder(HostReplanner(DEFAULT_SCENE, base, seed=0))
+    o = simulate_trial(task, base, rec, trace=True)
     (t_dl, _, stopped), = deadlock_events(o)
     (req, path), = rec.asked
     assert (o.status, o.end_tick, path) == (st.UNRESOLVED_DEADLOCK, t_dl + 1, None)
     assert req.arm == 1 - stopped and in_box(req.goal, req.center)
     pos = np.stack([req.start, req.center][:: 1 if stopped else -1])  # where the arms stand after the tick
     return task, t_dl, stopped, pos, req.goal
+
+
+@pytest.fixture(scope="module")
+def bowl_deadlock():
+    return thesis_bowl_deadlock(P)
 
 
 def grabs(tr, objects):
@@ -163,10 +215,12 @@ def grabs(tr, objects):
     return out
 
 
-def test_defer_gives_the_object_up_for_the_nearest_outside_the_volume(bowl_deadlock):
-    task, t_dl, stopped, pos, goal = bowl_deadlock
+@pytest.mark.parametrize("hysteresis", SLOW_HYSTERESES)
+def test_defer_gives_the_object_up_for_the_nearest_outside_the_volume(bowl_deadlock, hysteresis):
+    base = P.replace(slow_hysteresis=hysteresis)
+    task, t_dl, stopped, pos, goal = bowl_deadlock if base == P else thesis_bowl_deadlock(base)
     held, objects = 1 - stopped, task.objects
-    p = P.replace(deadlock_resolution="defer")
+    p = base.replace(deadlock_resolution="defer")
     row, tr, asked, o = run_both(task, p)
     np.testing.assert_allclose(tr["pos"][t_dl + 1], pos, atol=1e-12)  # the thesis' deadlock, as it was
     (deferred,) = np.nonzero(np.all(objects == goal, axis=1))[0]
@@ -193,7 +247,7 @@ def test_swap_does_not_help_at_the_bowl(bowl_deadlock, agreement):
     volume at the held arm, so the swap is refused, and the trial ends unresolved where the
     thesis' does, on both simulators (trial 0 of the randomized swap trials)."""
     task, t_dl, stopped, pos, _ = bowl_deadlock
-    runs = agreement[0]["swap"]
+    runs = agreement[0][("swap", "off")]
     assert runs["events"][0] == [(t_dl, "deadlock", stopped), (t_dl, "swap", stopped)]
     for asked in (runs["sim_asked"][0], runs["oracle_asked"][0]):
         (arm, goal, center, answered), = asked
@@ -233,9 +287,14 @@ def _asked(rec):
     return by_trial
 
 
+def _params(setting):
+    resolution, hysteresis = setting
+    return P.replace(deadlock_resolution=resolution, slow_hysteresis=hysteresis)
+
+
 def _oracle_part(args):
     setting, idx, cache_dir = args
-    p = P.replace(deadlock_resolution=setting)
+    p = _params(setting)
     tasks = _tasks()
     out = []
     for i in idx:
@@ -247,17 +306,17 @@ def _oracle_part(args):
 
 @pytest.fixture(scope="module")
 def agreement(tmp_path_factory):
-    """For each strategy: the simulator's and the oracle's rows of the randomized trials, the
-    oracle's deadlock events, and each one's requests (arm, goal, centre, answered) by trial."""
+    """For each setting (strategy, hysteresis): the simulator's and the oracle's rows of the
+    randomized trials, the oracle's deadlock events, and each one's requests (arm, goal, centre,
+    answered) by trial."""
     cache_dir = str(tmp_path_factory.mktemp("plans"))
-    settings = ("swap", "defer")
-    jobs = [(s, list(range(k, TRIALS, 2)), cache_dir) for s in settings for k in (0, 1)]
+    jobs = [(s, list(range(k, TRIALS, 2)), cache_dir) for s in SETTINGS for k in (0, 1)]
     with mp.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
         parts = pool.map(_oracle_part, jobs)
     tasks = _tasks()
     out = {}
-    for s in settings:
-        p = P.replace(deadlock_resolution=s)
+    for s in SETTINGS:
+        p = _params(s)
         rec = _replanner(p, cache_dir)
         fin = simulate(stack_tasks(tasks, 32), p, obstacles=DEFAULT_SCENE.obstacles, replanner=rec,
                        precision="float64", cfg=SCHEDULE)
@@ -274,14 +333,14 @@ def agreement(tmp_path_factory):
     return out, tasks
 
 
-@pytest.mark.parametrize("setting", ["swap", "defer"])
+@pytest.mark.parametrize("setting", SETTINGS, ids="-".join)
 def test_simulator_matches_the_oracle_trial_by_trial(agreement, setting, tmp_path):
     """At least 99 % of the trials agree exactly (every counter, status and end tick) and ask the
     planner the same questions; a trial that differs first diverges after a comparison the
     oracle logged as within rounding of its threshold (as tests/test_oracle_agreement.py)."""
     out, tasks = agreement
-    runs = out[setting]
-    p = P.replace(deadlock_resolution=setting)
+    runs, (resolution, _) = out[setting], setting
+    p = _params(setting)
     differing = [i for i in range(TRIALS) if list(runs["sim"][i]) != list(runs["oracle"][i])]
     print(f"{setting}: {len(differing)} of {TRIALS} trials differ {differing}")  # shown with -s
     assert len(differing) <= 0.01 * TRIALS, f"{len(differing)} of {TRIALS} trials differ: {differing}"
@@ -295,8 +354,8 @@ def test_simulator_matches_the_oracle_trial_by_trial(agreement, setting, tmp_pat
         t_div, o = first_divergence(tasks[i], p, _replanner(p, str(tmp_path)), i, "float64")
         assert [e for e in o.near_boundary if t_div - WINDOW <= e[0] <= t_div], f"trial {i} diverges at {t_div}"
     # not vacuous: the strategy acted, and resolved deadlocks the thesis leaves unresolved
-    acted = sum(1 for ev in runs["events"].values() for e in ev if e[1] == setting)
+    acted = sum(1 for ev in runs["events"].values() for e in ev if e[1] == resolution)
     assert acted >= 0.1 * TRIALS
-    if setting == "defer":
+    if resolution == "defer":
         unresolved = runs["sim"][:, FIELDS.index("unresolved_deadlocks")]
         assert unresolved.mean() < 0.1
