@@ -32,6 +32,7 @@ from .tasks import (
     KIND_SCRIPTED,
     KIND_TO_BOWL,
     KIND_TO_HOME,
+    KIND_TO_OBJECT,
     PICK_AND_PLACE,
     TrialTask,
     clean_polyline,
@@ -49,6 +50,7 @@ GROWTH_TOL = 1e-9  # m per tick: "departing" arms separate faster than this (doc
 NEAR = 2e-5
 
 MOVE, PAUSE, DONE = 0, 1, 2
+WAIT = 3  # mid-leg, standing until the other arm's swapped leg ends (docs/model.md §6.11)
 FREE, ADJUSTED = 0, 1
 
 
@@ -212,19 +214,7 @@ class Oracle:
             return int(task.script_legs[a, arm.script_step])
         if arm.carrying >= 0:  # grabbed: take it to the bowl
             return leg_object_to_bowl(arm.carrying, n)
-        # claim the nearest unclaimed object by Euclidean distance (the reference code multiplies vectors: a bug)
-        best, best_d, second = -1, math.inf, math.inf
-        for j in range(n):
-            if not self.model.oracle.claimable(self, a, j):
-                continue
-            if not self.claimed[j]:
-                d = math.dist(arm.pos, tuple(task.objects[j]))
-                if d < best_d:
-                    best, best_d, second = j, d, best_d
-                elif d < second:
-                    second = d
-        if math.isfinite(second):
-            self.near("claim", t, best_d, second, 1.0)
+        best = self.nearest_object(a, t)
         at_home = arm.leg < 0 or task.leg_kind(arm.leg) == KIND_TO_HOME
         if self.model.claims_only_at_home and not at_home:
             best = -1  # after a drop it goes home first
@@ -233,6 +223,24 @@ class Oracle:
         self.claimed[best] = True
         arm.carrying = best
         return leg_home_to_object(a, best, n) if at_home else leg_bowl_to_object(best, n)
+
+    def nearest_object(self, a: int, t: int, excluded=lambda j: False) -> int:
+        """The object arm a claims from where it stands (docs/model.md §3): the nearest unclaimed
+        one by Euclidean distance (the reference code multiplies vectors: a bug) that the model
+        lets it claim and that is not `excluded`; -1 if none."""
+        arm, task = self.arms[a], self.task
+        best, best_d, second = -1, math.inf, math.inf
+        for j in range(len(task.objects)):
+            if self.claimed[j] or not self.model.oracle.claimable(self, a, j) or excluded(j):
+                continue
+            d = math.dist(arm.pos, tuple(task.objects[j]))
+            if d < best_d:
+                best, best_d, second = j, d, best_d
+            elif d < second:
+                second = d
+        if math.isfinite(second):
+            self.near("claim", t, best_d, second, 1.0)
+        return best
 
     def begin_next(self, a: int, t: int):
         arm = self.arms[a]
@@ -273,6 +281,8 @@ class Oracle:
     def end_leg(self, a: int, t: int):
         arm = self.arms[a]
         kind = self.task.leg_kind(arm.leg)
+        if self.arms[1 - a].phase == WAIT:
+            self.arms[1 - a].phase = MOVE  # the swapped leg ended: the arm that waited goes on (§6.11)
         if self.episode_arm == a:
             self.episode_arm = -1  # the slowed arm's leg ended: its episode ends
         if self.slow == a:
@@ -569,14 +579,14 @@ class Oracle:
         self.deadlock_ticks = 0
         p, arms = self.p, self.arms
         stopped = 0 if arms[0].estop else 1
-        mover = 1 - stopped
         if self.episode_arm >= 0:
             self.r.velocity_adjustments -= 1  # episodes ending in a deadlock are not counted (thesis 4.1.1)
             self.episode_arm = -1
         self.r.events.append((t, "deadlock", stopped))
-        center = np.array(arms[stopped].pos)
+        mover, goal = self.resolve(stopped, t)
+        center = np.array(arms[1 - mover].pos)  # the volume is always at the other arm
         self.temp_obstacle = (center, p.deadlock_shape, p.deadlock_box)
-        req = ReplanRequest("deadlock", mover, np.array(arms[mover].pos), np.array(arms[mover].goal()), center,
+        req = ReplanRequest("deadlock", mover, np.array(arms[mover].pos), np.array(goal), center,
                             p.deadlock_shape, p.deadlock_box, p.deadlock_escape, self.n_replans, self.trial)
         path = self.ask_host(req)
         if path is None:
@@ -586,6 +596,41 @@ class Oracle:
         self.set_path(mover, path)
         self.r.path_recalculations += 1
         self.pending = True  # trigger (d)
+
+    def in_volume(self, point, center, t: int) -> bool:
+        """Strictly inside the temporary volume at `center` (the planner's test)."""
+        p = self.p
+        if p.deadlock_shape == "sphere":
+            size = math.dist(point, center)
+        else:
+            size = max(abs(a - b) for a, b in zip(point, center))
+        self.near("volume", t, size, p.deadlock_box, p.deadlock_box)
+        return size < p.deadlock_box
+
+    def resolve(self, stopped: int, t: int):
+        """docs/model.md §6.11 `deadlock_resolution`: the arm a deadlock replans, and its goal."""
+        p, arms, held = self.p, self.arms, 1 - stopped
+        goal = arms[held].goal()
+        if p.deadlock_resolution == "thesis" or not self.in_volume(goal, arms[stopped].pos, t):
+            return held, goal  # the held arm goes around the stopped one
+        if p.deadlock_resolution == "swap":  # the stopped arm goes around the held one, which waits
+            self.r.events.append((t, "swap", stopped))
+            arms[held].phase = WAIT
+            return stopped, arms[stopped].goal()
+        # defer: the held arm, on its way to an object, takes the nearest other one outside the volume
+        arm, task = arms[held], self.task
+        if task.mode != PICK_AND_PLACE or task.leg_kind(arm.leg) != KIND_TO_OBJECT:
+            return held, goal
+        n, center = len(task.objects), arms[stopped].pos
+        best = self.nearest_object(held, t, excluded=lambda j: self.in_volume(tuple(task.objects[j]), center, t))
+        if best < 0:
+            return held, goal
+        self.r.events.append((t, "defer", held, arm.carrying, best))
+        self.claimed[arm.carrying], self.claimed[best] = False, True
+        from_home = arm.leg < 2 * n
+        arm.carrying = best
+        arm.leg = leg_home_to_object(held, best, n) if from_home else leg_bowl_to_object(best, n)
+        return held, tuple(float(c) for c in task.objects[best])
 
     def run(self) -> OracleResult:
         trace = []

@@ -4,6 +4,7 @@ then trial completion and timeout.
 | function        | what it does                                                          |
 |-----------------|-----------------------------------------------------------------------|
 | `bookkeeping`   | the stage, arm by arm in order (one loop body with a traced arm index) |
+| `nearest_object`| the object an arm claims (also a deferring arm's next, `deadlock`)    |
 
 The coordination model acts through its hooks (`coordination.CoordinationModel`).
 """
@@ -16,13 +17,28 @@ import jax.numpy as jnp
 from .. import status as st
 from ..tasks import KIND_TO_BOWL, KIND_TO_HOME, PICK_AND_PLACE
 from .geometry import dist
-from .state import anchor, finish, set_row
+from .state import anchor, finish, other, pick, set_row
 from .coordination import CoordinationModel
 from .structure import Structure
-from .types import ARRIVAL_TOL, DONE, MOVE, PAUSE, SimParams, State, Task
+from .types import ARRIVAL_TOL, DONE, MOVE, PAUSE, WAIT, SimParams, State, Task
 
 
 # ---- (1) bookkeeping ----------------------------------------------------------------
+
+
+def nearest_object(task: Task, st_: State, a: int | jax.Array, model: CoordinationModel,
+                   excluded=None) -> tuple[jax.Array, jax.Array]:
+    """The object arm a claims from where it stands (docs/model.md §3): the nearest
+    unclaimed one by Euclidean distance (ties: the lowest index) that the model lets it
+    claim and that is not `excluded` ((N,) bool); and whether there is one."""
+    d_obj = dist(task.objects, st_.arm.pos[a][None, :])
+    d_obj = jnp.where(st_.trial.claimed, jnp.inf, d_obj)
+    if model.claimable is not None:
+        d_obj = jnp.where(model.claimable(task, a), d_obj, jnp.inf)
+    if excluded is not None:
+        d_obj = jnp.where(excluded, jnp.inf, d_obj)
+    best = jnp.argmin(d_obj).astype(jnp.int32)
+    return best, jnp.isfinite(d_obj[best])
 
 
 def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mode: int,
@@ -47,6 +63,9 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
         sched=st_.sched.replace(pending=st_.sched.pending | arrived),
     )
     st_ = anchor(st_, a, arrived)
+    if sp.deadlock_resolution == "swap":  # a swapped leg ends: the arm that waited for it goes on (§6.11)
+        waited = arrived & (pick(st_.arm.phase, other(a)) == WAIT)
+        st_ = st_.replace(arm=st_.arm.replace(phase=set_row(st_.arm.phase, other(a), MOVE, waited)))
     kind = st_.arm.kind[a]
     if mode == PICK_AND_PLACE:
         # a model's cycles may end at home, where the arm waits for its next turn
@@ -74,12 +93,7 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
             st_ = model.on_drop_end(st_, a, dropped)
         if model.start_blocked is not None:
             begin = begin & ~model.start_blocked(st_)[a]
-        d_obj = dist(task.objects, st_.arm.pos[a][None, :])
-        d_obj = jnp.where(st_.trial.claimed, jnp.inf, d_obj)
-        if model.claimable is not None:
-            d_obj = jnp.where(model.claimable(task, a), d_obj, jnp.inf)
-        best = jnp.argmin(d_obj).astype(jnp.int32)
-        have = jnp.isfinite(d_obj[best])
+        best, have = nearest_object(task, st_, a, model)
         at_home = (st_.arm.leg[a] < 0) | (st_.arm.kind[a] == KIND_TO_HOME)
         if model.claims_only_at_home:
             have = have & at_home  # after a drop it goes home first
