@@ -613,24 +613,33 @@ class Oracle:
         goal = arms[held].goal()
         if p.deadlock_resolution == "thesis" or not self.in_volume(goal, arms[stopped].pos, t):
             return held, goal  # the held arm goes around the stopped one
-        if p.deadlock_resolution == "swap":  # the stopped arm goes around the held one, which waits
-            self.r.events.append((t, "swap", stopped))
-            arms[held].phase = WAIT
-            return stopped, arms[stopped].goal()
-        # defer: the held arm, on its way to an object, takes the nearest other one outside the volume
-        arm, task = arms[held], self.task
+        if p.deadlock_resolution in ("defer", "defer_swap"):
+            new_goal = self.defer(held, stopped, t)
+            if new_goal is not None:
+                return held, new_goal
+            if p.deadlock_resolution == "defer":
+                return held, goal
+        # swap (and defer_swap where nothing was deferred): the stopped arm goes around the held one, which waits
+        self.r.events.append((t, "swap", stopped))
+        arms[held].phase = WAIT
+        return stopped, arms[stopped].goal()
+
+    def defer(self, held: int, stopped: int, t: int):
+        """docs/model.md §6.11 `defer`: the held arm, on its way to an object, takes the nearest other
+        one outside the volume at the stopped arm; its goal, or None where nothing is deferred."""
+        arm, task = self.arms[held], self.task
         if task.mode != PICK_AND_PLACE or task.leg_kind(arm.leg) != KIND_TO_OBJECT:
-            return held, goal
-        n, center = len(task.objects), arms[stopped].pos
+            return None
+        n, center = len(task.objects), self.arms[stopped].pos
         best = self.nearest_object(held, t, excluded=lambda j: self.in_volume(tuple(task.objects[j]), center, t))
         if best < 0:
-            return held, goal
+            return None
         self.r.events.append((t, "defer", held, arm.carrying, best))
         self.claimed[arm.carrying], self.claimed[best] = False, True
         from_home = arm.leg < 2 * n
         arm.carrying = best
         arm.leg = leg_home_to_object(held, best, n) if from_home else leg_bowl_to_object(best, n)
-        return held, tuple(float(c) for c in task.objects[best])
+        return tuple(float(c) for c in task.objects[best])
 
     def run(self) -> OracleResult:
         trace = []

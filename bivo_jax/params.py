@@ -25,9 +25,10 @@ from typing import Any, Mapping
 RESET_POINTS = ("first", "last")
 SLOW_HYSTERESES = ("off", "encounter")  # docs/model.md §6.1
 DEADLOCK_SHAPES = ("box", "sphere")
-DEADLOCK_ESCAPES = ("retreat", "none")
-# docs/model.md §6.11: the thesis' rule, then the two that resolve a goal inside the volume
-DEADLOCK_RESOLUTIONS = ("thesis", "swap", "defer")
+DEADLOCK_ESCAPES = ("retreat", "retreat_up", "none")  # docs/model.md §6.11
+# docs/model.md §6.11: the thesis' rule, then those that resolve a goal inside the volume
+DEADLOCK_RESOLUTIONS = ("thesis", "swap", "defer", "defer_swap")
+SWAPPING_RESOLUTIONS = ("swap", "defer_swap")  # those in which a held arm may WAIT for a swapped leg
 
 
 MAX_OBJECTS = 20  # n_objects at most (`Params.validate`)

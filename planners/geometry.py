@@ -315,15 +315,20 @@ def ray_exit_sphere(origin, direction, center, radius) -> float:
     return max(-q + math.sqrt(max(q * q - k, 0.0)), 0.0)
 
 
-def retreat_point(start, avoid_point, shape: str, half_extent: float, margin: float = RETREAT_MARGIN) -> np.ndarray:
-    """The docs/model.md §6 retreat target: straight away from `avoid_point`, `margin` beyond the exit.
+def retreat_point(start, avoid_point, shape: str, half_extent: float, margin: float = RETREAT_MARGIN,
+                  upward: bool = False) -> np.ndarray:
+    """The docs/model.md §6.11 retreat target: straight away from `avoid_point`, `margin` beyond the exit.
 
     The direction is start - avoid_point; when the two coincide there is no
     "away", so +z is used (fixed and deterministic; up is also away from the
-    table).
+    table). `upward` (the `retreat_up` escape): the direction's downward (-z)
+    component is dropped first, so the retreat never heads for the table; +z
+    where nothing remains.
     """
     s = np.asarray(start, dtype=float)
     v = s - np.asarray(avoid_point, dtype=float)
+    if upward:
+        v[2] = max(v[2], 0.0)
     n = float(np.linalg.norm(v))
     d = v / n if n > 0.0 else np.array([0.0, 0.0, 1.0])
     if shape == "box":

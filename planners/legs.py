@@ -7,7 +7,8 @@
   `escape="retreat"` the fast arm, which is normally inside that volume,
   first retreats straight away from the stopped arm to 5 mm beyond the
   volume's surface, then follows a plan from there to its goal around the
-  static obstacles and the volume. With `escape="none"` (thesis-literal) the
+  static obstacles and the volume; `escape="retreat_up"` likewise, the retreat's
+  downward component dropped (it never heads for the table). With `escape="none"` (thesis-literal) the
   plan starts at the current position, so a start inside the volume fails.
 * `plan_around_sphere`: the replan around a DONE arm, the same procedure with
   a sphere whose radius the caller chooses.
@@ -36,7 +37,7 @@ from planners.geometry import (
 )
 from planners.settings import PlannerSettings, PlanResult, failure
 
-ESCAPES = ("retreat", "none")
+ESCAPES = ("retreat", "retreat_up", "none")
 TEMP_SHAPES = ("box", "sphere")
 
 # Failures that another seed can change; every other failure is a property of
@@ -169,8 +170,8 @@ def plan_escape(
       avoid_point: (3,) centre of the temporary volume (the stopped arm), m.
       temp_shape: "box" (half-extent b on every axis) or "sphere" (radius b).
       half_extent: b, m.
-      escape: "retreat" or "none" (see the module docstring). The retreat is
-        made only when the start is inside the volume.
+      escape: "retreat", "retreat_up" or "none" (see the module docstring). The
+        retreat is made only when the start is inside the volume.
       obstacles: the static obstacles (earlier temporary volumes are not
         obstacles).
       bounds_low, bounds_high: (3,) planning volume, m.
@@ -208,8 +209,8 @@ def plan_escape(
         # Thesis-literal: OMPL would reject the start; say why without asking it.
         return failure("invalid_start", f"start {s.tolist()} lies inside the temporary {temp_shape} "
                                         f"(escape='none')", tries=1)
-    if escape == "retreat" and start_inside:
-        r = retreat_point(s, c, temp_shape, half_extent)
+    if escape != "none" and start_inside:
+        r = retreat_point(s, c, temp_shape, half_extent, upward=escape == "retreat_up")
         packed = pack_obstacles(static, settings.clearance)
         a, b = tuple(s.tolist()), tuple(r.tolist())
         if not (point_in_bounds(*b, tuple(lo.tolist()), tuple(hi.tolist())) and segment_free_packed(a, b, packed)):

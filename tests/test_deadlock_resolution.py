@@ -42,7 +42,7 @@ WINDOW = 4000  # ticks: the longest horizon over which one prediction's outcome 
 # on accelerators), so that the oracle checks the batch layer's shortcuts around the new rules too
 SCHEDULE = SimConfig(max_skip=FAST_FORWARD, ticks_per_iteration=4)
 # the randomized trials' settings: (deadlock_resolution, slow_hysteresis), each strategy under both
-SETTINGS = [(resolution, hysteresis) for hysteresis in SLOW_HYSTERESES for resolution in ("swap", "defer")]
+SETTINGS = [(resolution, hysteresis) for hysteresis in SLOW_HYSTERESES for resolution in ("swap", "defer", "defer_swap")]
 
 
 class Recorder:
@@ -261,6 +261,42 @@ def test_swap_does_not_help_at_the_bowl(bowl_deadlock, agreement):
         assert (status, end_tick, unresolved) == (st.UNRESOLVED_DEADLOCK, t_dl + 1, 1)
 
 
+# ---- defer_swap: defer where it can, swap elsewhere ---------------------------------------
+
+
+def _same_run(a, b):
+    """Two runs of `run_both` that are one run: rows, trajectories, requests and answers."""
+    (row_a, tr_a, asked_a, o_a), (row_b, tr_b, asked_b, o_b) = a, b
+    assert row_a == row_b
+    np.testing.assert_array_equal(tr_a["pos"], tr_b["pos"])
+    np.testing.assert_array_equal(tr_a["phase"], tr_b["phase"])
+    assert [(r.arm, r.goal.tolist(), r.center.tolist(), path is None) for r, path in asked_a] == \
+        [(r.arm, r.goal.tolist(), r.center.tolist(), path is None) for r, path in asked_b]
+    assert deadlock_events(o_a) == deadlock_events(o_b)
+
+
+def test_defer_swap_defers_at_the_bowl(bowl_deadlock):
+    """The held arm is on its way to an object with another outside the volume: `defer_swap`
+    defers, event by event as `defer` (and the trial ends ok, where `swap`'s is refused)."""
+    task, t_dl, stopped, _, _ = bowl_deadlock
+    runs = {r: run_both(task, P.replace(deadlock_resolution=r)) for r in ("defer", "defer_swap")}
+    _same_run(runs["defer"], runs["defer_swap"])
+    assert deadlock_events(runs["defer_swap"][3])[1][:2] == (t_dl, "defer")
+    assert runs["defer_swap"][0]["status"] == st.OK
+
+
+@pytest.mark.parametrize("scene,hysteresis", [(CROSSING, "off"), (HANDOVER, "encounter")])
+def test_defer_swap_swaps_where_nothing_is_deferred(scene, hysteresis):
+    """Scripted legs have no object to defer to: `defer_swap` swaps, event by event as `swap`
+    (the two hand-solved swaps above), where `defer` leaves the thesis' unresolved deadlock."""
+    base, task = P.replace(slow_hysteresis=hysteresis), scripted_task(scene, P.tau)
+    runs = {r: run_both(task, base.replace(deadlock_resolution=r)) for r in ("swap", "defer_swap", "defer")}
+    _same_run(runs["swap"], runs["defer_swap"])
+    assert [e[1] for e in deadlock_events(runs["defer_swap"][3])] == ["deadlock", "swap"]
+    assert runs["defer_swap"][0]["status"] == st.OK
+    assert runs["defer"][0]["status"] == st.UNRESOLVED_DEADLOCK
+
+
 # ---- randomized: the simulator against the oracle, trial by trial --------------------------
 
 
@@ -354,8 +390,9 @@ def test_simulator_matches_the_oracle_trial_by_trial(agreement, setting, tmp_pat
         t_div, o = first_divergence(tasks[i], p, _replanner(p, str(tmp_path)), i, "float64")
         assert [e for e in o.near_boundary if t_div - WINDOW <= e[0] <= t_div], f"trial {i} diverges at {t_div}"
     # not vacuous: the strategy acted, and resolved deadlocks the thesis leaves unresolved
-    acted = sum(1 for ev in runs["events"].values() for e in ev if e[1] == resolution)
+    acts = ("swap", "defer") if resolution == "defer_swap" else (resolution,)
+    acted = sum(1 for ev in runs["events"].values() for e in ev if e[1] in acts)
     assert acted >= 0.1 * TRIALS
-    if resolution == "defer":
+    if resolution in ("defer", "defer_swap"):
         unresolved = runs["sim"][:, FIELDS.index("unresolved_deadlocks")]
         assert unresolved.mean() < 0.1

@@ -8,6 +8,7 @@ checked independently with the exact `segment_free` test.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import subprocess
 import sys
@@ -428,6 +429,40 @@ def test_retreat_into_a_static_obstacle_is_retreat_blocked(no_ompl):
     behind = Box((0.05, 0.0, 0.20), (0.005, 0.05, 0.05))  # across the retreat ray (+x)
     res = plan_escape((0.03, 0.0, 0.20), (0.0, 0.0, 0.35), AVOID, "box", B, "retreat", [behind], LO, HI)
     assert res.status == "retreat_blocked"
+
+
+# An arm held just above the table beside a stopped arm above it (the default scene's bowl,
+# the shape of the deadlocks `retreat` leaves unresolved: docs/model.md §6.11): straight away
+# from the stopped arm heads into the table; `retreat_up` drops that downward component.
+LOW_START, HIGH_AVOID, BOWL = (-0.007, -0.008, 0.043), (-0.026, -0.024, 0.059), (-0.1, 0.0, 0.08)
+
+
+def test_retreat_towards_the_table_is_blocked_and_retreat_up_levels_it():
+    blocked = plan_escape(LOW_START, BOWL, HIGH_AVOID, "box", B, "retreat", [TABLE], LO, HI, FAST, seed=3)
+    assert blocked.status == "retreat_blocked"
+    res = plan_escape(LOW_START, BOWL, HIGH_AVOID, "box", B, "retreat_up", [TABLE], LO, HI, FAST, seed=3)
+    assert res.ok, res.message
+    # by hand: away = (0.019, 0.016, -0.016) -> level (0.019, 0.016, 0) / 0.02484; the ray
+    # leaves the box through x = -0.026 + 0.06 (t = 0.041 / 0.7649 = 0.0536 m; y's face is
+    # 0.0683 m away), and the retreat point lies 5 mm beyond, at the start's height
+    d = np.array([0.019, 0.016, 0.0]) / math.hypot(0.019, 0.016)
+    t = (HIGH_AVOID[0] + B - LOW_START[0]) / d[0]
+    np.testing.assert_allclose(res.path[1], np.add(LOW_START, (t + 0.005) * d), atol=1e-12)
+    assert res.path[1][2] == LOW_START[2] and res.path[1][0] == pytest.approx(HIGH_AVOID[0] + B + 0.005 * d[0])
+    assert np.array_equal(res.path[0], LOW_START) and np.array_equal(res.path[-1], BOWL)
+    for a, b in zip(res.path[1:-1], res.path[2:]):
+        assert segment_free(a, b, [TABLE, Box(HIGH_AVOID, (B, B, B))])
+
+
+@pytest.mark.parametrize("start", [(0.03, 0.0, 0.25), (0.0, 0.0, 0.20)])
+def test_retreat_up_is_retreat_where_away_is_not_downward(start):
+    """Away from the stopped arm and upward (or level), or from its centre (straight up), the
+    two escapes make the same retreat."""
+    goal = (0.15, 0.0, 0.30)
+    a = plan_escape(start, goal, AVOID, "box", B, "retreat", [TABLE], LO, HI, FAST, seed=1)
+    b = plan_escape(start, goal, AVOID, "box", B, "retreat_up", [TABLE], LO, HI, FAST, seed=1)
+    assert a.ok and b.ok
+    np.testing.assert_array_equal(a.path, b.path)
 
 
 def test_plan_around_done_arm_sphere():

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import status as st
+from ..params import SWAPPING_RESOLUTIONS
 from ..tasks import KIND_TO_BOWL, KIND_TO_HOME, PICK_AND_PLACE
 from .geometry import dist
 from .state import anchor, finish, other, pick, set_row
@@ -63,7 +64,7 @@ def _bookkeep_arm(st_: State, a: int | jax.Array, task: Task, sp: SimParams, mod
         sched=st_.sched.replace(pending=st_.sched.pending | arrived),
     )
     st_ = anchor(st_, a, arrived)
-    if sp.deadlock_resolution == "swap":  # a swapped leg ends: the arm that waited for it goes on (§6.11)
+    if sp.deadlock_resolution in SWAPPING_RESOLUTIONS:  # a swapped leg ends: the arm that waited for it goes on (§6.11)
         waited = arrived & (pick(st_.arm.phase, other(a)) == WAIT)
         st_ = st_.replace(arm=st_.arm.replace(phase=set_row(st_.arm.phase, other(a), MOVE, waited)))
     kind = st_.arm.kind[a]

@@ -3,14 +3,15 @@
 | function    | what it does                                                              |
 |-------------|---------------------------------------------------------------------------|
 | `in_volume` | whether points lie strictly inside the temporary volume at a centre       |
-| `resolve`   | a deadlock's request where the held arm's goal is in the volume: swap, defer |
+| `resolve`   | a deadlock's request where the held arm's goal is in the volume: swap, defer, defer_swap |
 
 Step (8) (`advance`) declares the deadlock and suspends the trial with the thesis' request:
 replan the held arm around the volume at the stopped arm. `resolve` then changes that
 request where the held arm's goal lies inside the volume (the case the planner can only
 refuse): `swap` asks for the stopped arm instead, around a volume at the held arm, which
 waits meanwhile; `defer` moves the held arm's claim to another object and asks for a path
-to that one. Under "thesis" nothing of it is traced.
+to that one; `defer_swap` defers where it can and swaps elsewhere. Under "thesis" nothing
+of it is traced.
 """
 
 from __future__ import annotations
@@ -45,18 +46,17 @@ def resolve(structure: Structure, sp: SimParams, task: Task, st_: State, deadloc
     is until the stopped arm's new leg ends (`bookkeeping` releases it). defer
     (pick-and-place, the held arm on its way to an object): its claim moves to the nearest
     unclaimed object outside the volume, which becomes its goal; the deferred object is
-    unclaimed again. Elsewhere the request stays the thesis' (and the planner refuses a goal
-    inside the volume)."""
+    unclaimed again. defer_swap: defer where it can, swap elsewhere. Elsewhere the request
+    stays the thesis' (and the planner refuses a goal inside the volume)."""
     if sp.deadlock_resolution == "thesis":
         return st_
     held = other(stopped)
     center = pick(st_.arm.pos, stopped)
     blocked = deadlock & in_volume(pick(st_.arm.goal, held), center, sp)
-    if sp.deadlock_resolution == "swap":  # the held arm waits where it is until the swapped leg ends
-        return st_.replace(request=st_.request.replace(arm=jnp.where(blocked, stopped, st_.request.arm)),
-                           arm=st_.arm.replace(phase=set_row(st_.arm.phase, held, WAIT, blocked)))
+    if sp.deadlock_resolution == "swap":
+        return _swap(st_, blocked, stopped)
     if structure.mode != PICK_AND_PLACE:  # scripted legs have no other object to go to
-        return st_
+        return _swap(st_, blocked, stopped) if sp.deadlock_resolution == "defer_swap" else st_
     arm, n = st_.arm, task.objects.shape[0]
     nxt, have = nearest_object(task, st_, held, structure.model, excluded=in_volume(task.objects, center, sp))
     defer = blocked & (pick(arm.kind, held) == KIND_TO_OBJECT) & have
@@ -65,10 +65,20 @@ def resolve(structure: Structure, sp: SimParams, task: Task, st_: State, deadloc
     claimed = st_.trial.claimed
     # the same kind of leg to the new object: from home (legs 0 … 2N-1), or from the bowl
     new_leg = jnp.where(leg < 2 * n, leg_home_to_object(held, nxt, n), leg_bowl_to_object(nxt, n))
-    return st_.replace(
+    st_ = st_.replace(
         trial=st_.trial.replace(claimed=jnp.where(defer & (objects == old), False,
                                                   jnp.where(defer & (objects == nxt), True, claimed))),
         arm=arm.replace(carrying=set_row(arm.carrying, held, nxt, defer),
                         leg=set_row(arm.leg, held, new_leg, defer),
                         goal=set_row(arm.goal, held, task.objects[nxt], defer)),
     )
+    if sp.deadlock_resolution == "defer_swap":  # where nothing was deferred, the arms swap
+        st_ = _swap(st_, blocked & ~defer, stopped)
+    return st_
+
+
+def _swap(st_: State, swap: jax.Array, stopped: jax.Array) -> State:
+    """Where `swap`: the request replans the stopped arm, and the held arm WAITs where it is
+    until the stopped arm's new leg ends (`bookkeeping` releases it)."""
+    return st_.replace(request=st_.request.replace(arm=jnp.where(swap, stopped, st_.request.arm)),
+                       arm=st_.arm.replace(phase=set_row(st_.arm.phase, other(stopped), WAIT, swap)))
