@@ -2,7 +2,8 @@
 
     bivo run [--trials N] [--seed S] [--velocity-function {step,quadratic,natlog}]
              [--reset-point {first,last}] [--slow-hysteresis {off,encounter}]
-             [--deadlock-resolution {thesis,swap,defer}] [--objects N] [--out DIR]
+             [--deadlock-resolution {thesis,swap,defer,defer_swap}] [--preset {thesis,recommended}]
+             [--objects N] [--out DIR]
              [--config FILE.toml] [--workers N] [--batch-size N] [--devices N] [--no-progress]
 
 `bivo run` builds a `RunConfig` (config file, then command-line options on
@@ -46,7 +47,7 @@ from typing import Sequence
 from bivo_jax.config import RunConfig, load_config
 from bivo_jax.core.registry import VELOCITY_FUNCTIONS
 from bivo_jax.io import check_output_dir
-from bivo_jax.params import DEADLOCK_RESOLUTIONS, MAX_OBJECTS, RESET_POINTS, SLOW_HYSTERESES
+from bivo_jax.params import DEADLOCK_RESOLUTIONS, MAX_OBJECTS, PRESETS, RESET_POINTS, SLOW_HYSTERESES
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -69,8 +70,11 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="keep the slowed arm while its encounter continues (default off)")
     run.add_argument("--deadlock-resolution", choices=DEADLOCK_RESOLUTIONS,
                      help="a deadlock whose held arm's goal lies inside the volume: unresolved (thesis), the "
-                          "stopped arm replanned (swap), the object deferred (defer); docs/model.md §6.11; "
-                          "default thesis")
+                          "stopped arm replanned (swap), the object deferred (defer), defer where it can and "
+                          "swap elsewhere (defer_swap); docs/model.md §6.11; default thesis")
+    run.add_argument("--preset", choices=tuple(PRESETS),
+                     help="named parameter values under the config file's and these options (docs/model.md "
+                          "§6.13): thesis (the defaults) or recommended")
     run.add_argument("--objects", type=int, metavar="N", help=f"objects per trial, 1 to {MAX_OBJECTS} (default 6)")
     run.add_argument("--out", metavar="DIR", help="output directory (default runs/latest)")
     run.add_argument("--config", metavar="FILE.toml", help="TOML config file")
@@ -123,6 +127,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
             "slow_hysteresis": args.slow_hysteresis,
             "deadlock_resolution": args.deadlock_resolution,
             "n_objects": args.objects,
+            "preset": args.preset,
         },
         run={
             "n_trials": args.trials,

@@ -30,7 +30,7 @@ from typing import Any, Mapping
 
 from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.io import load_toml
-from bivo_jax.params import Params
+from bivo_jax.params import Params, with_preset
 from bivo_jax.scene import DEFAULT_SCENE, Scene, check_placeable
 
 TABLES = ("params", "scene", "planner", "run", "arms", "tune")
@@ -179,7 +179,7 @@ def load_config(
     run_values["out"] = Path(run_values["out"])
 
     try:
-        built_params = Params.from_mapping(merged("params", params))
+        built_params = Params.from_mapping(with_preset(merged("params", params)))
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{where}: [params] {exc}") from None
 

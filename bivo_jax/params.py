@@ -33,6 +33,32 @@ SWAPPING_RESOLUTIONS = ("swap", "defer_swap")  # those in which a held arm may W
 
 MAX_OBJECTS = 20  # n_objects at most (`Params.validate`)
 
+# docs/model.md §6.13: named sets of Params values over the defaults (`bivo run --preset`).
+# `thesis` is the thesis' rules (the defaults); `recommended` resolves the deadlocks they leave
+# unresolved and ends the adjustment flip-flop (docs/benchmarks.md, "Deadlock resolution").
+PRESETS: dict[str, dict[str, Any]] = {
+    "thesis": {},
+    "recommended": {
+        "deadlock_resolution": "defer_swap",
+        "deadlock_shape": "sphere",
+        "deadlock_box": 0.05,
+        "deadlock_escape": "retreat_up",
+        "slow_hysteresis": "encounter",
+    },
+}
+
+
+def with_preset(values: Mapping[str, Any]) -> dict[str, Any]:
+    """A [params] table with its `preset` key (a name of `PRESETS`, if any) replaced by the
+    preset's values, under the table's own: a value given beside a preset wins."""
+    values = dict(values)
+    name = values.pop("preset", None)
+    if name is None:
+        return values
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ValueError(f"preset = {name!r}: must be one of {', '.join(PRESETS)}")
+    return {**PRESETS[name], **values}
+
 @dataclasses.dataclass(frozen=True)
 class Params:
     """Every algorithm parameter of docs/model.md §2, SI units (m, s, m/s)."""

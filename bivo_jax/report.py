@@ -21,11 +21,14 @@ Sections appear when their data exists and say so when it does not:
 | Table 4.2.4            | pick_and_place, model vo, every parameter at its default except     |
 |                        | velocity_function and reset_point                                   |
 | Table 4.4.1            | pick_and_place, every parameter at its default, one group per model |
-| Stress scenarios       | double_intersection (with `category`), common_goal, deadlock        |
+| Stress scenarios       | double_intersection (with `category`), common_goal, deadlock; the   |
+|                        | thesis' deadlock rules                                              |
 | Sensitivity            | pick_and_place, defaults except n_objects and collision_distance    |
 | Volumetric mode        | MJX arms (`arm_model` mjx, docs/arms.md), every scenario at its     |
 |                        | defaults, the shipped arms file, ports and sample period: point     |
 |                        | prediction per model, VO's capsule against point prediction paired  |
+| Deadlock resolution    | VO on pick_and_place and deadlock, defaults except the deadlock     |
+|                        | rules (`RESOLUTION_FIELDS`), each setting paired with the thesis'   |
 | Velocity functions     | none (docs/model.md §6 formulas, default parameters)                |
 | 3D trace               | `trace.npz` (or `*trace*.npz`) in RESULTS_DIR, see `TRACE_KEYS`     |
 
@@ -57,7 +60,7 @@ import pandas as pd
 from bivo_jax import stats
 from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.io import atomic_write_text, check_output_dir
-from bivo_jax.params import Params
+from bivo_jax.params import PRESETS, Params
 from bivo_jax.scenarios import SCENARIO_PARAMS, SCENARIOS
 
 # ---- the thesis' numbers (docs/model.md §9, §10; thesis tables 4.2.4, 4.3.2, 4.3.4, 4.3.6, 4.4.1) ----------
@@ -863,6 +866,8 @@ def section_stress(ctx: Context) -> None:
     for scenario, title, metrics, toml in specs:
         doc.heading(title, 3)
         rows = select(ctx.df, scenario, models=["vo"], defaults_only=False)
+        # the thesis' deadlock rules only: the other settings have a section of their own
+        rows = rows.loc[at_defaults(rows, [f for f in PARAM_FIELDS if f not in RESOLUTION_FIELDS], scenario)]
         if rows.empty:
             ctx.missing(title.split(" — ")[0].lower(), f"bivo sweep {toml}")
             continue
@@ -1161,6 +1166,156 @@ def _capsule_cost(ctx: Context, vo: pd.DataFrame, scenarios: Sequence[str]) -> p
     return ctx.summary(vo, ["completion_time_s"], ["scenario", "prediction"])
 
 
+# ---- beyond the thesis: deadlock resolution and hysteresis (docs/model.md §6.1, §6.11, §6.13) ----------
+
+# The parameters the resolution section compares; every other one at the scenario's default.
+RESOLUTION_FIELDS = ("deadlock_resolution", "slow_hysteresis", "deadlock_escape", "deadlock_shape", "deadlock_box")
+RESOLUTION_SWEEPS = "sweeps/deadlock_resolution.toml sweeps/deadlock_sphere.toml sweeps/recommended.toml"
+RESOLUTION_SCENARIOS = ("pick_and_place", "deadlock")
+# issue 36's targets for the recommended configuration, per scenario: unresolved deadlocks per trial
+RESOLUTION_TARGETS = {"pick_and_place": 0.01, "deadlock": 0.05}
+RECOMMENDED = "recommended"
+
+
+def resolution_setting(values: Mapping[str, Any], scenario: str) -> str:
+    """A short name of one combination of `RESOLUTION_FIELDS`: "thesis", "defer + hysteresis",
+    "thesis + sphere δc + retreat_up", ..., or "recommended" (`PRESETS["recommended"]`)."""
+    defaults = {**Params().to_dict(), **SCENARIO_PARAMS.get(scenario, {})}
+    changed = {k: values[k] for k in RESOLUTION_FIELDS if values[k] != defaults[k]}
+    if changed == {k: v for k, v in PRESETS[RECOMMENDED].items() if v != defaults[k]}:
+        return RECOMMENDED
+    parts = [str(values["deadlock_resolution"])]
+    if values["deadlock_shape"] == "sphere":
+        parts.append("sphere δc" if values["deadlock_box"] == values["detection_range"]
+                     else f"sphere {values['deadlock_box']:g} m")
+    elif "deadlock_box" in changed:
+        parts.append(f"box {values['deadlock_box']:g} m")
+    if "deadlock_escape" in changed:
+        parts.append(str(values["deadlock_escape"]))
+    if "slow_hysteresis" in changed:
+        parts.append("hysteresis")
+    return " + ".join(parts)
+
+
+def resolution_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """VO rows of point arms in the default scene and the deadlock scenario, every parameter at
+    the scenario's default but `RESOLUTION_FIELDS`, with a `setting` column (`resolution_setting`)."""
+    parts = []
+    for scenario in RESOLUTION_SCENARIOS:
+        rows = select(df, scenario, models=["vo"], vary=RESOLUTION_FIELDS)
+        if rows.empty:
+            continue
+        keys = list(RESOLUTION_FIELDS) + ["detection_range"]
+        combos = rows[keys].drop_duplicates()
+        names = {tuple(c[k] for k in keys): resolution_setting(c, scenario) for c in combos.to_dict("records")}
+        parts.append(rows.assign(setting=[names[k] for k in zip(*(rows[k] for k in keys))]))
+    return pd.concat(parts) if parts else df.iloc[0:0]
+
+
+def _setting_order(settings: Iterable[str]) -> list[str]:
+    """thesis first, the recommended configuration last, the rest by name."""
+    settings = set(settings)
+    middle = sorted(settings - {"thesis", RECOMMENDED})
+    return [s for s in ["thesis", *middle, RECOMMENDED] if s in settings]
+
+
+def _resolution_targets(scenario: str, rows: pd.DataFrame, time_ratio: float | None) -> dict[str, str]:
+    """One scenario's row of the recommended configuration's targets: unresolved deadlocks per
+    trial (`RESOLUTION_TARGETS`), no arm-arm collision, a mean of velocity adjustments within twice
+    their median, and the completion time on the trials both it and the thesis' rules end `ok`
+    within 5 % of the thesis'."""
+    def mark(ok: bool | None) -> str:
+        return "–" if ok is None else ("✓" if ok else "✗")
+
+    unresolved, hits = rows["unresolved_deadlocks"].mean(), int(rows["collisions_arm_arm"].sum())
+    mean, median = rows["velocity_adjustments"].mean(), rows["velocity_adjustments"].median()
+    return {
+        "scenario": _scenario_name(scenario),
+        "unresolved deadlocks per trial (target)": f"{unresolved:.4f} (≤ {RESOLUTION_TARGETS[scenario]}) "
+                                                   f"{mark(unresolved <= RESOLUTION_TARGETS[scenario])}",
+        "arm-arm collisions (0)": f"{hits} {mark(hits == 0)}",
+        "velocity adjustments: mean, median (mean ≤ 2 median)": f"{mean:.2f}, {median:g} "
+                                                                f"{mark(mean <= 2 * median if median > 0 else None)}",
+        "completion time ÷ thesis', both ok (≤ 1.05)": "–" if time_ratio is None
+        else f"{time_ratio:.3f} {mark(time_ratio <= 1.05)}",
+    }
+
+
+def section_resolution(ctx: Context) -> None:
+    doc = ctx.doc
+    doc.heading("Beyond the thesis — deadlock resolution and slow-arm hysteresis (docs/model.md §6.11, §6.13)")
+    rows = resolution_rows(ctx.df)
+    if rows.empty or rows["setting"].nunique() < 2 or "thesis" not in set(rows["setting"]):
+        ctx.missing("the deadlock resolution strategies beside the thesis' rules", f"bivo sweep {RESOLUTION_SWEEPS}")
+        return
+    doc.para(
+        "The thesis' rules leave many deadlocks unresolved: the held arm's goal lies inside the temporary volume "
+        "at the stopped arm, or its retreat runs into the table. Each setting below changes only the rules of "
+        "docs/model.md §6.1 and §6.11 it names, on the same trials (seed, trial index: the same objects and "
+        "planned legs) as the thesis' rules: `swap` replans the stopped arm, `defer` gives the held arm's object "
+        "up for another, `defer_swap` defers where it can and swaps elsewhere, `sphere δc` is the thesis' own "
+        "proposal of a sphere of radius δc instead of the 6 cm box, `retreat_up` a retreat that never heads "
+        "downwards, `hysteresis` keeps the slowed arm for the whole encounter (`slow_hysteresis = \"encounter\"`). "
+        "**recommended** is the preset `bivo run --preset recommended` (" + ", ".join(
+            f"`{k} = {v!r}`" for k, v in PRESETS[RECOMMENDED].items()) + "). Completion time is compared on "
+        "the trials both settings end `ok` (a trial that ends early in a deadlock would flatter its setting)."
+    )
+    scenarios = [s for s in RESOLUTION_SCENARIOS if s in set(rows["scenario"])]
+    metrics = ["unresolved_deadlocks", "collisions_arm_arm", "emergency_stops", "velocity_adjustments",
+               "completion_time_s"]
+    summaries, targets = [], []
+    for scenario in scenarios:
+        r = rows.loc[rows["scenario"] == scenario]
+        settings = _setting_order(r["setting"].unique())
+        doc.heading(_scenario_name(scenario), 3)
+        summary = ctx.summary(r, metrics, ["setting"])
+        summaries.append(summary.assign(scenario=scenario))
+        by_setting = r.assign(model=r["setting"])
+        thesis_ok = _ok_keys(by_setting, "thesis")
+        table = []
+        for setting in settings:
+            g = r.loc[r["setting"] == setting]
+            cell = functools.partial(_cell, summary, setting=setting)
+            both = thesis_ok & _ok_keys(by_setting, setting)
+            ratio = (_mean_on(by_setting, setting, both) / _mean_on(by_setting, "thesis", both)) if both else math.nan
+            table.append({
+                "setting": setting, "trials": len(g),
+                "unresolved deadlocks per trial": _mean_ci(cell("unresolved_deadlocks"), "unresolved_deadlocks"),
+                "arm-arm collisions per trial": _mean_ci(cell("collisions_arm_arm"), "collisions_arm_arm"),
+                "e-stops per trial": _mean_ci(cell("emergency_stops"), "emergency_stops"),
+                "velocity adjustments: mean [CI]": _mean_ci(cell("velocity_adjustments"), "velocity_adjustments"),
+                "median": fmt(g["velocity_adjustments"].median(), "velocity_adjustments"),
+                "completion time ÷ thesis', both ok": f"{ratio:.3f} ({len(both)})" if both else "–",
+            })
+            if setting == RECOMMENDED:
+                targets.append(_resolution_targets(scenario, g, ratio if both else None))
+        doc.table(pd.DataFrame(table), "Per trial, mean [95 % bootstrap CI]; the completion time on the trials both "
+                                       "the setting and the thesis' rules end `ok` (how many):")
+        paired = ctx.paired(r, "setting", [(s, "thesis") for s in settings if s != "thesis"],
+                            ["unresolved_deadlocks", "velocity_adjustments"])
+        if not paired.empty:
+            doc.table(_paired_display(paired), "Each setting − the thesis' rules, paired on the same trials:")
+        doc.table(_status_table(r, ["setting"]).sort_values("setting", key=lambda c: c.map(settings.index)),
+                  "Final status counts:")
+    if targets:
+        doc.table(pd.DataFrame(targets), "The recommended configuration against its targets (✓ met, ✗ not; "
+                                         "a median of 0 adjustments leaves their ratio undefined: –):")
+    summary = pd.concat(summaries, ignore_index=True)
+    order = _setting_order(rows["setting"].unique())
+    fig, axes = _figure(5.6 * len(scenarios), 4.4 * 2, 2, len(scenarios))
+    for j, scenario in enumerate(scenarios):
+        s = summary.loc[summary["scenario"] == scenario]
+        present = [o for o in order if o in set(s["setting"])]
+        for i, metric in enumerate(("unresolved_deadlocks", "velocity_adjustments")):
+            ax = axes[i, j]
+            _grouped_bars(ax, s, metric, "setting", present, None, ())
+            ax.set_title(f"{_scenario_name(scenario)}: {METRIC_LABELS.get(metric, metric)}", fontsize=9)
+            ax.set_xticks(range(len(present)), present, rotation=40, ha="right", fontsize=7)
+    ctx.save_figure(fig, "fig_resolution.png",
+                    "Deadlock resolution settings, mean per trial with 95 % bootstrap CI: unresolved deadlocks and "
+                    "velocity adjustments, in the default scene and the deadlock scenario")
+
+
 def section_velocity_profiles(ctx: Context, mu: float = 0.05) -> None:
     from bivo_jax.oracle import adjusted_distance
 
@@ -1434,6 +1589,7 @@ SECTIONS = (
     section_stress,
     section_sensitivity,
     section_volumetric,
+    section_resolution,
     section_velocity_profiles,
     section_trace,
     section_differences,

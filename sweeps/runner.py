@@ -99,7 +99,7 @@ import pandas as pd
 from bivo_jax.arms_config import ArmsConfig
 from bivo_jax.config import check_planner
 from bivo_jax.io import atomic_write, atomic_write_text, check_output_dir, load_toml
-from bivo_jax.params import FIELD_KINDS, Params, coerce_value
+from bivo_jax.params import FIELD_KINDS, Params, coerce_value, with_preset
 from bivo_jax.progress import Progress
 
 TABLES = ("sweep", "grid", "params", "planner", "arms", "run")
@@ -306,7 +306,10 @@ def sweep_from_mapping(
         raise ValueError(f"{where}: ray = {ray!r}: must be \"auto\" or a Ray cluster's address")
 
     grid = dict(document.get("grid", {}))
-    fixed = dict(document.get("params", {}))
+    try:
+        fixed = with_preset(document.get("params", {}))
+    except ValueError as exc:
+        raise ValueError(f"{where}: [params] {exc}") from None
     planner = dict(document.get("planner", {}))
     arms = dict(document.get("arms", {}))
     try:

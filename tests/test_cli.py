@@ -54,12 +54,30 @@ def test_config_file_and_option_precedence(tmp_path, fake_api, monkeypatch):
     assert (tmp_path / "runs" / "latest" / "trials.csv").exists()
 
 
+def test_preset_lies_under_the_file_and_the_options(tmp_path, fake_api, monkeypatch):
+    """--preset recommended gives PRESETS["recommended"]; the config file's [params] and the
+    options given beat it, field by field (docs/model.md §6.13)."""
+    from bivo_jax.params import PRESETS, Params
+
+    path = tmp_path / "c.toml"
+    path.write_text('[params]\nslow_hysteresis = "off"\n')
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["run", "--preset", "recommended", "--no-progress", "--trials", "2"]) == 0
+    assert cli.main(["run", "--preset", "recommended", "--config", str(path), "--no-progress", "--trials", "2",
+                     "--deadlock-resolution", "swap"]) == 0
+    (plain, _), (mixed, _) = fake_api
+    assert plain.params == Params(**PRESETS["recommended"]) != Params()
+    assert mixed.params == Params(**{**PRESETS["recommended"], "slow_hysteresis": "off",
+                                     "deadlock_resolution": "swap"})
+
+
 @pytest.mark.parametrize(
     "text, args, field",
     [
         ("[params]\nsafety_radius = 0.07\n", [], "safety_radius"),
         ("[params]\ndeadlock_box = 0.3\n", [], "deadlock_box"),
         ("[params]\ndeadlock_resolution = \"nudge\"\n", [], "deadlock_resolution"),
+        ("[params]\npreset = \"nudge\"\n", [], "preset = 'nudge'"),
         ("[run]\nbogus = 1\n", [], "bogus"),
         ("", ["--objects", "0"], "n_objects"),
         ("", ["--trials", "0"], "n_trials"),

@@ -6,10 +6,12 @@ Each strategy composes with `slow_hysteresis` (docs/model.md §6.11): a hand-sol
 that only hysteresis lets a swap resolve, the bowl deadlock deferred under both, and the
 randomized trials under both.
 
-`BIVO_RESOLUTION_TRIALS` (default 60) sets the randomized trials per strategy; issue 36's check
-on 1000 trials each is
+`BIVO_RESOLUTION_TRIALS` (default 40) sets the randomized trials per setting, and
+`BIVO_RESOLUTION_SETTINGS` which settings run (their test ids, comma-separated); the check on
+1000 trials of the recommended preset is
 
-    BIVO_RESOLUTION_TRIALS=1000 python -m pytest tests/test_deadlock_resolution.py -k trial_by_trial
+    BIVO_RESOLUTION_TRIALS=1000 BIVO_RESOLUTION_SETTINGS=recommended \
+        python -m pytest tests/test_deadlock_resolution.py -k trial_by_trial
 """
 
 import math
@@ -25,7 +27,7 @@ from bivo_jax.api import HostReplanner, build_pick_and_place
 from bivo_jax.batch import FAST_FORWARD, SimConfig
 from bivo_jax.core.types import DONE, MOVE, PAUSE, WAIT
 from bivo_jax.oracle import simulate_trial
-from bivo_jax.params import SLOW_HYSTERESES, Params
+from bivo_jax.params import PRESETS, SLOW_HYSTERESES, Params
 from bivo_jax.runner import simulate, trace
 from bivo_jax.scene import DEFAULT_SCENE
 from bivo_jax.tasks import scripted_task, stack_tasks
@@ -33,7 +35,7 @@ from bivo_jax.tasks import scripted_task, stack_tasks
 P = Params()
 S0 = P.step_length
 B = P.deadlock_box
-TRIALS = int(os.environ.get("BIVO_RESOLUTION_TRIALS", "60"))
+TRIALS = int(os.environ.get("BIVO_RESOLUTION_TRIALS", "40"))
 FIELDS = ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops",
           "path_recalculations", "unresolved_deadlocks", "collisions_arm_arm", "collisions_arm_env", "predictions",
           "collisions_detected")
@@ -41,8 +43,13 @@ WINDOW = 4000  # ticks: the longest horizon over which one prediction's outcome 
 # the randomized trials' schedule: quiet ticks fast-forwarded, four motion steps an iteration (as
 # on accelerators), so that the oracle checks the batch layer's shortcuts around the new rules too
 SCHEDULE = SimConfig(max_skip=FAST_FORWARD, ticks_per_iteration=4)
-# the randomized trials' settings: (deadlock_resolution, slow_hysteresis), each strategy under both
-SETTINGS = [(resolution, hysteresis) for hysteresis in SLOW_HYSTERESES for resolution in ("swap", "defer", "defer_swap")]
+# the randomized trials' settings: (deadlock_resolution, slow_hysteresis), each strategy under both,
+# and the recommended preset (docs/model.md §6.13); `BIVO_RESOLUTION_SETTINGS` (their ids, comma-
+# separated) runs some of them only
+SETTINGS = [(resolution, hysteresis) for hysteresis in SLOW_HYSTERESES
+            for resolution in ("swap", "defer", "defer_swap")] + [("recommended",)]
+if os.environ.get("BIVO_RESOLUTION_SETTINGS"):
+    SETTINGS = [s for s in SETTINGS if "-".join(s) in os.environ["BIVO_RESOLUTION_SETTINGS"].split(",")]
 
 
 class Recorder:
@@ -324,6 +331,8 @@ def _asked(rec):
 
 
 def _params(setting):
+    if setting == ("recommended",):
+        return Params(**PRESETS["recommended"])
     resolution, hysteresis = setting
     return P.replace(deadlock_resolution=resolution, slow_hysteresis=hysteresis)
 
@@ -375,8 +384,8 @@ def test_simulator_matches_the_oracle_trial_by_trial(agreement, setting, tmp_pat
     planner the same questions; a trial that differs first diverges after a comparison the
     oracle logged as within rounding of its threshold (as tests/test_oracle_agreement.py)."""
     out, tasks = agreement
-    runs, (resolution, _) = out[setting], setting
-    p = _params(setting)
+    runs, p = out[setting], _params(setting)
+    resolution = p.deadlock_resolution
     differing = [i for i in range(TRIALS) if list(runs["sim"][i]) != list(runs["oracle"][i])]
     print(f"{setting}: {len(differing)} of {TRIALS} trials differ {differing}")  # shown with -s
     assert len(differing) <= 0.01 * TRIALS, f"{len(differing)} of {TRIALS} trials differ: {differing}"

@@ -16,7 +16,7 @@ from sweeps.synthetic import synthetic_run_cell
 
 PNG = b"\x89PNG\r\n\x1a\n"
 EXPERIMENTS = ("table_4_2_4", "table_4_4_1", "double_intersection", "common_goal", "deadlock", "volumetric",
-               "volumetric_stress", "volumetric_capsule")
+               "volumetric_stress", "volumetric_capsule", "deadlock_resolution", "deadlock_sphere", "recommended")
 
 
 def run_experiments(out: Path, names=EXPERIMENTS, trials: int = 40, **overrides):
@@ -58,7 +58,9 @@ def test_report_has_every_section_and_thesis_numbers(full_report):
                      "Table 4.4.1 — the VO framework against the comparison models",
                      "Table 4.3.2 — double intersection", "Table 4.3.4 — common goal location",
                      "Table 4.3.6 — deadlock resolution", "Sensitivity — objects per trial and collision distance",
-                     "Volumetric mode — instrument shafts (docs/arms.md)", "Where ours differs from the thesis",
+                     "Volumetric mode — instrument shafts (docs/arms.md)",
+                     "Beyond the thesis — deadlock resolution and slow-arm hysteresis (docs/model.md §6.11, §6.13)",
+                     "Where ours differs from the thesis",
                      "Closing note"):
         assert expected in headings
     assert "_No results" not in md
@@ -71,6 +73,10 @@ def test_report_has_every_section_and_thesis_numbers(full_report):
     assert "| natlog/first − step/first | completion time (s) | 40 |" in md
     assert "| pick and place | capsule − point | completion time (s) | 40 |" in md  # the volumetric sweeps'
     assert "| deadlock | Independent FSM | 40 |" in md and "| pick and place | Sequential | 40 |" in md
+    assert "| recommended − thesis | unresolved deadlocks | 40 |" in md  # the resolution sweeps'
+    # the stress section's deadlock table holds the thesis' deadlock rules only: one cell, no cell column
+    deadlock_table = md.split("Table 4.3.6 — deadlock resolution")[1].split("\n\n")[1]
+    assert deadlock_table.startswith("| metric | thesis |") and "| unresolved deadlocks | 0.200 ± 0.040 |" in md
     assert "Wilcoxon p" in md and "t-test p" in md
     # Double-intersection categories, sensitivity rows, wall times.
     assert "| Successive |" in md and "| Independent FSM | 2 | 0.010 |" in md
@@ -93,7 +99,7 @@ def test_figures_are_pngs_and_inline_in_html(full_report):
     figures = sorted(p.name for p in out.glob("fig_*.png"))
     assert figures == sorted(["fig_table_4_2_4_metrics.png", "fig_table_4_4_1_metrics.png",
                               "fig_completion_time_by_model.png", "fig_double_intersection_categories.png",
-                              "fig_sensitivity.png", "fig_volumetric.png", "fig_velocity_functions.png",
+                              "fig_sensitivity.png", "fig_volumetric.png", "fig_resolution.png", "fig_velocity_functions.png",
                               "fig_trace_3d.png"])
     for name in figures:
         assert (out / name).read_bytes().startswith(PNG)
@@ -355,3 +361,79 @@ def test_volumetric_section_says_what_is_missing(tmp_path):
         report.section_volumetric(ctx)
         assert says in ctx.doc.markdown()
         assert "bivo sweep sweeps/volumetric" in ctx.doc.markdown()
+
+
+def _resolution_frame() -> pd.DataFrame:
+    """Rows whose counts are known: the thesis' rules, `defer` and the recommended preset on the
+    same four pick-and-place trials, the thesis' rules in the deadlock scenario, and a cell the
+    section must leave out (another velocity function)."""
+    from bivo_jax.params import PRESETS, Params
+
+    def cell(scenario, status, unresolved, adjustments, times, params=(), **more):
+        n = len(status)
+        p = Params(**dict(params)).to_dict()
+        return pd.DataFrame({
+            "scenario": scenario, "model": "vo", "seed": 0, "trial": range(n), "status": status,
+            "unresolved_deadlocks": unresolved, "velocity_adjustments": adjustments, "completion_time_s": times,
+            "collisions_arm_arm": 0, "collisions_arm_env": 0, "emergency_stops": 1, **p, **more})
+
+    ok, dl = "ok", "unresolved_deadlock"
+    return pd.concat([
+        cell("pick_and_place", [ok, dl, dl, ok], [0, 1, 1, 0], [3, 40, 2, 3], [10.0, 4.0, 5.0, 12.0]),
+        cell("pick_and_place", [ok, ok, dl, ok], [0, 0, 1, 0], [3, 30, 2, 3], [10.0, 13.0, 5.0, 12.0],
+             {"deadlock_resolution": "defer"}),
+        cell("pick_and_place", [ok] * 4, [0] * 4, [3, 4, 3, 2], [10.5, 13.0, 14.0, 12.6], PRESETS["recommended"]),
+        cell("pick_and_place", [ok] * 4, [0] * 4, [9] * 4, [1.0] * 4, {"velocity_function": "step"}),
+        cell("deadlock", [ok, dl], [0, 1], [5, 7], [3.0, 1.0]),
+    ], ignore_index=True)
+
+
+def test_resolution_section_pairs_each_setting_with_the_thesis_rules(tmp_path):
+    df = report.prepare(_resolution_frame())
+    ctx = report.Context(df=df, out=tmp_path, doc=report.Document("t"), results_dir=tmp_path, cells=[], sweeps=[],
+                         n_resamples=100)
+    report.section_resolution(ctx)
+    md = ctx.doc.markdown()
+    assert "## Beyond the thesis — deadlock resolution" in md and "_No results" not in md
+    per_trial = "Per trial, mean [95 % bootstrap CI]"
+    thesis = _table_row(md, per_trial, "| thesis |")
+    # 4 trials (the step cell left out); 2 of 4 unresolved; adjustments mean 12 median 3; itself on trials 0, 3
+    assert thesis[1] == "4" and thesis[2].startswith("0.500 [") and thesis[5].startswith("12.000 [")
+    assert thesis[6] == "3.000" and thesis[7] == "1.000 (2)"
+    defer = _table_row(md, per_trial, "| defer |")
+    assert defer[2].startswith("0.250 [") and defer[7] == "1.000 (2)"  # both ok on trials 0 and 3: 22 vs 22
+    recommended = _table_row(md, per_trial, "| recommended |")
+    # both ok on trials 0, 3: (10.5 + 12.6) / (10 + 12) = 1.05
+    assert recommended[2].startswith("0.000 [") and recommended[7] == "1.050 (2)"
+    paired = _table_row(md, "paired on the same trials", "| recommended − thesis | unresolved deadlocks |")
+    assert paired[2:5] == ["4", "0.000", "0.500"]
+    targets = _table_row(md, "against its targets", "| pick and place |")
+    # mean 3 median 3; 1.050 is within 5 %
+    assert targets[1:] == ["0.0000 (≤ 0.01) ✓", "0 ✓", "3.00, 3 ✓", "1.050 ✓"]
+    assert "| deadlock |" not in md.split("against its targets")[1].split("\n\n")[1]  # no recommended cell there
+    assert (tmp_path / "fig_resolution.png").read_bytes().startswith(PNG)
+    # the other sections see the thesis' rules only
+    assert len(report.select(df, "pick_and_place")) == 4
+
+
+def test_resolution_settings_are_named_by_what_they_change():
+    from bivo_jax.params import PRESETS, Params
+
+    def name(scenario="pick_and_place", **changes):
+        return report.resolution_setting(Params(**changes).to_dict(), scenario)
+
+    assert name() == "thesis" and name(**PRESETS["recommended"]) == "recommended"
+    assert name(deadlock_resolution="defer", slow_hysteresis="encounter") == "defer + hysteresis"
+    assert name(deadlock_shape="sphere", deadlock_box=0.05, deadlock_escape="retreat_up") == \
+        "thesis + sphere δc + retreat_up"
+    assert name(deadlock_box=0.08) == "thesis + box 0.08 m"
+    # the double intersection's own box (0.1 m) is its default, not a change
+    assert name("double_intersection", detection_range=0.1, deadlock_box=0.1) == "thesis"
+
+
+def test_resolution_section_says_what_is_missing(tmp_path):
+    rows = _resolution_frame()
+    ctx = report.Context(df=report.prepare(rows.loc[rows["deadlock_resolution"] == "thesis"]), out=tmp_path,
+                         doc=report.Document("t"), results_dir=tmp_path, cells=[], sweeps=[], n_resamples=100)
+    report.section_resolution(ctx)
+    assert f"run `bivo sweep {report.RESOLUTION_SWEEPS}`" in ctx.doc.markdown()

@@ -122,6 +122,7 @@ def test_part_ranges():
         ({"grid": {"max_time": [60, 60.0]}}, "repeated value"),  # TOML's 1 for 1.0 is the same value
         ({"planner": {"iterations": 3}}, "unknown key 'iterations' in \\[planner\\]"),
         ({"planner": {"max_iterations": 0}}, "\\[planner\\] max_iterations = 0"),
+        ({"params": {"preset": "fast"}}, "\\[params\\] preset = 'fast': must be one of thesis, recommended"),
     ],
 )
 def test_bad_sweep_files_name_the_problem(doc, message):
@@ -131,6 +132,8 @@ def test_bad_sweep_files_name_the_problem(doc, message):
 
 
 def test_thesis_sweep_files():
+    from bivo_jax.params import PRESETS
+
     files = {p.stem: p for p in sweeps.experiment_files()}
     assert set(files) >= {"table_4_2_4", "table_4_4_1", "double_intersection", "common_goal", "deadlock",
                           "sensitivity"}
@@ -153,6 +156,16 @@ def test_thesis_sweep_files():
     vo = t441.cells[0].cell_id
     assert vo in {c.cell_id for c in t424.cells} and vo in {c.cell_id for c in sens.cells}
     assert len({c.out for c in configs.values()}) == 1
+    # Beyond the thesis (docs/model.md §6.11, §6.13): the resolution cells share the thesis' cells
+    # of table 4.4.1 and 4.3.6, and the recommended cells are the preset's values, each cell the
+    # one its values name
+    resolution = {c.cell_id for c in configs["deadlock_resolution"].cells}
+    assert vo in resolution and configs["deadlock"].cells[0].cell_id in resolution
+    recommended = configs["recommended"].cells
+    assert [c.scenario for c in recommended] == ["pick_and_place", "deadlock"]
+    for cell in recommended:
+        assert {k: cell.spec["params"][k] for k in PRESETS["recommended"]} == PRESETS["recommended"]
+        assert cell.cell_id == runner.make_cell("vo", cell.scenario, 0, PRESETS["recommended"], {}).cell_id
 
 
 # ---- running, files, resuming ---------------------------------------------------------------------
