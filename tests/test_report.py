@@ -311,6 +311,12 @@ def _volumetric_frame() -> pd.DataFrame:
     ], ignore_index=True)
 
 
+def _context(rows: pd.DataFrame, tmp_path: Path) -> report.Context:
+    """A report context over `rows` (prepared), writing into `tmp_path`."""
+    return report.Context(df=report.prepare(rows), out=tmp_path, doc=report.Document("t"), results_dir=tmp_path,
+                          cells=[], sweeps=[], n_resamples=100)
+
+
 def _table_row(md: str, caption: str, start: str) -> list[str]:
     table = md.split(caption)[1].split("\n\n")[1]
     line = next(l for l in table.splitlines() if l.startswith(start))
@@ -318,9 +324,8 @@ def _table_row(md: str, caption: str, start: str) -> list[str]:
 
 
 def test_volumetric_section_counts_what_the_point_model_misses(tmp_path):
-    df = report.prepare(_volumetric_frame())
-    ctx = report.Context(df=df, out=tmp_path, doc=report.Document("t"), results_dir=tmp_path, cells=[], sweeps=[],
-                         n_resamples=100)
+    ctx = _context(_volumetric_frame(), tmp_path)
+    df = ctx.df
     report.section_volumetric(ctx)
     md = ctx.doc.markdown()
     assert "## Volumetric mode — instrument shafts (docs/arms.md)" in md and "_No results" not in md
@@ -356,8 +361,7 @@ def test_volumetric_section_says_what_is_missing(tmp_path):
     for keep, says in (((rows["prediction"] == "point") & (rows["sample_every"] == 10),
                         "_No results for VO with capsule prediction"),
                        (rows["arm_model"].isna(), "_No results for the volumetric mode (MJX arms)")):
-        ctx = report.Context(df=report.prepare(rows.loc[keep]), out=tmp_path, doc=report.Document("t"),
-                             results_dir=tmp_path, cells=[], sweeps=[], n_resamples=50)
+        ctx = _context(rows.loc[keep], tmp_path)
         report.section_volumetric(ctx)
         assert says in ctx.doc.markdown()
         assert "bivo sweep sweeps/volumetric" in ctx.doc.markdown()
@@ -389,9 +393,8 @@ def _resolution_frame() -> pd.DataFrame:
 
 
 def test_resolution_section_pairs_each_setting_with_the_thesis_rules(tmp_path):
-    df = report.prepare(_resolution_frame())
-    ctx = report.Context(df=df, out=tmp_path, doc=report.Document("t"), results_dir=tmp_path, cells=[], sweeps=[],
-                         n_resamples=100)
+    ctx = _context(_resolution_frame(), tmp_path)
+    df = ctx.df
     report.section_resolution(ctx)
     md = ctx.doc.markdown()
     assert "## Beyond the thesis — deadlock resolution" in md and "_No results" not in md
@@ -433,7 +436,6 @@ def test_resolution_settings_are_named_by_what_they_change():
 
 def test_resolution_section_says_what_is_missing(tmp_path):
     rows = _resolution_frame()
-    ctx = report.Context(df=report.prepare(rows.loc[rows["deadlock_resolution"] == "thesis"]), out=tmp_path,
-                         doc=report.Document("t"), results_dir=tmp_path, cells=[], sweeps=[], n_resamples=100)
+    ctx = _context(rows.loc[rows["deadlock_resolution"] == "thesis"], tmp_path)
     report.section_resolution(ctx)
     assert f"run `bivo sweep {report.RESOLUTION_SWEEPS}`" in ctx.doc.markdown()
