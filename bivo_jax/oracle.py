@@ -401,6 +401,11 @@ class Oracle:
                 # response and the arm goes on at v0 (the safety radius still applies)
                 run = None
                 self.r.collisions_detected -= 1
+            elif other.phase == WAIT:
+                # the other arm waits for this arm's swapped leg, which was planned around it
+                # (§6.11): waiting for it would never end, so the arm goes on at v0 (likewise)
+                run = None
+                self.r.collisions_detected -= 1
         if run is not None:
             arm = self.arms[slow]
             mu = min(k_c * self.s0, arm.remaining())

@@ -304,6 +304,33 @@ def test_defer_swap_swaps_where_nothing_is_deferred(scene, hysteresis):
     assert runs["defer"][0]["status"] == st.UNRESOLVED_DEADLOCK
 
 
+def test_a_run_against_the_waiting_arm_slows_nobody():
+    """Trial 291 of the deadlock scenario (seed 0) under the recommended preset: the swapped leg,
+    planned around a sphere of exactly δc at the held arm, dips 0.06 mm below δc beside it. Slowed
+    for the waiting arm, the swapped arm would rest at its collision point for good (the trial
+    timed out at 120 s before the rule); it goes on at v0, and the trial ends ok (docs/model.md
+    §6.11, "no slowing for a waiting arm")."""
+    from planners import PlannerSettings
+
+    from bivo_jax.scenarios import build_deadlock, scenario_scene
+
+    p, scene = Params(**PRESETS["recommended"]), scenario_scene("deadlock")
+    task, = build_deadlock(scene, p, seed=0, trials=[291], planner=PlannerSettings(), workers=1)
+    row, tr, asked, o = run_both(task, p, scene)
+    (t_dl, _, stopped), (t_swap, _, swapped) = deadlock_events(o)
+    held, k = 1 - stopped, t_dl + 1
+    assert (t_swap, swapped) == (t_dl, stopped) and len(asked) == 1
+    phase, pos = tr["phase"], tr["pos"]
+    t_end = k + int(np.argmax(phase[k:, stopped] != MOVE))
+    assert t_end > k and np.all(phase[k:t_end, held] == WAIT)
+    sep = np.linalg.norm(pos[k:t_end, stopped] - pos[k:t_end, held], axis=1)
+    left = int(np.argmax(sep >= p.detection_range))  # the retreat takes it out of δc...
+    assert left > 0 and sep[left:].min() < p.detection_range  # ...and the leg dips back in
+    assert [e for e in o.events if e[1] == "slow" and k <= e[0] < t_end] == []
+    assert np.all(tr["slow"][k:t_end] == -1)  # nobody slowed: at v0 throughout
+    assert row["status"] == st.OK and row["unresolved_deadlocks"] == 0 and row["collisions_arm_arm"] == 0
+
+
 # ---- randomized: the simulator against the oracle, trial by trial --------------------------
 
 

@@ -29,10 +29,11 @@ import jax
 import jax.numpy as jnp
 
 from .. import status as st
+from ..params import SWAPPING_RESOLUTIONS
 from .geometry import arm_point, dist, dot3, on_segment, path_row, segment_index
 from .state import anchor, finish, first_or_second, other, pair_rows, partner
-from .types import (ADJUSTED, ARRIVAL_TOL, DONE, DONE_ARM_MARGIN, FREE, GROWTH_TOL, MOVE, REQ_DONE_ARM, SimParams,
-                    State, Task)
+from .types import (ADJUSTED, ARRIVAL_TOL, DONE, DONE_ARM_MARGIN, FREE, GROWTH_TOL, MOVE, REQ_DONE_ARM, WAIT,
+                    SimParams, State, Task)
 from .structure import Structure
 from .velocity import velocity_aux
 
@@ -307,6 +308,10 @@ def predict_apply(st_: State, sp: SimParams, replan_done_arm: bool, found, k_fir
                                         size=jnp.where(ask, radius, st_.request.size)),
         )
         found = found & ~detoured
+        if sp.deadlock_resolution in SWAPPING_RESOLUTIONS:
+            # the other arm WAITs for this arm's swapped leg, which was planned around it (§6.11):
+            # waiting for it would never end, so the arm goes on at v0 (the safety radius applies)
+            found = found & (st_.arm.phase[fast] != WAIT)
         path_case = found & ~done_case
         st_ = st_.replace(counters=st_.counters.replace(collisions_detected=st_.counters.collisions_detected + found))
         st_, mu = path_slow_down(st_, sp, slow, k_c, path_case)
