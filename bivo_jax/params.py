@@ -35,7 +35,7 @@ MAX_OBJECTS = 20  # n_objects at most (`Params.validate`)
 
 # docs/model.md §6.13: named sets of Params values over the defaults (`bivo run --preset`).
 # `thesis` is the thesis' rules (the defaults); `recommended` resolves the deadlocks they leave
-# unresolved and ends the adjustment flip-flop (docs/benchmarks.md, "Deadlock resolution").
+# unresolved and ends the adjustment flip-flop (measured in docs/resolution.md).
 PRESETS: dict[str, dict[str, Any]] = {
     "thesis": {},
     "recommended": {

@@ -1170,7 +1170,8 @@ def _capsule_cost(ctx: Context, vo: pd.DataFrame, scenarios: Sequence[str]) -> p
 
 # The parameters the resolution section compares; every other one at the scenario's default.
 RESOLUTION_FIELDS = ("deadlock_resolution", "slow_hysteresis", "deadlock_escape", "deadlock_shape", "deadlock_box")
-RESOLUTION_SWEEPS = "sweeps/deadlock_resolution.toml sweeps/deadlock_sphere.toml sweeps/recommended.toml"
+RESOLUTION_SWEEPS = ("sweeps/deadlock_resolution.toml sweeps/deadlock_resolution_scenario.toml "
+                     "sweeps/deadlock_sphere.toml sweeps/recommended.toml")
 RESOLUTION_SCENARIOS = ("pick_and_place", "deadlock")
 # issue 36's targets for the recommended configuration, per scenario: unresolved deadlocks per trial
 RESOLUTION_TARGETS = {"pick_and_place": 0.01, "deadlock": 0.05}

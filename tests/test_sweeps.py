@@ -160,7 +160,8 @@ def test_thesis_sweep_files():
     # of table 4.4.1 and 4.3.6, and the recommended cells are the preset's values, each cell the
     # one its values name
     resolution = {c.cell_id for c in configs["deadlock_resolution"].cells}
-    assert vo in resolution and configs["deadlock"].cells[0].cell_id in resolution
+    assert vo in resolution and configs["deadlock"].cells[0].cell_id in \
+        {c.cell_id for c in configs["deadlock_resolution_scenario"].cells}
     recommended = configs["recommended"].cells
     assert [c.scenario for c in recommended] == ["pick_and_place", "deadlock"]
     for cell in recommended:
