@@ -159,7 +159,8 @@ def _run(args: argparse.Namespace) -> int:
     p = config.params
     print(
         f"bivo run: {config.n_trials} trials, seed {config.seed}, scene {config.scene.name}, "
-        f"{p.velocity_function}/{p.reset_point}, {p.n_objects} objects -> {config.out}",
+        f"{p.velocity_function}/{p.reset_point}, {p.n_objects} objects"
+        + (f", preset {args.preset}" if args.preset else "") + f" -> {config.out}",
         flush=True,
     )
 
