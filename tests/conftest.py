@@ -16,13 +16,15 @@ os.environ["BIVO_XLA_CACHE_DIR"] = "off"
 os.environ.setdefault("BIVO_CPU_DEVICES", str(max(2, len(os.sched_getaffinity(0)))))
 
 
-# The longest test files first (`--durations` on 2 cores: test_sim.py ~430 s,
-# test_oracle_agreement.py ~225 s, test_bench.py ~120 s, test_shortcuts.py ~160 s,
-# test_fingerprints.py ~140 s; the rest ~120 s together), in the order that pytest-xdist's `--dist loadfile` hands them to two
-# workers in turns (the first and third to one, the second and fourth to the other), the
-# short ones after them: the run then ends about when the longest file does. Only the
-# order of the files changes; each file's tests keep theirs.
-LONGEST_FIRST = ("test_sim.py", "test_oracle_agreement.py", "test_bench.py", "test_shortcuts.py", "test_fingerprints.py")
+# The longest test files first (on 2 cores, in the CI run: test_sim.py ~430 s,
+# test_deadlock_resolution.py and test_oracle_agreement.py ~225 s each, test_hysteresis.py
+# ~150 s, test_shortcuts.py ~160 s, test_fingerprints.py ~140 s, test_bench.py ~120 s), in
+# the order that pytest-xdist's `--dist loadfile` hands them to two workers in turns (the
+# first and third to one, the second and fourth to the other), the short ones after them: the
+# run then ends about when the longest file does. Only the order of the files changes; each
+# file's tests keep theirs.
+LONGEST_FIRST = ("test_sim.py", "test_deadlock_resolution.py", "test_oracle_agreement.py", "test_hysteresis.py",
+                 "test_shortcuts.py", "test_fingerprints.py", "test_bench.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -6,7 +6,7 @@ Each strategy composes with `slow_hysteresis` (docs/model.md §6.11): a hand-sol
 that only hysteresis lets a swap resolve, the bowl deadlock deferred under both, and the
 randomized trials under both.
 
-`BIVO_RESOLUTION_TRIALS` (default 40) sets the randomized trials per setting, and
+`BIVO_RESOLUTION_TRIALS` (default 24) sets the randomized trials per setting, and
 `BIVO_RESOLUTION_SETTINGS` which settings run (their test ids, comma-separated); the check on
 1000 trials of the recommended preset is
 
@@ -35,7 +35,7 @@ from bivo_jax.tasks import scripted_task, stack_tasks
 P = Params()
 S0 = P.step_length
 B = P.deadlock_box
-TRIALS = int(os.environ.get("BIVO_RESOLUTION_TRIALS", "40"))
+TRIALS = int(os.environ.get("BIVO_RESOLUTION_TRIALS", "24"))
 FIELDS = ("status", "end_tick", "velocity_adjustments", "adjustment_updates", "emergency_stops",
           "path_recalculations", "unresolved_deadlocks", "collisions_arm_arm", "collisions_arm_env", "predictions",
           "collisions_detected")

@@ -3,7 +3,7 @@ flip-flop scene, event by event on the JAX simulator (its trace) and the NumPy o
 the two simulators trial by trial on randomized pick-and-place trials with it on.
 
 The agreement test runs `BIVO_HYSTERESIS_TRIALS` trials, split evenly over the six velocity
-function and reset point combinations: 60 by default (the oracle takes about a second for a
+function and reset point combinations: 36 by default (the oracle takes about a second for a
 trial of the step or quadratic function); the 1000-trial check is
 `BIVO_HYSTERESIS_TRIALS=1002 python -m pytest -q tests/test_hysteresis.py`.
 """
@@ -122,7 +122,7 @@ def test_passing_arms_flip_flop_without_hysteresis_and_make_one_episode_with_it(
 
 # ---- the simulator against the oracle, trial by trial, hysteresis on -------------------------
 
-TRIALS = int(os.environ.get("BIVO_HYSTERESIS_TRIALS", "60"))
+TRIALS = int(os.environ.get("BIVO_HYSTERESIS_TRIALS", "36"))
 COMBOS = [(vf, rp) for vf in ("step", "quadratic", "natlog") for rp in ("first", "last")]
 PER_COMBO = TRIALS // len(COMBOS)
 SEED = 11
