@@ -7,10 +7,10 @@ that only hysteresis lets a swap resolve, the bowl deadlock deferred under both,
 randomized trials under both.
 
 `BIVO_RESOLUTION_TRIALS` (default 24) sets the randomized trials per setting, and
-`BIVO_RESOLUTION_SETTINGS` which settings run (their test ids, comma-separated); the check on
-1000 trials of the recommended preset is
+`BIVO_RESOLUTION_SETTINGS` which settings run (default four; "all", or their test ids
+comma-separated); the check on 1000 trials of every setting is
 
-    BIVO_RESOLUTION_TRIALS=1000 BIVO_RESOLUTION_SETTINGS=recommended \
+    BIVO_RESOLUTION_TRIALS=1000 BIVO_RESOLUTION_SETTINGS=all \
         python -m pytest tests/test_deadlock_resolution.py -k trial_by_trial
 """
 
@@ -44,12 +44,13 @@ WINDOW = 4000  # ticks: the longest horizon over which one prediction's outcome 
 # on accelerators), so that the oracle checks the batch layer's shortcuts around the new rules too
 SCHEDULE = SimConfig(max_skip=FAST_FORWARD, ticks_per_iteration=4)
 # the randomized trials' settings: (deadlock_resolution, slow_hysteresis), each strategy under both,
-# and the recommended preset (docs/model.md §6.13); `BIVO_RESOLUTION_SETTINGS` (their ids, comma-
-# separated) runs some of them only
-SETTINGS = [(resolution, hysteresis) for hysteresis in SLOW_HYSTERESES
-            for resolution in ("swap", "defer", "defer_swap")] + [("recommended",)]
-if os.environ.get("BIVO_RESOLUTION_SETTINGS"):
-    SETTINGS = [s for s in SETTINGS if "-".join(s) in os.environ["BIVO_RESOLUTION_SETTINGS"].split(",")]
+# and the recommended preset (docs/model.md §6.13). By default four of them, each strategy once
+# and hysteresis in two (the preset's among them); `BIVO_RESOLUTION_SETTINGS` "all", or their ids
+# comma-separated, chooses
+ALL_SETTINGS = [(resolution, hysteresis) for hysteresis in SLOW_HYSTERESES
+                for resolution in ("swap", "defer", "defer_swap")] + [("recommended",)]
+_CHOSEN = os.environ.get("BIVO_RESOLUTION_SETTINGS", "swap-off,defer-off,defer_swap-encounter,recommended")
+SETTINGS = [s for s in ALL_SETTINGS if _CHOSEN == "all" or "-".join(s) in _CHOSEN.split(",")]
 
 
 class Recorder:
